@@ -1,0 +1,16 @@
+# Test tiers. `make test` = unit tests (CMocka) + integration tests (pytest), a few minutes on 2 cores.
+# Each tests/c/test_<name>.c becomes build/tests/test_<name>, linked with the simulator library.
+C_TEST_SRC := $(wildcard tests/c/test_*.c)
+C_TEST_BIN := $(patsubst tests/c/%.c,$(BUILD)/tests/%,$(C_TEST_SRC))
+
+$(BUILD)/tests/test_%: tests/c/test_%.c $(SIM_LIB) $(wildcard sim_ref/src/*.h)
+	@mkdir -p $(@D)
+	$(CC) $(SIM_CFLAGS) $< -o $@ $(SIM_LIB) $(CMOCKA_LIBS) $(SIM_LIBS)
+
+test-c: $(C_TEST_BIN) $(EXTRA_C_TESTS)
+	@set -e; for t in $(C_TEST_BIN) $(EXTRA_C_TESTS); do echo "== $$t"; $$t; done
+
+test-py: all $(VENV_STAMP)
+	$(PY) -m pytest -q tests/python $(PYTEST_ARGS)
+
+test: test-c test-py
