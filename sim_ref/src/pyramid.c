@@ -1,0 +1,245 @@
+#include "pyramid.h"
+
+#include <complex.h>
+#include <fftw3.h>
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define TWO_PI 6.283185307179586476925
+
+typedef struct {
+    int first;   /* first simulation sample overlapping the detector pixel */
+    int count;   /* samples overlapping it */
+    float w[8];  /* overlap lengths (q < 8 samples per detector pixel) */
+} rebin_row;
+
+struct pwfs_pyramid {
+    int N, P, det, n_pup, n_lambda, total_points;
+    int offset;                 /* pupil placement on the N grid */
+    int32_t *pupil_idx;         /* pupil samples, flat on the P grid */
+    float complex *ramp;        /* half-pixel centring ramp per pupil sample, on the N grid */
+    double lambda_nm[64];
+    int n_points[64];
+    float point_weight[64];     /* w_k / n_k / (N^4 n_pup) */
+    float complex *mask_x;      /* [total_points][N]: separable pyramid factor along x per point */
+    float complex *mask_y;      /* [total_points][N] */
+    rebin_row *rebin;           /* [det], the same along both axes */
+    int rebin_lo, rebin_hi;     /* simulation rows/columns that reach the detector */
+    fftwf_plan fwd, bwd;
+};
+
+struct pwfs_pyramid_work {
+    float complex *focal;  /* N x N */
+    float complex *out;    /* N x N */
+    float *intensity;      /* N x N, accumulated over wavelengths and points */
+    float *rows;           /* (rebin_hi - rebin_lo) x det: intensity rebinned along x */
+};
+
+/* Focal coordinate of FFT bin k in focal pixels: u = kappa + 1/2 (docs/optics.md step 2). */
+static double focal_u(int k, int N) { return (k < N / 2 ? k : k - N) + 0.5; }
+
+pwfs_pyramid *pwfs_pyramid_new(const pwfs_params *p, const uint8_t *pupil_mask, double mod_radius_ld,
+                               int monochromatic, char *err, size_t errlen)
+{
+    pwfs_pyramid *py = calloc(1, sizeof *py);
+    if (!py) goto oom;
+    const int N = p->fft_px, P = p->pupil_px;
+    py->N = N;
+    py->P = P;
+    py->det = p->detector_px;
+    py->offset = (N - P) / 2;
+    py->n_lambda = monochromatic ? 1 : p->n_lambda;
+    for (int i = 0; i < P * P; i++) py->n_pup += pupil_mask[i];
+    py->pupil_idx = malloc((size_t)py->n_pup * sizeof *py->pupil_idx);
+    py->ramp = malloc((size_t)py->n_pup * sizeof *py->ramp);
+    if (!py->pupil_idx || !py->ramp) goto oom;
+    for (int i = 0, k = 0; i < P * P; i++) {
+        if (!pupil_mask[i]) continue;
+        const int X = i % P + py->offset, Y = i / P + py->offset;
+        py->pupil_idx[k] = i;
+        py->ramp[k] = (float complex)cexp(-I * (TWO_PI / 2) * (double)(X + Y) / N);
+        k++;
+    }
+
+    /* Modulation points per sub-band: a fixed angle on the sky, so the radius in lambda/D and the
+     * number of points scale with lambda0 / lambda. */
+    const double px_per_ld = (double)N / P;
+    for (int k = 0; k < py->n_lambda; k++) {
+        py->lambda_nm[k] = monochromatic ? p->lambda0_nm : pwfs_params_lambda_nm(p, k);
+        const double r_ld = mod_radius_ld * p->lambda0_nm / py->lambda_nm[k];
+        py->n_points[k] = r_ld > 0 ? 4 * (int)ceil(TWO_PI * r_ld / 4.0 - 1e-9) : 1;
+        if (py->n_points[k] < 4 && r_ld > 0) py->n_points[k] = 4;
+        py->total_points += py->n_points[k];
+    }
+    py->mask_x = malloc((size_t)py->total_points * N * sizeof *py->mask_x);
+    py->mask_y = malloc((size_t)py->total_points * N * sizeof *py->mask_y);
+    if (!py->mask_x || !py->mask_y) goto oom;
+    const double s = (double)p->pupil_offset_det_px * P / p->pupil_det_px;
+    const double n4 = (double)N * N * (double)N * N;
+    for (int k = 0, pt = 0; k < py->n_lambda; k++) {
+        const double rho = mod_radius_ld * p->lambda0_nm / py->lambda_nm[k] * px_per_ld;
+        py->point_weight[k] = (float)(1.0 / py->n_lambda / py->n_points[k] / (n4 * py->n_pup));
+        for (int j = 0; j < py->n_points[k]; j++, pt++) {
+            const double t = TWO_PI * j / py->n_points[k];
+            const double mx = rho * cos(t), my = rho * sin(t);
+            for (int q = 0; q < N; q++) {
+                const double u = focal_u(q, N);
+                py->mask_x[(size_t)pt * N + q] = (float complex)cexp(-I * TWO_PI * s * fabs(u + mx) / N);
+                py->mask_y[(size_t)pt * N + q] = (float complex)cexp(-I * TWO_PI * s * fabs(u + my) / N);
+            }
+        }
+    }
+
+    /* Flux-conserving rebinning: detector pixel c spans [X0 + c q, X0 + (c+1) q). */
+    const double q = pwfs_params_sim_per_det(p), X0 = 0.5 * N - 0.5 * py->det * q;
+    py->rebin = calloc((size_t)py->det, sizeof *py->rebin);
+    if (!py->rebin) goto oom;
+    py->rebin_lo = N;
+    py->rebin_hi = 0;
+    for (int c = 0; c < py->det; c++) {
+        const double a = X0 + c * q, b = X0 + (c + 1) * q;
+        int first = (int)floor(a), last = (int)ceil(b) - 1;
+        if (first < 0 || last >= N || last - first + 1 > 8) {
+            snprintf(err, errlen, "detector does not fit the FFT grid (fft_px too small)");
+            pwfs_pyramid_free(py);
+            return NULL;
+        }
+        py->rebin[c].first = first;
+        py->rebin[c].count = last - first + 1;
+        for (int X = first; X <= last; X++) {
+            const double lo = X > a ? X : a, hi = X + 1 < b ? X + 1 : b;
+            py->rebin[c].w[X - first] = (float)(hi > lo ? hi - lo : 0.0);
+        }
+        if (first < py->rebin_lo) py->rebin_lo = first;
+        if (last + 1 > py->rebin_hi) py->rebin_hi = last + 1;
+    }
+
+    /* FFTW_ESTIMATE: deterministic plans, so frames are identical across runs and processes
+     * (measured on this machine: as fast as FFTW_MEASURE at 432^2). */
+    float complex *tmp = fftwf_alloc_complex((size_t)N * N);
+    if (!tmp) goto oom;
+    py->fwd = fftwf_plan_dft_2d(N, N, (fftwf_complex *)tmp, (fftwf_complex *)tmp, FFTW_FORWARD,
+                                FFTW_ESTIMATE);
+    py->bwd = fftwf_plan_dft_2d(N, N, (fftwf_complex *)tmp, (fftwf_complex *)tmp, FFTW_BACKWARD,
+                                FFTW_ESTIMATE);
+    fftwf_free(tmp);
+    if (!py->fwd || !py->bwd) {
+        snprintf(err, errlen, "FFTW could not plan a %d x %d transform", N, N);
+        pwfs_pyramid_free(py);
+        return NULL;
+    }
+    return py;
+oom:
+    pwfs_pyramid_free(py);
+    snprintf(err, errlen, "out of memory (pyramid set-up)");
+    return NULL;
+}
+
+void pwfs_pyramid_free(pwfs_pyramid *py)
+{
+    if (!py) return;
+    if (py->fwd) fftwf_destroy_plan(py->fwd);
+    if (py->bwd) fftwf_destroy_plan(py->bwd);
+    free(py->pupil_idx);
+    free(py->ramp);
+    free(py->mask_x);
+    free(py->mask_y);
+    free(py->rebin);
+    free(py);
+}
+
+pwfs_pyramid_work *pwfs_pyramid_work_new(const pwfs_pyramid *py)
+{
+    pwfs_pyramid_work *w = calloc(1, sizeof *w);
+    if (!w) return NULL;
+    const size_t n2 = (size_t)py->N * py->N;
+    w->focal = fftwf_alloc_complex(n2);
+    w->out = fftwf_alloc_complex(n2);
+    w->intensity = fftwf_alloc_real(n2);
+    w->rows = malloc((size_t)(py->rebin_hi - py->rebin_lo) * py->det * sizeof *w->rows);
+    if (!w->focal || !w->out || !w->intensity || !w->rows) {
+        pwfs_pyramid_work_free(w);
+        return NULL;
+    }
+    return w;
+}
+
+void pwfs_pyramid_work_free(pwfs_pyramid_work *w)
+{
+    if (!w) return;
+    fftwf_free(w->focal);
+    fftwf_free(w->out);
+    fftwf_free(w->intensity);
+    free(w->rows);
+    free(w);
+}
+
+void pwfs_pyramid_frame(const pwfs_pyramid *py, pwfs_pyramid_work *w, const double *opd_nm,
+                        float *frame)
+{
+    const int N = py->N, P = py->P, det = py->det;
+    const size_t n2 = (size_t)N * N;
+    memset(w->intensity, 0, n2 * sizeof *w->intensity);
+    for (int k = 0, pt = 0; k < py->n_lambda; k++) {
+        memset(w->focal, 0, n2 * sizeof *w->focal);
+        const double k_rad_per_nm = TWO_PI / py->lambda_nm[k];
+        for (int i = 0; i < py->n_pup; i++) {
+            const int idx = py->pupil_idx[i];
+            const int X = idx % P + py->offset, Y = idx / P + py->offset;
+            const double ph = k_rad_per_nm * opd_nm[idx];
+            const float c = (float)cos(ph), sn = (float)sin(ph);
+            const float rr = crealf(py->ramp[i]), ri = cimagf(py->ramp[i]);
+            w->focal[(size_t)Y * N + X] = (c * rr - sn * ri) + I * (c * ri + sn * rr);
+        }
+        fftwf_execute_dft(py->fwd, (fftwf_complex *)w->focal, (fftwf_complex *)w->focal);
+        const float weight = py->point_weight[k];
+        for (int j = 0; j < py->n_points[k]; j++, pt++) {
+            const float complex *mx = py->mask_x + (size_t)pt * N;
+            const float complex *my = py->mask_y + (size_t)pt * N;
+            /* Real arithmetic on interleaved pairs: C99 complex '*' checks for NaN/Inf on every
+             * product (Annex G), which costs more than the FFT here. */
+            const float *mxf = (const float *)mx;
+            for (int y = 0; y < N; y++) {
+                const float cr = crealf(my[y]), ci = cimagf(my[y]);
+                const float *f = (const float *)(w->focal + (size_t)y * N);
+                float *o = (float *)(w->out + (size_t)y * N);
+                for (int x = 0; x < N; x++) {
+                    const float mr = cr * mxf[2 * x] - ci * mxf[2 * x + 1];
+                    const float mi = cr * mxf[2 * x + 1] + ci * mxf[2 * x];
+                    o[2 * x] = f[2 * x] * mr - f[2 * x + 1] * mi;
+                    o[2 * x + 1] = f[2 * x] * mi + f[2 * x + 1] * mr;
+                }
+            }
+            fftwf_execute_dft(py->bwd, (fftwf_complex *)w->out, (fftwf_complex *)w->out);
+            const float *of = (const float *)w->out;
+            float *inten = w->intensity;
+            for (size_t i = 0; i < n2; i++)
+                inten[i] += weight * (of[2 * i] * of[2 * i] + of[2 * i + 1] * of[2 * i + 1]);
+        }
+    }
+    /* Separable rebinning: along x into rows[], then along y into the frame. */
+    const int ny = py->rebin_hi - py->rebin_lo;
+    for (int Y = 0; Y < ny; Y++) {
+        const float *src = w->intensity + (size_t)(Y + py->rebin_lo) * N;
+        for (int c = 0; c < det; c++) {
+            const rebin_row *rb = &py->rebin[c];
+            float acc = 0;
+            for (int t = 0; t < rb->count; t++) acc += rb->w[t] * src[rb->first + t];
+            w->rows[(size_t)Y * det + c] = acc;
+        }
+    }
+    for (int r = 0; r < det; r++) {
+        const rebin_row *rb = &py->rebin[r];
+        for (int c = 0; c < det; c++) {
+            float acc = 0;
+            for (int t = 0; t < rb->count; t++)
+                acc += rb->w[t] * w->rows[(size_t)(rb->first + t - py->rebin_lo) * det + c];
+            frame[r * det + c] = acc;
+        }
+    }
+}
+
+int pwfs_pyramid_n_lambda(const pwfs_pyramid *py) { return py->n_lambda; }
+double pwfs_pyramid_lambda_nm(const pwfs_pyramid *py, int k) { return py->lambda_nm[k]; }
+int pwfs_pyramid_n_points(const pwfs_pyramid *py, int k) { return py->n_points[k]; }
