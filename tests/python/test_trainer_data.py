@@ -1,0 +1,126 @@
+"""trainer/data.py: datasets in the simulator's format, calibration checks, preprocessing, layouts, masks."""
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
+from trainer import data, synth  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("trainer_data")
+    calib = synth.write_calibration(str(root / "calib"), n_modes=6, seed=0)
+    ds = synth.write_dataset(str(root / "ds"), calib, n_frames=40, seed=1)
+    return root, calib, ds
+
+
+def test_reduced_intensity_by_hand():
+    frames = np.array([[[1, 3], [0, 4]]], dtype=np.uint16)      # sum 8: s = 1000/8 = 125
+    i0 = np.full((2, 2), 0.25, np.float32)                      # ref = 1000 * 0.25 = 250
+    ref = data.reference_term(i0, 1000.0)
+    x = data.reduced_intensity(frames, ref, 1000.0)
+    assert x.dtype == np.float32
+    np.testing.assert_array_equal(x[0], [[-125, 125], [-250, 250]])
+
+
+def test_reduced_intensity_float32_scale():
+    # The scale is float32(1000) / float32(total), rounded in float32 as the C runtime does.
+    frames = np.array([[[1, 2]]], dtype=np.uint16)               # total 3
+    ref = np.zeros((1, 2), np.float32)
+    x = data.reduced_intensity(frames, ref, 1000.0)
+    s = np.float32(1000) / np.float32(3)
+    np.testing.assert_array_equal(x[0, 0], [s, np.float32(2 * np.float64(s))])
+    # Random frames: within one float32 rounding of the exact value.
+    rng = np.random.default_rng(0)
+    fr = rng.integers(0, 3000, (3, 8, 8)).astype(np.uint16)
+    i0 = rng.uniform(0.1, 1, (8, 8)).astype(np.float32)
+    ref = data.reference_term(i0, 1000.0)
+    x = data.reduced_intensity(fr, ref, 1000.0)
+    s = (np.float32(1000) / fr.sum((1, 2)).astype(np.float32)).astype(np.float64)
+    exact = fr * s[:, None, None] - ref
+    assert np.all(np.abs(x - exact) <= np.spacing(np.abs(exact).astype(np.float32)))
+    with pytest.raises(ValueError, match="no flux"):
+        data.reduced_intensity(np.zeros((1, 2, 2), np.uint16), ref[:2, :2], 1000.0)
+
+
+def test_frame_and_pixel_scaling(dirs):
+    _, calib_dir, ds_dir = dirs
+    calib = data.open_calibration(calib_dir)
+    ds = data.open_dataset(ds_dir, calib)
+    fr = ds.frames[:]
+    x = data.Preprocess(calib.reference_frame, "full", "frame")(fr)
+    np.testing.assert_allclose(x.mean((1, 2, 3)), 0, atol=1e-6)
+    np.testing.assert_allclose(x.std((1, 2, 3)), 1, rtol=1e-5)
+    pre = data.Preprocess(calib.reference_frame, "full", "pixel").fit(ds.frames, chunk=7)
+    x = pre(fr)[:, 0]
+    lit = calib.valid_pixels.ravel()
+    np.testing.assert_allclose(x.reshape(len(fr), -1)[:, lit].mean(0), 0, atol=1e-4)
+    np.testing.assert_allclose(x.reshape(len(fr), -1)[:, lit].std(0), 1, rtol=1e-3)
+    # The state round-trips (it travels in checkpoints).
+    np.testing.assert_array_equal(data.Preprocess.from_state(pre.state_dict())(fr)[:, 0], x)
+
+
+def test_quadrant_layout_order():
+    f = np.arange(16, dtype=np.float32).reshape(1, 4, 4)
+    q = data.to_layout(f, "quadrants")
+    assert q.shape == (1, 4, 2, 2)
+    np.testing.assert_array_equal(q[0, 0], [[0, 1], [4, 5]])       # top-left
+    np.testing.assert_array_equal(q[0, 1], [[2, 3], [6, 7]])       # top-right
+    np.testing.assert_array_equal(q[0, 2], [[8, 9], [12, 13]])     # bottom-left
+    np.testing.assert_array_equal(q[0, 3], [[10, 11], [14, 15]])   # bottom-right
+    assert data.to_layout(f, "full").shape == (1, 1, 4, 4)
+
+
+def test_mask_indices():
+    valid = np.array([[15], [13], [0], [2]], np.int32)               # one pixel per pupil, 4x4 frame
+    np.testing.assert_array_equal(data.mask_indices(valid, (4, 4), "full"), [0, 2, 13, 15])
+    # Quadrant-local: 15 -> (1,1), 13 -> (1,1), 0 -> (0,0), 2 -> (0,0) in a 2x2 channel.
+    np.testing.assert_array_equal(data.mask_indices(valid, (4, 4), "quadrants"), [0, 3])
+    # The synthetic pupils are placed symmetrically: each quadrant holds the same local set.
+    foot, valid = synth.pupil_images(36, 12, 9)
+    assert len(data.mask_indices(valid, (36, 36), "full")) == valid.size == foot.sum()
+    assert len(data.mask_indices(valid, (36, 36), "quadrants")) == valid.shape[1]
+
+
+def test_open_dataset(dirs):
+    _, calib_dir, ds_dir = dirs
+    calib = data.open_calibration(calib_dir)
+    ds = data.open_dataset(ds_dir, calib)
+    assert ds.frames.dtype == np.uint16 and ds.frames.shape == (40, 36, 36)
+    assert isinstance(ds.frames, np.memmap) and ds.frames_kind == "noisy"
+    assert ds.coeffs.shape == (40, 6) and ds.rms_nm.shape == (40,)
+    pre = data.Preprocess(calib.reference_frame, "quadrants")
+    x, y, rms = data.load_batch(ds, [5, 2, 9], pre, 4)
+    assert x.shape == (3, 4, 18, 18) and y.shape == (3, 4)
+    np.testing.assert_array_equal(y, ds.coeffs[[2, 5, 9], :4])
+    np.testing.assert_array_equal(rms, ds.rms_nm[[2, 5, 9]])
+
+
+def test_calibration_mismatch_refused(dirs):
+    root, calib_dir, ds_dir = dirs
+    other = synth.write_calibration(str(root / "calib_other"), n_modes=6, seed=1)
+    with pytest.raises(data.CalibrationMismatch) as e:
+        data.open_dataset(ds_dir, data.open_calibration(other))
+    assert "\n" not in str(e.value) and "synth_seed" in str(e.value)
+    # A calibration that declares its hash: the dataset's hash decides.
+    meta = json.load(open(os.path.join(other, "metadata.json")))
+    meta["sha256"] = "f" * 64
+    json.dump(meta, open(os.path.join(other, "metadata.json"), "w"))
+    with pytest.raises(data.CalibrationMismatch, match="simulated with calibration"):
+        data.open_dataset(ds_dir, data.open_calibration(other))
+
+
+def test_calibration_params_fallback(dirs):
+    root, calib_dir, ds_dir = dirs
+    calib = data.open_calibration(calib_dir)
+    meta = json.load(open(os.path.join(ds_dir, "metadata.json")))
+    del meta["calibration"]                                        # only the params to go by
+    meta["params"]["fvalue"] = 2.2                                 # a dataset-only parameter: fine
+    data.check_calibration(meta, "ds", calib)
+    meta["params"]["pupil_det_px"] = 14
+    with pytest.raises(data.CalibrationMismatch, match="pupil_det_px = 14"):
+        data.check_calibration(meta, "ds", calib)

@@ -1,0 +1,129 @@
+"""trainer/train.py and trainer/export.py on a tiny synthetic problem in the simulator's format:
+learning, resume after an interruption, export round trip (NumPy and ONNX), determinism, refusals."""
+import filecmp
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
+from trainer import data, export, synth  # noqa: E402
+from trainer.train import TrainConfig, load_config, main, train  # noqa: E402
+
+torch.set_num_threads(2)
+# Small enough for ~1 s per epoch on 2 shared cores; lr raised so a few epochs learn something.
+SMALL = dict(channels=4, depth=1, n_modes=8, batch_size=32, lr=1e-2, threads=2)
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("trainer_train")
+    calib = synth.write_calibration(str(root / "calib"), n_modes=10, seed=0)
+    tr = synth.write_dataset(str(root / "train"), calib, 256, seed=1)
+    va = synth.write_dataset(str(root / "val"), calib, 64, seed=2)
+    return calib, tr, va
+
+
+def run(dirs, out, **kw):
+    calib, tr, va = dirs
+    return train(TrainConfig(**{**SMALL, **kw}), tr, va, calib, str(out), progress=False)
+
+
+def test_training_reduces_loss(dirs, tmp_path):
+    st = run(dirs, tmp_path, max_epochs=4)
+    zero_mse = float((np.load(os.path.join(dirs[2], "coeffs.npy"))[:, :8].astype(np.float64) ** 2).mean())
+    c = st["curves"]
+    assert st["status"] == "done" and len(c) == 4 and st["global_step"] == 4 * 8
+    assert c[-1]["train_loss"] < 0.5 * c[0]["train_loss"]
+    assert c[-1]["val_mse"] < 0.5 * zero_mse                     # far better than predicting 0
+    log = json.load(open(tmp_path / "log.json"))
+    assert log["provenance"]["train"]["metadata_sha256"] == data.sha256_file(os.path.join(dirs[1], "metadata.json"))
+    assert log["provenance"]["calibration"]["sha256"] and len(log["state"]["curves"]) == 4
+    best = torch.load(tmp_path / "best.pt", weights_only=False)
+    assert best["model_args"]["n_modes"] == 8 and best["config"]["lr"] == 1e-2
+    assert best["val_mse"] == min(r["val_mse"] for r in c)
+    # Running the finished run again does nothing.
+    assert run(dirs, tmp_path, max_epochs=4)["global_step"] == 32
+
+
+def test_resume_gives_identical_weights(dirs, tmp_path):
+    kw = dict(max_epochs=2, batchnorm=True)                      # BN: its buffers must resume too
+    a = run(dirs, tmp_path / "a", **kw)
+    b = run(dirs, tmp_path / "b", max_steps=11, **kw)            # interrupted mid-epoch 1
+    assert b["status"] == "stopped" and b["global_step"] == 11 and b["step_in_epoch"] == 3
+    b = run(dirs, tmp_path / "b", **kw)                          # resumed
+    assert b["status"] == "done"
+    ca = torch.load(tmp_path / "a" / "ckpt.pt", weights_only=False)
+    cb = torch.load(tmp_path / "b" / "ckpt.pt", weights_only=False)
+    for k, v in ca["model"].items():
+        assert torch.equal(v, cb["model"][k]), k
+    for sa, sb in zip(ca["optimizer"]["state"].values(), cb["optimizer"]["state"].values()):
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in a["curves"]]
+    assert strip == [{k: v for k, v in r.items() if k != "seconds"} for r in b["curves"]]
+    # So the exported models are byte-identical too.
+    export.export_model(str(tmp_path / "a" / "best.pt"), str(tmp_path / "ma"), onnx=False)
+    export.export_model(str(tmp_path / "b" / "best.pt"), str(tmp_path / "mb"), onnx=False)
+    assert export.model_hash(tmp_path / "ma") == export.model_hash(tmp_path / "mb")
+    # A different config in the same out dir is refused.
+    with pytest.raises(SystemExit, match="other settings"):
+        run(dirs, tmp_path / "b", max_epochs=3, batchnorm=True)
+
+
+@pytest.mark.parametrize("layout,bn", [("full", False), ("quadrants", True)])
+def test_export_roundtrip(dirs, tmp_path, layout, bn):
+    import onnxruntime as ort
+    run(dirs, tmp_path / "run", max_epochs=1, layout=layout, batchnorm=bn)
+    ckpt = str(tmp_path / "run" / "best.pt")
+    man = export.export_model(ckpt, str(tmp_path / "m1"))
+    export.export_model(ckpt, str(tmp_path / "m2"))
+    # Deterministic: every file byte-identical, ONNX included.
+    names = sorted(os.listdir(tmp_path / "m1"))
+    assert names == sorted(os.listdir(tmp_path / "m2")) and "model.onnx" in names
+    assert filecmp.cmpfiles(tmp_path / "m1", tmp_path / "m2", names, shallow=False)[0] == names
+    # The manifest follows docs/model-format.md; BN is folded away.
+    assert man["format"] == "pwfs-model" and man["version"] == 1 and man["n_modes"] == 8
+    assert man["input"] == {"layout": layout, "channels": 1 if layout == "full" else 4,
+                            "height": 36 if layout == "full" else 18, "width": 36 if layout == "full" else 18}
+    assert [l["type"] for l in man["layers"]] == ["conv2d", "relu", "conv2d", "pupil_gather", "linear"]
+    assert man["layers"][-1]["bias"] is None
+    pv = man["provenance"]
+    assert pv["dataset_metadata_sha256"] == data.sha256_file(os.path.join(dirs[1], "metadata.json"))
+    assert pv["calibration_sha256"] and pv["train_config"]["layout"] == layout
+    for fn in export.referenced_files(man):
+        a = np.load(tmp_path / "m1" / fn)
+        assert a.dtype in (np.float32, np.int32) and a.flags.c_contiguous
+    # Plain NumPy forward of the exported arrays, from raw frames, against the torch model.
+    ck, model = export.load_checkpoint(ckpt)
+    pre = data.Preprocess.from_state(ck["preprocess"])
+    frames = np.load(os.path.join(dirs[2], "frames.npy"))[:6]
+    with torch.no_grad():
+        y_torch = model(torch.from_numpy(pre(frames))).double().numpy()
+    y_np = export.numpy_forward(tmp_path / "m1", frames)
+    assert np.abs(y_np - y_torch).max() <= 1e-5 * np.abs(y_np).max()
+    y_onnx = ort.InferenceSession(str(tmp_path / "m1" / "model.onnx")).run(None, {"x": pre(frames)})[0]
+    assert np.abs(y_onnx - y_torch).max() <= 1e-5 * np.abs(y_torch).max()
+
+
+def test_refusals(dirs, tmp_path, capsys):
+    calib, tr, va = dirs
+    other = synth.write_calibration(str(tmp_path / "other"), n_modes=10, seed=3)
+    rc = main(["--config", "paper", "--train", tr, "--val", va, "--calib", other, "--out",
+               str(tmp_path / "run"), "--no-progress", "--n_modes=8"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "calibration" in err and err.startswith("train: dataset")
+    # Only fixed scaling fits the model format.
+    run(dirs, tmp_path / "fw", max_epochs=1, scaling="frame")
+    with pytest.raises(ValueError, match="fixed"):
+        export.export_model(str(tmp_path / "fw" / "best.pt"), str(tmp_path / "m"))
+
+
+def test_config_presets_and_overrides():
+    assert load_config("paper").lr == 8e-5 and load_config("paper").batch_size == 256
+    d = load_config("demo", ["--lr=1e-3", "--bf16=false", "--max-epochs=3"])
+    assert d.layout == "quadrants" and d.lr == 1e-3 and d.bf16 is False and d.max_epochs == 3
+    with pytest.raises(SystemExit):
+        load_config("paper", ["--no_such=1"])

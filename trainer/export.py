@@ -1,0 +1,244 @@
+"""Exports a trained checkpoint to the model format (docs/model-format.md, version 1) and to ONNX.
+
+    python -m trainer.export --ckpt RUN/best.pt --out MODEL_DIR [--name NAME] [--no-onnx]
+
+MODEL_DIR gets manifest.json, the tensors as .npy (BatchNorm folded into the convs), and model.onnx
+(the same network from the same arrays; input x float32 [batch, C, H, W] = the preprocessed frame,
+output modes [batch, n_modes]). Deterministic: the same checkpoint gives byte-identical files (no
+timestamps; provenance comes from the checkpoint, not from the time of export).
+Also here: model_hash (the hash the code generator writes into generated C) and a plain NumPy
+forward of an exported model, the reference the tests and evaluate.py hold the other paths against.
+"""
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+
+import numpy as np
+import torch
+
+from .model import ModelConfig, PWFSNet
+from .train import RUN_CONTROL
+
+FORMAT, VERSION = "pwfs-model", 1
+
+
+def fold_batchnorm(conv, bn):
+    """Conv weight (O, I, k, k) and bias (O,) with an eval-mode BatchNorm after it folded in:
+    y = g (conv(x) + b - mean) / sqrt(var + eps) + beta. Computed in float64, rounded once."""
+    w = conv.weight.detach().double()
+    b = conv.bias.detach().double() if conv.bias is not None else torch.zeros(w.shape[0], dtype=torch.float64)
+    if bn is not None:
+        s = bn.weight.detach().double() / torch.sqrt(bn.running_var.double() + bn.eps)   # (O,)
+        w = w * s[:, None, None, None]
+        b = (b - bn.running_mean.double()) * s + bn.bias.detach().double()
+    return w.float().contiguous().numpy(), b.float().numpy()
+
+
+def load_checkpoint(path):
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    model = PWFSNet(ModelConfig(**ck["model_args"]))
+    model.load_state_dict(ck["model"])
+    return ck, model.eval()
+
+
+def export_model(ckpt_path, out_dir, name=None, onnx=True):
+    ck, model = load_checkpoint(ckpt_path)
+    cfg = model.cfg
+    if ck["preprocess"]["scaling"] != "fixed":
+        raise ValueError(f"{ckpt_path}: {ck['preprocess']['scaling']}-wise scaling cannot be exported; "
+                         f"model format v1 carries only the fixed scale (train with scaling=fixed)")
+    name = name or ("paper_cnn" if cfg.layout == "full" else "quadrant_cnn")
+    tensors = {"reference_frame.npy": np.asarray(ck["preprocess"]["reference_frame"], np.float32)}
+    layers = []
+    convs = [(blk.conv, blk.bn, f"blocks.{i}.conv") for i, blk in enumerate(model.blocks)]
+    convs.append((model.proj, None, "proj"))
+    for i, (conv, bn, tname) in enumerate(convs, 1):
+        w, b = fold_batchnorm(conv, bn)
+        tensors[f"conv{i}.weight.npy"], tensors[f"conv{i}.bias.npy"] = w, b
+        layers.append({"name": f"conv{i}", "type": "conv2d", "in_channels": int(w.shape[1]),
+                       "out_channels": int(w.shape[0]), "kernel": int(w.shape[2]),
+                       "padding": (int(w.shape[2]) - 1) // 2, "weight": f"conv{i}.weight.npy",
+                       "bias": f"conv{i}.bias.npy",
+                       "torch": tname + (" + " + tname.replace("conv", "bn") if bn is not None else "")})
+        if i < len(convs):
+            layers.append({"name": f"relu{i}", "type": "relu"})
+    tensors["mask_indices.npy"] = model.mask.indices.numpy().astype(np.int32)
+    layers.append({"name": "mask", "type": "pupil_gather", "indices": "mask_indices.npy", "torch": "mask"})
+    tensors["fc.weight.npy"] = model.fc.weight.detach().float().contiguous().numpy()
+    layers.append({"name": "fc", "type": "linear", "in_features": cfg.n_mask,
+                   "out_features": cfg.n_modes, "weight": "fc.weight.npy", "bias": None, "torch": "fc"})
+    pv = ck["provenance"]
+    manifest = {
+        "format": FORMAT, "version": VERSION, "name": name,
+        "input": {"layout": cfg.layout, "channels": cfg.in_channels, "height": cfg.height,
+                  "width": cfg.width},
+        "preprocess": {"scale": float(ck["preprocess"]["scale"]), "reference_frame": "reference_frame.npy"},
+        "layers": layers,
+        "n_modes": cfg.n_modes,
+        "provenance": {
+            "dataset_metadata_sha256": pv["train"]["metadata_sha256"],
+            "validation_metadata_sha256": pv["val"]["metadata_sha256"],
+            "calibration_sha256": pv["calibration"]["sha256"],
+            # Run control (threads, step limits) does not change the result, so it stays out: an
+            # interrupted-and-resumed run exports the same bytes as an uninterrupted one.
+            "train_config": {k: v for k, v in ck["config"].items() if k not in RUN_CONTROL},
+            "code_version": pv.get("code_version_at_start", pv["code_version"]),
+            "torch_version": pv["torch_version"],
+            "best_epoch": ck.get("epoch"), "val_rss_nm": ck.get("val_rss_nm"),
+        },
+    }
+    # Write beside, then swap in: never a half-written model directory.
+    out_dir = os.path.abspath(out_dir)
+    tmp = out_dir + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    for fname, a in tensors.items():
+        np.save(os.path.join(tmp, fname), np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")))
+    with open(os.path.join(tmp, "manifest.json"), "w") as f:
+        json.dump(manifest, f, indent=2)
+        f.write("\n")
+    if onnx:
+        write_onnx(tmp, os.path.join(tmp, "model.onnx"))
+    shutil.rmtree(out_dir, ignore_errors=True)
+    os.replace(tmp, out_dir)
+    return manifest
+
+
+def referenced_files(manifest):
+    """The .npy files a manifest references, in manifest order (reference frame, then per layer)."""
+    files = [manifest["preprocess"]["reference_frame"]]
+    for layer in manifest["layers"]:
+        files += [v for k, v in layer.items() if k in ("weight", "bias", "indices") and v]
+    return files
+
+
+def model_hash(model_dir):
+    """SHA-256 of manifest.json followed by every referenced .npy file's bytes, in manifest order."""
+    h = hashlib.sha256()
+    with open(os.path.join(model_dir, "manifest.json"), "rb") as f:
+        raw = f.read()
+    h.update(raw)
+    for fname in referenced_files(json.loads(raw)):
+        with open(os.path.join(model_dir, fname), "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()
+
+
+def load_exported(model_dir):
+    with open(os.path.join(model_dir, "manifest.json")) as f:
+        manifest = json.load(f)
+    if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
+        raise ValueError(f"{model_dir}: not a {FORMAT} v{VERSION} model")
+    arrays = {fn: np.load(os.path.join(model_dir, fn)) for fn in referenced_files(manifest)}
+    return manifest, arrays
+
+
+def write_onnx(model_dir, path):
+    """ONNX (opset 17) built directly from the exported arrays, so it is the exported model."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+    manifest, arrays = load_exported(model_dir)
+    inp = manifest["input"]
+    nodes, inits, cur = [], [], "x"
+    for layer in manifest["layers"]:
+        n, t = layer["name"], layer["type"]
+        if t == "conv2d":
+            ins = [cur, n + ".weight"]
+            inits.append(numpy_helper.from_array(arrays[layer["weight"]], n + ".weight"))
+            if layer["bias"]:
+                ins.append(n + ".bias")
+                inits.append(numpy_helper.from_array(arrays[layer["bias"]], n + ".bias"))
+            p, k = layer["padding"], layer["kernel"]
+            nodes.append(helper.make_node("Conv", ins, [n], name=n, kernel_shape=[k, k],
+                                          pads=[p, p, p, p], strides=[1, 1]))
+        elif t == "relu":
+            nodes.append(helper.make_node("Relu", [cur], [n], name=n))
+        elif t == "pupil_gather":
+            inits.append(numpy_helper.from_array(arrays[layer["indices"]].astype(np.int64), n + ".indices"))
+            nodes.append(helper.make_node("Flatten", [cur], [n + ".flat"], name=n + ".flatten", axis=1))
+            nodes.append(helper.make_node("Gather", [n + ".flat", n + ".indices"], [n], name=n, axis=1))
+        elif t == "linear":
+            ins = [cur, n + ".weight"]
+            inits.append(numpy_helper.from_array(arrays[layer["weight"]], n + ".weight"))
+            if layer["bias"]:
+                ins.append(n + ".bias")
+                inits.append(numpy_helper.from_array(arrays[layer["bias"]], n + ".bias"))
+            nodes.append(helper.make_node("Gemm", ins, [n], name=n, transB=1))   # x W^T (+ b)
+        else:
+            raise ValueError(f"unknown layer type {t!r}")
+        cur = n
+    nodes.append(helper.make_node("Identity", [cur], ["modes"], name="output"))
+    graph = helper.make_graph(
+        nodes, manifest["name"],
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT,
+                                       ["batch", inp["channels"], inp["height"], inp["width"]])],
+        [helper.make_tensor_value_info("modes", TensorProto.FLOAT, ["batch", manifest["n_modes"]])],
+        inits)
+    m = helper.make_model(graph, producer_name="pwfs-trainer", opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8                       # opset 17's IR; older runtimes load it too
+    helper.set_model_props(m, {"pwfs_model_hash": model_hash(model_dir)})
+    onnx.checker.check_model(m)
+    with open(path, "wb") as f:
+        f.write(m.SerializeToString())
+
+
+def numpy_forward(model_dir, frames):
+    """Raw frames (N, H, W) -> modes (N, n_modes), float64, straight from the manifest: the reference
+    for the PyTorch, ONNX and C paths (no torch here)."""
+    manifest, arrays = load_exported(model_dir)
+    scale = manifest["preprocess"]["scale"]
+    i0 = arrays[manifest["preprocess"]["reference_frame"]].astype(np.float64)
+    f = np.asarray(frames, dtype=np.float64)
+    x = f * (scale / f.sum(axis=(1, 2), keepdims=True)) - scale * i0 / i0.sum()       # (N, H, W)
+    n, h, w = x.shape
+    if manifest["input"]["layout"] == "quadrants":
+        x = x.reshape(n, 2, h // 2, 2, w // 2).transpose(0, 1, 3, 2, 4).reshape(n, 4, h // 2, w // 2)
+    else:
+        x = x[:, None]                                                                 # (N, C, H, W)
+    for layer in manifest["layers"]:
+        t = layer["type"]
+        if t == "conv2d":
+            wt = arrays[layer["weight"]].astype(np.float64)                             # (O, I, k, k)
+            k, p = layer["kernel"], layer["padding"]
+            xp = np.pad(x, ((0, 0), (0, 0), (p, p), (p, p)))
+            hh, ww = x.shape[2], x.shape[3]
+            y = np.zeros((n, wt.shape[0], hh, ww))
+            for dy in range(k):
+                for dx in range(k):
+                    y += np.einsum("nchw,oc->nohw", xp[:, :, dy:dy + hh, dx:dx + ww], wt[:, :, dy, dx])
+            if layer["bias"]:
+                y += arrays[layer["bias"]].astype(np.float64)[None, :, None, None]
+            x = y
+        elif t == "relu":
+            x = np.maximum(x, 0.0)
+        elif t == "pupil_gather":
+            x = x.reshape(n, -1)[:, arrays[layer["indices"]]]                          # (N, n_mask)
+        elif t == "linear":
+            x = x @ arrays[layer["weight"]].astype(np.float64).T
+            if layer["bias"]:
+                x = x + arrays[layer["bias"]].astype(np.float64)
+    return x
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m trainer.export", description=__doc__.split("\n")[0])
+    ap.add_argument("--ckpt", required=True, help="a training checkpoint, normally RUN/best.pt")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--name", default=None)
+    ap.add_argument("--no-onnx", action="store_true")
+    a = ap.parse_args(argv)
+    try:
+        m = export_model(a.ckpt, a.out, a.name, onnx=not a.no_onnx)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"export: {e}", file=sys.stderr)
+        return 2
+    print(f"export: {m['name']} ({m['input']['layout']}, {m['n_modes']} modes) -> {a.out}, "
+          f"hash {model_hash(a.out)[:16]}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

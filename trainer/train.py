@@ -1,0 +1,385 @@
+"""Trains the CNN reconstructor on `pwfs-sim` datasets (paper: "Model Training").
+
+    python -m trainer.train --config demo|paper|FILE.json --train DIR --val DIR --calib DIR --out DIR \
+        [--key=value ...]                     # any TrainConfig field, e.g. --bf16=true --lr=1e-4
+    torchrun --nproc_per_node=G -m trainer.train ...   # DDP: the global batch stays batch_size
+
+The out directory holds
+  ckpt.pt   the latest state (weights, optimizer, early-stopping state, curves); running the same
+            command again resumes from it, with the same result as an uninterrupted run;
+  best.pt   the best-validation weights with their model arguments, config, preprocessing state and
+            provenance: everything export.py and evaluate.py need;
+  log.json  the config, dataset and calibration hashes, the curves, the outcome.
+Ctrl-C or SIGTERM (a batch system's pre-emption) finishes the current step, saves ckpt.pt and exits.
+"""
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import data
+from .model import ModelConfig, PWFSNet, count_parameters, describe, init_seeded
+
+
+@dataclass
+class TrainConfig:
+    # Model (model.py). Defaults are the paper's network.
+    layout: str = "full"          # "full" 1x140x140 (paper) or "quadrants" 4x70x70 (~4x cheaper convs)
+    channels: int = 16            # filters per conv block (paper: 16)
+    depth: int = 3                # conv blocks (paper: 3)
+    kernel: int = 5               # (paper: 5x5)
+    batchnorm: bool = False       # the paper does not say; off (see model.py); folded at export if on
+    n_modes: int = 400            # targets: the first n_modes true KL coefficients, nm (paper: 400)
+    # Data (data.py).
+    frames: str = "auto"          # "noisy" frames.npy, "noiseless" frames_noiseless.npy, auto: noisy if present
+    scaling: str = "fixed"        # "fixed" x scale (paper; the only one the model format exports), "frame", "pixel"
+    scale: float = 1000.0         # the paper's fixed input scale
+    max_train_frames: int = 0     # use only the first N training frames (0: all), for quick runs
+    # Optimisation (paper: AdamW, lr 8e-5, weight decay 1e-5, batch 256, MSE, early stopping).
+    lr: float = 8e-5
+    weight_decay: float = 1e-5    # decoupled, as AdamW in Keras and PyTorch: p -= lr * wd * p
+    batch_size: int = 256         # global batch; DDP ranks take equal shares
+    sample_weights: bool = True   # weight a * b^rms per frame (paper): low-RMS frames count more
+    weight_a: float = 1000.0
+    weight_b: float = 0.975       # per nm of the map RMS (rms_nm.npy)
+    max_epochs: int = 500         # a bound; early stopping ends the run first
+    patience: int = 10            # epochs without a better validation MSE before stopping
+    seed: int = 0                 # weights and the per-epoch shuffle; resume needs nothing else
+    # Speed; none of these change what is learnt beyond float rounding.
+    device: str = "auto"          # "auto": CUDA when present, else CPU
+    bf16: bool = False            # bf16 autocast: ~1.8x faster on this CPU (AMX), a little less exact
+    channels_last: bool = False   # NHWC activations: ~2x faster in fp32 on this CPU
+    eval_batch_size: int = 256
+    # Run control: may differ between an interrupted run and its resumption.
+    threads: int = 2              # torch CPU threads (the dev machines have 2 shared cores)
+    ckpt_every_steps: int = 0     # also save mid-epoch every N steps (0: at epoch ends only)
+    max_steps: int = 0            # stop (resumable) after this many steps in total; 0: no limit
+    time_limit_min: float = 0.0   # stop (resumable) at the first epoch end after this; 0: no limit
+
+
+RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min"}
+
+# "paper" is the dataclass defaults; "demo" must train within ~6 minutes on 2 cores (make demo has 20
+# in all), so it takes the quadrant layout, bf16, and smaller batches with a higher learning rate: a
+# few thousand frames at batch 256 would give too few steps for lr 8e-5. Not tuned on real data yet.
+PRESETS = {
+    "paper": {"ckpt_every_steps": 20},
+    "demo": {"layout": "quadrants", "batch_size": 64, "lr": 5e-4, "max_epochs": 15, "patience": 4,
+             "bf16": True, "time_limit_min": 8.0},
+}
+
+
+def load_config(name_or_path, overrides=()):
+    if name_or_path in PRESETS:
+        d = dict(PRESETS[name_or_path])
+    else:
+        with open(name_or_path) as f:
+            d = json.load(f)
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for item in overrides:
+        key, _, val = item.lstrip("-").partition("=")
+        key = key.replace("-", "_")
+        if key not in fields:
+            raise SystemExit(f"train: unknown option --{key}")
+        typ = fields[key].type
+        d[key] = {"bool": lambda v: v.lower() in ("1", "true", "yes"), "int": int, "float": float,
+                  "str": str}[typ if isinstance(typ, str) else typ.__name__](val)
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise SystemExit(f"train: unknown config keys {sorted(unknown)}")
+    return TrainConfig(**d)
+
+
+def git_describe():
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--tags"], capture_output=True,
+                              text=True, cwd=os.path.dirname(os.path.abspath(__file__)),
+                              timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_atomic(obj, path):
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def write_json_atomic(obj, path):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
+
+
+def epoch_batches(n, batch_size, seed, epoch):
+    """The epoch's shuffled batches: a function of (seed, epoch) only, so a resumed run replays them."""
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    return [perm[i:i + batch_size] for i in range(0, n, batch_size)]
+
+
+def frame_loss(pred, y, rms, cfg):
+    """Per-frame MSE over the modes (no per-mode rescaling: the large low-order coefficients weigh
+    most, as in the paper), times a * b^rms; the mean over the batch (Keras' sample_weight)."""
+    per_frame = ((pred.float() - y) ** 2).mean(1)                   # (B,)
+    if cfg.sample_weights:
+        per_frame = per_frame * (cfg.weight_a * cfg.weight_b ** rms)
+    return per_frame
+
+
+@torch.no_grad()
+def validate(model, x_val, y_val, cfg, device, amp):
+    """Unweighted validation MSE (nm^2, early stopping) and mean residual RSS over the modes (nm)."""
+    model.eval()
+    se, rss = 0.0, 0.0
+    for i in range(0, len(x_val), cfg.eval_batch_size):
+        x = torch.from_numpy(x_val[i:i + cfg.eval_batch_size]).to(device)
+        if cfg.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with amp:
+            pred = model(x)
+        err = pred.float() - torch.from_numpy(y_val[i:i + cfg.eval_batch_size]).to(device)
+        se += float((err.double() ** 2).sum())
+        rss += float((err.double() ** 2).sum(1).sqrt().sum())
+    model.train()
+    return se / y_val.size, rss / len(y_val)
+
+
+class StopFlag:
+    """First SIGINT/SIGTERM: finish the step, save, exit. A second SIGINT interrupts at once."""
+
+    def __init__(self):
+        self.set = False
+        self.old = {s: signal.signal(s, self) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def __call__(self, signum, frame):
+        if self.set and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.set = True
+        print("\ntrain: stopping after this step (Ctrl-C again to abort)", file=sys.stderr)
+
+    def restore(self):
+        for s, h in self.old.items():
+            signal.signal(s, h)
+
+
+def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
+    # DDP under torchrun (RANK/WORLD_SIZE/LOCAL_RANK set); a plain process is world size 1.
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    if cfg.device == "auto":
+        device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(cfg.device)
+    if world > 1:
+        import torch.distributed as dist
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    torch.set_num_threads(cfg.threads)
+    main = rank == 0
+    os.makedirs(out_dir, exist_ok=True)
+    ckpt_path, best_path = os.path.join(out_dir, "ckpt.pt"), os.path.join(out_dir, "best.pt")
+    log_path = os.path.join(out_dir, "log.json")
+
+    calib = data.open_calibration(calib_dir)
+    tr = data.open_dataset(train_dir, calib, cfg.frames)
+    va = data.open_dataset(val_dir, calib, cfg.frames)
+    for ds in (tr, va):
+        if ds.coeffs.shape[1] < cfg.n_modes:
+            raise ValueError(f"{ds.dir}: {ds.coeffs.shape[1]} modes, n_modes = {cfg.n_modes}")
+    n_train = len(tr) if cfg.max_train_frames <= 0 else min(cfg.max_train_frames, len(tr))
+    provenance = {"train": tr.describe(), "val": va.describe(),
+                  "calibration": {"dir": os.path.abspath(calib.dir), "sha256": calib.sha256},
+                  "n_train_used": n_train, "code_version": git_describe(),
+                  "torch_version": torch.__version__}
+
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if os.path.exists(ckpt_path) else None
+    if ck is not None:
+        # Resume: the run must be the same run (config, data, calibration), run control aside.
+        old = {k: v for k, v in ck["config"].items() if k not in RUN_CONTROL}
+        new = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_CONTROL}
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        if diff:
+            raise SystemExit(f"train: {ckpt_path} is a run with other settings ({', '.join(diff)}); "
+                             f"use another --out")
+        for part in ("train", "val", "calibration"):
+            a, b = ck["provenance"][part], provenance[part]
+            key = "sha256" if part == "calibration" else "metadata_sha256"
+            if a[key] != b[key]:
+                raise SystemExit(f"train: {ckpt_path} was trained on another {part} set; use another --out")
+        mcfg = ModelConfig(**ck["model_args"])
+        pre = data.Preprocess.from_state(ck["preprocess"])
+        model = PWFSNet(mcfg)
+        model.load_state_dict(ck["model"])
+        st = ck["state"]
+        provenance["code_version_at_start"] = ck["provenance"].get("code_version_at_start",
+                                                                   ck["provenance"]["code_version"])
+    else:
+        pre = data.Preprocess(calib.reference_frame, cfg.layout, cfg.scaling, cfg.scale)
+        pre.fit(tr.frames[:n_train])
+        mask = data.mask_indices(calib.valid_pixels, calib.frame_shape, cfg.layout)
+        c, h, w = data.layout_shape(calib.frame_shape, cfg.layout)
+        mcfg = ModelConfig(in_channels=c, height=h, width=w, channels=cfg.channels, depth=cfg.depth,
+                           kernel=cfg.kernel, batchnorm=cfg.batchnorm, n_mask=len(mask),
+                           n_modes=cfg.n_modes, layout=cfg.layout)
+        model = init_seeded(mcfg, mask, cfg.seed)
+        st = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val_mse": float("inf"),
+              "best_val_rss_nm": float("inf"), "best_epoch": -1, "bad_epochs": 0, "curves": [],
+              "epoch_loss_sum": 0.0, "status": "running"}
+        provenance["code_version_at_start"] = provenance["code_version"]
+
+    if main:
+        print(f"train: {describe(mcfg)}; {n_train} train / {len(va)} val frames ({tr.frames_kind}), "
+              f"device {device}, world {world}, {'resuming at step ' + str(st['global_step']) if ck else 'fresh'}",
+              file=sys.stderr)
+    log = {"config": dataclasses.asdict(cfg), "model_args": dataclasses.asdict(mcfg),
+           "n_parameters": count_parameters(model), "provenance": provenance, "state": st}
+    if st["status"] == "done":
+        if main:
+            print(f"train: {out_dir} is already done (best epoch {st['best_epoch']})", file=sys.stderr)
+        return st
+
+    st["status"], st["stop_reason"] = "running", None
+    model.to(device)
+    if cfg.channels_last:
+        model.to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if ck is not None:
+        opt.load_state_dict(ck["optimizer"])
+    net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+        net = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
+    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    x_val = pre(va.frames[:])                                        # (Nv, C, h, w) float32, in RAM
+    y_val = np.array(va.coeffs[:, :cfg.n_modes], dtype=np.float32)  # (Nv, n_modes)
+
+    def snapshot():
+        return {"model_args": dataclasses.asdict(mcfg), "config": dataclasses.asdict(cfg),
+                "preprocess": pre.state_dict(), "provenance": provenance,
+                "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}}
+
+    def save_ckpt():
+        if main:
+            save_atomic(dict(snapshot(), optimizer=opt.state_dict(), state=st), ckpt_path)
+            write_json_atomic(log, log_path)
+
+    stop, t_start = StopFlag(), time.time()
+    try:
+        while st["epoch"] < cfg.max_epochs:
+            batches = epoch_batches(n_train, cfg.batch_size, cfg.seed, st["epoch"])
+            batches = [b for b in batches if len(b) >= world]
+            bar = None
+            if progress and main:
+                from tqdm import tqdm
+                bar = tqdm(total=len(batches), initial=st["step_in_epoch"], desc=f"epoch {st['epoch']}",
+                           leave=False, file=sys.stderr)
+            t_epoch = time.time()
+            while st["step_in_epoch"] < len(batches):
+                # Stop between steps only, so the saved state is always a consistent one.
+                halt = stop.set or bool(cfg.max_steps and st["global_step"] >= cfg.max_steps)
+                if world > 1:
+                    h = torch.tensor(float(halt), device=device)
+                    torch.distributed.all_reduce(h, op=torch.distributed.ReduceOp.MAX)
+                    halt = bool(h.item())
+                if halt:
+                    st["status"], st["stop_reason"] = "stopped", "signal" if stop.set else "max_steps"
+                    save_ckpt()
+                    return st
+                b = batches[st["step_in_epoch"]]
+                x, y, rms = data.load_batch(tr, b[rank::world], pre, cfg.n_modes)
+                x, y, rms = (torch.from_numpy(a).to(device) for a in (x, y, rms))
+                if cfg.channels_last:
+                    x = x.contiguous(memory_format=torch.channels_last)
+                with amp:
+                    pred = net(x)                                           # (b, n_modes)
+                # Sum over this rank's share / global batch * world: DDP's gradient mean over the ranks
+                # then equals the single-process gradient of the global batch mean.
+                loss = frame_loss(pred, y, rms, cfg).sum() * (world / len(b))
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                st["step_in_epoch"] += 1
+                st["global_step"] += 1
+                st["epoch_loss_sum"] += float(loss.detach()) / world
+                if bar is not None:
+                    bar.update(1)
+                    last = st["curves"][-1] if st["curves"] else None
+                    bar.set_postfix(loss=f"{float(loss.detach()) / world:.4g}",
+                                    val_rss_nm=f"{last['val_rss_nm']:.2f}" if last else "-")
+                if cfg.ckpt_every_steps and st["global_step"] % cfg.ckpt_every_steps == 0:
+                    save_ckpt()
+            if bar is not None:
+                bar.close()
+            # Epoch end: validation, early stopping, checkpoints.
+            val_mse, val_rss = validate(model, x_val, y_val, cfg, device, amp)
+            row = {"epoch": st["epoch"], "steps": st["global_step"],
+                   "train_loss": st["epoch_loss_sum"] / max(len(batches), 1),
+                   "val_mse": val_mse, "val_rss_nm": val_rss, "seconds": time.time() - t_epoch}
+            st["curves"].append(row)
+            if main:
+                print(f"epoch {row['epoch']}: loss {row['train_loss']:.4g}, val mse {val_mse:.4g} nm^2, "
+                      f"val rss {val_rss:.3f} nm ({row['seconds']:.0f} s)", file=sys.stderr)
+            st["epoch"] += 1
+            st["step_in_epoch"], st["epoch_loss_sum"] = 0, 0.0
+            if val_mse < st["best_val_mse"]:
+                st.update(best_val_mse=val_mse, best_val_rss_nm=val_rss, best_epoch=row["epoch"], bad_epochs=0)
+                if main:
+                    save_atomic(dict(snapshot(), epoch=row["epoch"], val_mse=val_mse, val_rss_nm=val_rss),
+                                best_path)
+            else:
+                st["bad_epochs"] += 1
+            if st["bad_epochs"] >= cfg.patience:
+                break
+            if cfg.time_limit_min and time.time() - t_start > 60 * cfg.time_limit_min:
+                st["status"], st["stop_reason"] = "stopped", "time_limit"
+                if main:
+                    print(f"train: time limit {cfg.time_limit_min} min reached; run again to continue",
+                          file=sys.stderr)
+                save_ckpt()
+                return st
+            save_ckpt()
+        st["status"] = "done"
+        save_ckpt()
+        if main:
+            print(f"train: done, best epoch {st['best_epoch']}: val rss {st['best_val_rss_nm']:.3f} nm "
+                  f"-> {best_path}", file=sys.stderr)
+        return st
+    finally:
+        stop.restore()
+        if world > 1:
+            torch.distributed.destroy_process_group()
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m trainer.train", description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="demo", help="demo, paper, or a JSON file of TrainConfig fields")
+    ap.add_argument("--train", required=True)
+    ap.add_argument("--val", required=True)
+    ap.add_argument("--calib", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--no-progress", action="store_true")
+    args, rest = ap.parse_known_args(argv)
+    cfg = load_config(args.config, rest)
+    try:
+        st = train(cfg, args.train, args.val, args.calib, args.out, progress=not args.no_progress)
+    except (data.CalibrationMismatch, FileNotFoundError, ValueError) as e:
+        print(f"train: {e}", file=sys.stderr)
+        return 2
+    # A run stopped by a signal exits 130; by max_steps or the time limit it is a usable (resumable)
+    # result, so 0: `make demo` goes on with best.pt.
+    return 130 if st.get("stop_reason") == "signal" else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
