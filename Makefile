@@ -12,8 +12,9 @@ OPT ?= -O2 -g
 CSTD := -std=c99 -D_POSIX_C_SOURCE=200809L
 WARN := -Wall -Wextra -Werror -pedantic
 CFLAGS_BASE := $(CSTD) $(WARN) $(OPT) $(EXTRA_CFLAGS)
-OPENBLAS_CFLAGS := $(shell pkg-config --cflags openblas 2>/dev/null)
-OPENBLAS_LIBS := $(shell pkg-config --libs openblas 2>/dev/null || echo -lopenblas)
+# Recursive (=): evaluated when a recipe runs, i.e. after `deps` has installed the packages.
+OPENBLAS_CFLAGS = $(shell pkg-config --cflags openblas 2>/dev/null)
+OPENBLAS_LIBS = $(shell pkg-config --libs openblas 2>/dev/null || echo -lopenblas)
 FFTW_LIBS := -lfftw3f -lfftw3
 LAPACK_LIBS := -llapacke
 CMOCKA_LIBS := -lcmocka
@@ -25,8 +26,12 @@ PY = "$$(cat $(VENV_STAMP))/bin/python"
 .PHONY: all deps venv test test-c test-py demo clean
 all: deps
 
+# The main job. Parts append their steps (the trainer adds training, export, generation, evaluation).
+demo: demo-sim
+
 include mk/deps.mk
 include sim_ref/sim_ref.mk
+include mk/data.mk
 -include codegen/codegen.mk
 -include runtime_c/runtime.mk
 -include trainer/trainer.mk

@@ -6,8 +6,8 @@ SIM_LIB := $(BUILD)/lib/libpwfssim.a
 SIM_BIN := $(BUILD)/bin/pwfs-sim
 PWFS_CODE_VERSION := $(shell git describe --always --dirty 2>/dev/null || echo unknown)
 # -O3: the pyramid loops over 432^2 complex samples vectorise only at -O3 with gcc 12.
-SIM_CFLAGS := $(CFLAGS_BASE) -O3 $(OPENBLAS_CFLAGS) -Isim_ref/src -pthread
-SIM_LIBS := $(FFTW_LIBS) $(LAPACK_LIBS) $(OPENBLAS_LIBS) -lm -pthread
+SIM_CFLAGS = $(CFLAGS_BASE) -O3 $(OPENBLAS_CFLAGS) -Isim_ref/src -pthread
+SIM_LIBS = $(FFTW_LIBS) $(LAPACK_LIBS) $(OPENBLAS_LIBS) -lm -pthread
 
 all: $(SIM_BIN)
 
@@ -29,4 +29,4 @@ $(SIM_LIB): $(SIM_LIB_OBJ)
 
 $(SIM_BIN): $(BUILD)/obj/sim_ref/main.o $(SIM_LIB)
 	@mkdir -p $(@D)
-	$(CC) $^ -o $@ $(SIM_LIBS)
+	$(CC) $(EXTRA_CFLAGS) $^ -o $@ $(SIM_LIBS)

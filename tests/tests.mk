@@ -14,3 +14,13 @@ test-py: all $(VENV_STAMP)
 	$(PY) -m pytest -q tests/python $(PYTEST_ARGS)
 
 test: test-c test-py
+
+# Sanitizer tier: the C units and a reduced-grid simulator run, rebuilt with ASan + UBSan in their
+# own build tree (so the normal objects are untouched). Part of `make test`.
+SAN_FLAGS := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
+.PHONY: test-sanitize
+test-sanitize:
+	$(MAKE) --no-print-directory BUILD=$(BUILD)/asan EXTRA_CFLAGS="$(SAN_FLAGS)" test-c $(BUILD)/asan/bin/pwfs-sim
+	ASAN_OPTIONS=detect_leaks=1 tests/sim_smoke.sh $(BUILD)/asan/bin/pwfs-sim $(BUILD)/asan/smoke
+
+test: test-sanitize

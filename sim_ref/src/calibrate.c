@@ -139,11 +139,16 @@ int pwfs_cmd_calibrate(int argc, char **argv)
         return 0;
     }
 
+    /* Claim the output first, so an unwritable path fails before minutes of work. */
+    pwfs_outdir od;
+    memset(&od, 0, sizeof od);
+    if (pwfs_outdir_begin(&od, out, err, sizeof err)) {
+        fprintf(stderr, "pwfs-sim calibrate: %s\n", err);
+        return 1;
+    }
     const double t0 = pwfs_now_s();
     const int P = p.pupil_px, P2 = P * P, H = p.detector_px, npix = H * H, nm = p.n_modes;
     int rc = 1;
-    pwfs_outdir od;
-    memset(&od, 0, sizeof od);
     uint8_t *pupil = malloc((size_t)P2), *footprint = malloc((size_t)npix);
     int32_t *pupil_idx = malloc((size_t)P2 * sizeof *pupil_idx);
     int32_t *valid = malloc((size_t)4 * p.pupil_det_px * p.pupil_det_px * sizeof *valid);
@@ -261,8 +266,7 @@ int pwfs_cmd_calibrate(int argc, char **argv)
     if (pwfs_pinv_svd(D_f, npix, nm, p.svd_rcond, R_f, sv_f, &kept_f, err, sizeof err)) goto fail;
     const double t_svd = pwfs_now_s() - t_svd0;
 
-    /* Write everything into a temporary directory, then rename it into place. */
-    if (pwfs_outdir_begin(&od, out, err, sizeof err)) goto fail;
+    /* Everything was written into the temporary directory; rename it into place at the end. */
     {
         const size_t s_pp[2] = {(size_t)P, (size_t)P}, s_hh[2] = {(size_t)H, (size_t)H};
         const size_t s_modes[3] = {(size_t)nm, (size_t)P, (size_t)P}, s_nm[1] = {(size_t)nm};

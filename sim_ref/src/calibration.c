@@ -15,7 +15,7 @@ void pwfs_calibration_id(const pwfs_params *p, char out[17])
         return;
     }
     pwfs_params_write_json(p, f, "");
-    fprintf(f, "%s", pwfs_code_version());
+    fprintf(f, "physics %d", PWFS_PHYSICS_VERSION);
     long n = ftell(f);
     fclose(f);
     buf[n < (long)sizeof buf ? n : (long)sizeof buf - 1] = 0;

@@ -9,7 +9,7 @@
 
 typedef struct {
     pwfs_params p;
-    char id[17];          /* fingerprint of the calibration's parameters and code version */
+    char id[17];          /* fingerprint of the calibration's parameters and physics version */
     int n_pup;
     uint8_t *pupil;       /* [P*P] */
     float *modes;         /* [n_modes][n_pup]: KL modes on the pupil samples (NULL if not loaded) */
@@ -28,7 +28,11 @@ enum { PWFS_LOAD_MODES = 1, PWFS_LOAD_RECONSTRUCTOR = 2 };
 int pwfs_calibration_load(const char *dir, int what, pwfs_calibration *c, char *err, size_t errlen);
 void pwfs_calibration_free(pwfs_calibration *c);
 
-/* The fingerprint that identifies a calibration: parameters + code version. */
+/* Bumped whenever a change to the simulator changes the numbers it produces, so that stale
+ * calibrations and datasets are rebuilt; edits that keep the numbers keep it. */
+#define PWFS_PHYSICS_VERSION 1
+
+/* The fingerprint that identifies a calibration: parameters + physics version. */
 void pwfs_calibration_id(const pwfs_params *p, char out[17]);
 
 #endif

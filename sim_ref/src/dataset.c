@@ -409,6 +409,8 @@ static int run(int argc, char **argv, int is_noise)
         return 0;
     }
 
+    /* Claim the output first, so an unwritable path fails before the frames are computed. */
+    if (pwfs_outdir_begin(&od, a.out, err, sizeof err)) goto fail;
     const int keep_noiseless = !j.noisy || a.save_noiseless || is_noise;
     if (j.noisy) j.frames = malloc((size_t)n * j.npix * sizeof *j.frames);
     if (keep_noiseless) j.noiseless = malloc((size_t)n * j.npix * sizeof *j.noiseless);
@@ -473,7 +475,6 @@ static int run(int argc, char **argv, int is_noise)
     }
     const double seconds = pwfs_now_s() - t0;
 
-    if (pwfs_outdir_begin(&od, a.out, err, sizeof err)) goto fail;
     {
         const size_t s_maps[3] = {(size_t)n, (size_t)p.pupil_px, (size_t)p.pupil_px};
         if ((j.noisy && save(od.tmp, "frames.npy", NPY_U16, 3, s_frames, j.frames, err, sizeof err)) ||

@@ -39,6 +39,22 @@ static int remove_flat_dir(const char *path)
     return rmdir(path);
 }
 
+/* mkdir -p of the directories above path. */
+static int make_parents(const char *path)
+{
+    char buf[4096];
+    size_t n = strlen(path);
+    if (n >= sizeof buf) return -1;
+    memcpy(buf, path, n + 1);
+    for (size_t i = 1; i < n; i++) {
+        if (buf[i] != '/') continue;
+        buf[i] = 0;
+        if (mkdir(buf, 0777) != 0 && errno != EEXIST) return -1;
+        buf[i] = '/';
+    }
+    return 0;
+}
+
 int pwfs_outdir_begin(pwfs_outdir *o, const char *final, char *err, size_t errlen)
 {
     size_t len = strlen(final);
@@ -51,7 +67,7 @@ int pwfs_outdir_begin(pwfs_outdir *o, const char *final, char *err, size_t errle
     o->final[len] = 0;
     snprintf(o->tmp, sizeof o->tmp, "%s.tmp.%ld", o->final, (long)getpid());
     if (pwfs_is_dir(o->tmp)) remove_flat_dir(o->tmp);
-    if (mkdir(o->tmp, 0777) != 0) {
+    if (make_parents(o->tmp) != 0 || mkdir(o->tmp, 0777) != 0) {
         snprintf(err, errlen, "cannot create %s: %s", o->tmp, strerror(errno));
         return -1;
     }

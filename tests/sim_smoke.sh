@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# A reduced-grid run of every pwfs-sim command, for the sanitizer and valgrind tiers: the point is
+# that each command runs clean (no memory error, no leak, no undefined behaviour), not the numbers.
+set -euo pipefail
+sim=$1
+dir=$2
+rm -rf "$dir" && mkdir -p "$dir"
+small=(--pupil-px 48 --fft-px 120 --detector-px 40 --pupil-det-px 16 --pupil-offset-det-px 10
+       --n-modes 30 --dm-act-across 10)
+"$sim" calibrate --out "$dir/calib" "${small[@]}" --threads 2 2>/dev/null
+"$sim" dataset --calib "$dir/calib" --out "$dir/ds0" --frames 6 --magnitude 9 --seed 4 --shard 0/2 \
+  --save-noiseless --threads 2 2>/dev/null
+"$sim" dataset --calib "$dir/calib" --out "$dir/ds1" --frames 6 --magnitude 9 --seed 4 --shard 1/2 \
+  --save-noiseless --threads 2 2>/dev/null
+"$sim" merge --out "$dir/ds" "$dir/ds0" "$dir/ds1" 2>/dev/null
+"$sim" noise --from "$dir/ds" --out "$dir/dsn" --magnitude 10 --seed 5 --threads 1 2>/dev/null
+python3 - "$dir" <<'PY'
+import struct, sys
+# a 48 x 48 float64 .npy of a small ramp, written without NumPy (the system python may lack it)
+n = 48
+hdr = "{'descr': '<f8', 'fortran_order': False, 'shape': (48, 48), }"
+hdr += " " * (118 - len(hdr)) + "\n"
+with open(sys.argv[1] + "/opd.npy", "wb") as f:
+    f.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(hdr)) + hdr.encode())
+    f.write(struct.pack("<%dd" % (n * n), *[0.5 * (i % n) for i in range(n * n)]))
+PY
+"$sim" frame --calib "$dir/calib" --phase "$dir/opd.npy" --out "$dir/frame.npy" --magnitude 8 2>/dev/null
+# Bad input must fail cleanly (exit 2) under the sanitizers too.
+if "$sim" dataset --calib "$dir/nope" --out "$dir/bad" --frames 2 --magnitude 8 --seed 1 2>/dev/null; then
+  echo "sim_smoke: a missing calibration was accepted" >&2; exit 1
+fi
+echo "sim_smoke: all commands ran clean ($sim)"
