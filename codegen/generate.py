@@ -1,0 +1,227 @@
+"""Model + calibration -> build/generated/<prefix>.h, <prefix>.c, <prefix>_weights.S, <prefix>_weights.bin.
+
+Prepare-time work happens here, once: validation, BatchNorm is already folded by the trainer, ReLU
+is fused into the conv before it, weights are re-laid for the kernels, the workspace is planned.
+The runtime then only computes. Output is deterministic: the same inputs and options give
+byte-identical files (no timestamps, no absolute paths), and files whose content is unchanged are
+not rewritten, so make does not rebuild them.
+"""
+import hashlib
+import math
+import os
+
+import jinja2
+import numpy as np
+
+from . import GENERATOR_VERSION
+from . import layout as L
+from .emit import array_body, c_name, c_string, check_prefix, float_literal
+from .manifest import InputError, load_calibration, load_model
+
+BLOB_MIN_ELEMENTS = 65536      # larger arrays go into the binary blob instead of C source
+TEMPLATES = os.path.join(os.path.dirname(__file__), "templates")
+
+
+class Arrays:
+    """Named constant arrays: small ones as C initialisers, large ones as slices of one blob."""
+
+    def __init__(self, prefix):
+        self.prefix, self.c, self.blob, self._blob_bytes = prefix, [], [], 0
+        self.names = set()
+
+    def add(self, name, arr, comment=""):
+        name = f"{self.prefix}_{name}"
+        assert name not in self.names, name
+        self.names.add(name)
+        arr = np.ascontiguousarray(arr)
+        ctype = {np.dtype(np.float32): "float", np.dtype(np.int32): "int32_t",
+                 np.dtype(np.uint16): "uint16_t"}[arr.dtype]
+        entry = {"name": name, "ctype": ctype, "n": int(arr.size), "comment": comment}
+        if arr.size >= BLOB_MIN_ELEMENTS:
+            raw = arr.astype(arr.dtype.newbyteorder("<")).tobytes()
+            entry.update(offset=self._blob_bytes, nbytes=len(raw), raw=raw)
+            pad = (-len(raw)) % 64
+            self._blob_bytes += len(raw) + pad
+            entry["pad"] = pad
+            self.blob.append(entry)
+        else:
+            entry["body"] = array_body(arr)
+            self.c.append(entry)
+        return name
+
+    def blob_bytes(self):
+        return b"".join(e["raw"] + b"\0" * e["pad"] for e in self.blob)
+
+
+def _ref(i0, scale):
+    s0 = math.fsum(i0.astype(np.float64).reshape(-1))
+    return ((scale * i0.astype(np.float64)) / s0).astype(np.float32)
+
+
+def _plan_cnn(model, arr, storage):
+    c_in, h, w = model["input"]
+    convs = [l for l in model["layers"] if l["type"] == "conv2d"]
+    halo = max([l["pad"] for l in convs], default=0)
+    c_max = max([c_in] + [l["cout"] for l in convs])
+    g = L.geometry(c_in, h, w, halo)
+    tensor_floats = L.align(c_max * g["plane_stride"])
+    bufs = [0, tensor_floats]
+    vec_base = 2 * tensor_floats
+    vec_cap = max([l.get("n_in", 0) for l in model["layers"]] + [l.get("n_out", 0) + 16 for l in model["layers"]]
+                  + [int(l["indices"].size) for l in model["layers"] if l["type"] == "pupil_gather"])
+    vec_cap = L.align(vec_cap + 16)
+    vecs = [vec_base, vec_base + vec_cap]
+    end = vec_base + 2 * vec_cap
+
+    first, masks = L.tile_masks(g)
+    mask_name = arr.add("tile_mask", masks, "16-pixel tile masks of the conv planes") if convs else None
+    ref = arr.add("cnn_ref", _ref(model["reference_frame"], model["scale"]),
+                  "ref_cnn[p] = RN32(1000 I0[p] / fsum(I0)), docs/arithmetic.md section 2")
+    ops = [{"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_CNN", "name": "preprocess", "torch": None,
+            "in": 0, "out": bufs[0], "ref": ref, "scale": float_literal(np.float32(model["scale"])),
+            "layout": "PWFSREC_LAYOUT_FULL" if model["layout"] == "full" else "PWFSREC_LAYOUT_QUADRANTS",
+            "geom": dict(g, c=c_in)}]
+    cur, cur_kind, cur_c, vi = 0, "tensor", c_in, 0
+    layers = model["layers"]
+    i = 0
+    while i < len(layers):
+        lay = layers[i]
+        nm = c_name(lay["name"])
+        if lay["type"] == "conv2d":
+            fuse = i + 1 < len(layers) and layers[i + 1]["type"] == "relu"
+            out = 1 - cur
+            wo = arr.add(f"{nm}_w_oihw", lay["weight"], f"{lay['name']}: [cout][cin][k][k]")
+            wb = arr.add(f"{nm}_w_blocked", L.conv_blocked(lay["weight"]),
+                         f"{lay['name']}: channel groups {L.channel_groups(lay['cout'])}, [cin][k][k][group]")
+            b = arr.add(f"{nm}_bias", lay["bias"], lay["name"]) if lay["bias"] is not None else None
+            ops.append({"tpl": "op_conv2d", "type": "PWFSREC_OP_CONV2D", "name": lay["name"],
+                        "torch": lay["torch"], "in": bufs[cur], "out": bufs[out], "geom": dict(g, c=lay["cout"]),
+                        "cin": lay["cin"], "cout": lay["cout"], "kernel": lay["kernel"], "pad": lay["pad"],
+                        "relu": int(fuse), "w_oihw": wo, "w_blocked": wb, "bias": b, "tile_mask": mask_name,
+                        "tile_first": first, "n_tiles": int(masks.size),
+                        "relu_name": layers[i + 1]["name"] if fuse else None})
+            cur, cur_c = out, lay["cout"]
+            i += 2 if fuse else 1
+            continue
+        if lay["type"] == "relu":
+            at = bufs[cur] if cur_kind == "tensor" else vecs[vi]
+            count = cur_c * g["plane_stride"] if cur_kind == "tensor" else L.align(cur_c)
+            ops.append({"tpl": "op_relu", "type": "PWFSREC_OP_RELU", "name": lay["name"], "torch": lay["torch"],
+                        "in": at, "out": at, "count": count})
+        elif lay["type"] == "pupil_gather" or (lay["type"] == "linear" and cur_kind == "tensor"):
+            # a linear straight after a tensor reads it flattened: an implicit gather of every pixel
+            idx = lay["indices"] if lay["type"] == "pupil_gather" else np.arange(cur_c * h * w, dtype=np.int32)
+            gname = lay["name"] if lay["type"] == "pupil_gather" else lay["name"] + "_flatten"
+            tab = arr.add(f"{c_name(gname)}_index", L.padded_offsets(idx, dict(g, c=cur_c)),
+                          f"{gname}: offsets into the padded tensor, manifest order")
+            ops.append({"tpl": "op_gather", "type": "PWFSREC_OP_GATHER", "name": gname, "torch": lay["torch"],
+                        "in": bufs[cur], "out": vecs[0], "index": tab, "n": int(idx.size)})
+            cur_kind, vi, cur_c = "vector", 0, int(idx.size)
+            if lay["type"] == "pupil_gather":
+                i += 1
+                continue
+        if lay["type"] == "linear":
+            blocked, nb = L.rows16(lay["weight"], storage)
+            wn = arr.add(f"{nm}_w_rows16", blocked, f"{lay['name']}: [{nb}][{lay['n_in']}][16] {storage}")
+            b = arr.add(f"{nm}_bias", lay["bias"], lay["name"]) if lay["bias"] is not None else None
+            ops.append({"tpl": "op_linear", "type": "PWFSREC_OP_LINEAR", "name": lay["name"],
+                        "torch": lay["torch"], "in": vecs[vi], "out": vecs[1 - vi], "n_in": lay["n_in"],
+                        "n_out": lay["n_out"], "n_blocks": nb, "wtype": _wtype(storage), "w_rows16": wn,
+                        "lin_bias": b})
+            vi, cur_c = 1 - vi, lay["n_out"]
+        i += 1
+    return {"ops": ops, "out": ops[-1]["out"], "n_out": model["n_modes"], "end": end}
+
+
+def _wtype(storage):
+    return {"fp32": "PWFSREC_W_F32", "fp16": "PWFSREC_W_F16", "bf16": "PWFSREC_W_BF16"}[storage]
+
+
+def _plan_linear(kind, calib, arr, storage):
+    r = calib["reconstructor_" + kind]
+    n_modes, n_in = r.shape
+    blocked, nb = L.rows16(r, storage)
+    x_off, out_off = 0, L.align(n_in)
+    wn = arr.add(f"{kind}_R_rows16", blocked, f"reconstructor_{kind}.npy: [{nb}][{n_in}][16] {storage}")
+    if kind == "frame":
+        s0 = math.fsum(calib["reference_frame"].astype(np.float64).reshape(-1))
+        ref = arr.add("frame_ref", (calib["reference_frame"].astype(np.float64) / s0).astype(np.float32),
+                      "ref_frame[p] = RN32(I0[p] / fsum(I0)), docs/arithmetic.md section 2")
+        pre = {"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_FRAME", "name": "preprocess_frame",
+               "torch": None, "in": 0, "out": x_off, "ref": ref, "scale": float_literal(np.float32(1.0)),
+               "geom": {"c": 1, "h": calib["reference_frame"].shape[0], "w": calib["reference_frame"].shape[1],
+                        "halo": 0, "row_stride": calib["reference_frame"].shape[1], "plane_stride": 0}}
+    else:
+        ref = arr.add("slopes_ref", calib["reference_slopes"], "reference_slopes.npy [Sx..., Sy...]")
+        valid = arr.add("slopes_valid", calib["valid_pixels"], "valid_pixels.npy [4][n_valid], pupils I1..I4")
+        pre = {"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_SLOPES", "name": "preprocess_slopes",
+               "torch": None, "in": 0, "out": x_off, "ref": ref, "valid": valid,
+               "n_valid": calib["n_valid"], "scale": float_literal(np.float32(1.0))}
+    lin = {"tpl": "op_linear", "type": "PWFSREC_OP_LINEAR", "name": f"reconstructor_{kind}", "torch": None,
+           "in": x_off, "out": out_off, "n_in": n_in, "n_out": n_modes, "n_blocks": nb,
+           "wtype": _wtype(storage), "w_rows16": wn, "lin_bias": None}
+    return {"ops": [pre, lin], "out": out_off, "n_out": n_modes, "end": out_off + nb * 16}
+
+
+def options_line(prefix, storage, saturation_adu):
+    return f"prefix={prefix} storage={storage} saturation_adu={int(saturation_adu)}"
+
+
+def make_build_hash(model_sha, calib_sha, options):
+    """Identity of one generated build: generator version, model, calibration, options."""
+    return hashlib.sha256("\n".join([GENERATOR_VERSION, model_sha, calib_sha or "-", options]).encode()).hexdigest()
+
+
+def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", saturation_adu=65535):
+    check_prefix(prefix)
+    if storage not in ("fp32", "fp16", "bf16"):
+        raise InputError(f"--storage must be fp32, fp16 or bf16, not {storage!r}")
+    if not (1 <= int(saturation_adu) <= 65536):
+        raise InputError(f"--saturation-adu must be in 1..65536, not {saturation_adu}")
+    model = load_model(model_dir)
+    calib = load_calibration(calib_dir, (model["frame_h"], model["frame_w"])) if calib_dir else None
+    arr = Arrays(prefix)
+    programs = {"cnn": _plan_cnn(model, arr, storage)}
+    if calib is not None:
+        for kind in ("slopes", "frame"):
+            try:
+                programs[kind] = _plan_linear(kind, calib, arr, storage)
+            except ValueError as e:           # fp16 range
+                raise InputError(f"{calib_dir}: reconstructor_{kind}: {e}") from None
+    ws_floats = max(p["end"] for p in programs.values())
+    options = options_line(prefix, storage, saturation_adu)
+    build_hash = make_build_hash(model["sha256"], calib["sha256"] if calib else None, options)
+    ctx = {
+        "prefix": prefix, "PREFIX": prefix.upper(), "version": GENERATOR_VERSION, "options": options,
+        "model": model, "calib": calib, "programs": programs, "arrays": arr, "storage": storage,
+        "workspace_bytes": 4 * ws_floats, "saturation_adu": int(saturation_adu), "build_hash": build_hash,
+        "name_literal": c_string(model["name"]), "c_string": c_string,
+        "n_modes": {k: programs[k]["n_out"] if k in programs else 0 for k in ("cnn", "slopes", "frame")},
+    }
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), undefined=jinja2.StrictUndefined,
+                             trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
+    files = {
+        f"{prefix}.h": env.get_template("model.h.j2").render(**ctx),
+        f"{prefix}.c": env.get_template("model.c.j2").render(**ctx),
+        f"{prefix}_weights.S": env.get_template("weights.S.j2").render(**ctx),
+    }
+    os.makedirs(out_dir, exist_ok=True)
+    written = []
+    for name, text in files.items():
+        written += _write_if_changed(os.path.join(out_dir, name), text.encode())
+    written += _write_if_changed(os.path.join(out_dir, f"{prefix}_weights.bin"), arr.blob_bytes())
+    return {"files": sorted(list(files) + [f"{prefix}_weights.bin"]), "written": written,
+            "model_sha256": model["sha256"], "build_hash": build_hash, "workspace_bytes": 4 * ws_floats,
+            "blob_bytes": len(arr.blob_bytes())}
+
+
+def _write_if_changed(path, data):
+    if os.path.isfile(path):
+        with open(path, "rb") as f:
+            if f.read() == data:
+                return []
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+    return [os.path.basename(path)]

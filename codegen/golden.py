@@ -1,0 +1,248 @@
+"""Independent NumPy implementation of docs/arithmetic.md: the expected outputs of the C runtime.
+
+It reads the model directory and the calibration directory itself (json + .npy) and shares no code
+with the generator's layout transforms or the C kernels; only the exact fmaf emulation (fma.py).
+Everything is vectorised over frames and outputs: each chain step is one fmaf over all outputs of
+all frames at once, so a paper-size CNN frame takes seconds.
+"""
+import json
+import math
+import os
+
+import numpy as np
+
+from .fma import fmaf
+
+# Status names, shared with runtime_c/include/pwfsrec.h (PWFSREC_<name>).
+OK = "OK"
+E_SATURATED = "E_SATURATED"
+E_NO_FLUX = "E_NO_FLUX"
+E_NONFINITE_INPUT = "E_NONFINITE_INPUT"
+E_NONFINITE_OUTPUT = "E_NONFINITE_OUTPUT"
+
+
+def round_storage(w, storage):
+    """The contract's value of a weight stored as fp32, fp16 or bf16 (docs/arithmetic.md, section 2)."""
+    w = np.asarray(w, np.float32)
+    if storage == "fp32":
+        return w
+    if storage == "fp16":
+        with np.errstate(over="ignore"):
+            h = w.astype(np.float16)
+        if not np.all(np.isfinite(h)):
+            raise ValueError("a weight is outside the binary16 range; use --storage bf16 or fp32")
+        return h.astype(np.float32)
+    if storage == "bf16":
+        u = w.view(np.uint32).astype(np.uint64)
+        r = ((u + 0x7FFF + ((u >> 16) & 1)) >> 16) << 16       # round to nearest even on the top half
+        out = r.astype(np.uint32).view(np.float32)
+        if not np.all(np.isfinite(out)):
+            raise ValueError("a weight rounds to infinity in bfloat16")
+        return out
+    raise ValueError(f"unknown storage {storage!r}")
+
+
+def lane_sum_f64(v):
+    """The 8-lane float64 sum of section 3 over the last axis (sequential within each lane)."""
+    v = np.asarray(v, np.float64)
+    n = v.shape[-1]
+    lanes = np.zeros(v.shape[:-1] + (8,), np.float64)
+    pad = (-n) % 8
+    vv = np.concatenate([v, np.zeros(v.shape[:-1] + (pad,))], axis=-1).reshape(v.shape[:-1] + (-1, 8))
+    for k in range(vv.shape[-2]):               # sequential in p within each lane; +0.0 pads change nothing
+        lanes = lanes + vv[..., k, :]
+    l0, l1, l2, l3, l4, l5, l6, l7 = (lanes[..., i] for i in range(8))
+    return ((l0 + l1) + (l2 + l3)) + ((l4 + l5) + (l6 + l7))
+
+
+def linear_chain(w, v, bias=None):
+    """out[n, o] = fma chain over i of w[o, i] * v[n, i], from bias[o] or +0 (section 4)."""
+    w = np.asarray(w, np.float32)
+    v = np.asarray(v, np.float32)
+    n_out, n_in = w.shape
+    wt = np.ascontiguousarray(w.T)               # column i contiguous
+    acc = np.zeros((v.shape[0], n_out), np.float32)
+    if bias is not None:
+        acc[:] = np.asarray(bias, np.float32)[None, :]
+    for i in range(n_in):
+        acc = fmaf(wt[i][None, :], v[:, i][:, None], acc)
+    return acc
+
+
+def conv2d_chain(x, w, bias, padding):
+    """x [N, Cin, H, W] -> [N, Cout, H, W]; one fma chain per output in (ci, ky, kx) order."""
+    n, cin, h, wd = x.shape
+    cout, cin2, k, k2 = w.shape
+    assert cin == cin2 and k == k2 and padding == (k - 1) // 2
+    xp = np.zeros((n, cin, h + 2 * padding, wd + 2 * padding), np.float32)
+    xp[:, :, padding:padding + h, padding:padding + wd] = x
+    acc = np.zeros((n, cout, h, wd), np.float32)
+    if bias is not None:
+        acc[:] = np.asarray(bias, np.float32)[None, :, None, None]
+    for ci in range(cin):
+        for ky in range(k):
+            for kx in range(k):
+                acc = fmaf(w[:, ci, ky, kx][None, :, None, None],
+                           xp[:, ci, ky:ky + h, kx:kx + wd][:, None, :, :], acc)
+    return acc
+
+
+def relu(v):
+    v = np.asarray(v, np.float32)
+    return np.where(v > 0, v, np.float32(0.0)).astype(np.float32)
+
+
+class Golden:
+    """Expected outputs for one model directory and/or one calibration directory."""
+
+    def __init__(self, model_dir=None, calib_dir=None, storage="fp32", saturation_adu=65535):
+        self.storage = storage
+        self.saturation_adu = int(saturation_adu)
+        self.model = None
+        if model_dir is not None:
+            with open(os.path.join(model_dir, "manifest.json")) as f:
+                self.model = json.load(f)
+            self.model_dir = model_dir
+            i0 = np.load(os.path.join(model_dir, self.model["preprocess"]["reference_frame"]))
+            s0 = math.fsum(i0.astype(np.float64).reshape(-1))
+            scale = float(self.model["preprocess"]["scale"])
+            self.cnn_scale = np.float32(scale)
+            self.ref_cnn = ((scale * i0.astype(np.float64)) / s0).astype(np.float32)
+        self.calib = None
+        if calib_dir is not None:
+            ld = lambda n: np.load(os.path.join(calib_dir, n + ".npy"))  # noqa: E731
+            i0 = ld("reference_frame")
+            s0 = math.fsum(i0.astype(np.float64).reshape(-1))
+            self.calib = {
+                "ref_frame": (i0.astype(np.float64) / s0).astype(np.float32),
+                "valid": ld("valid_pixels").astype(np.int64),
+                "ref_slopes": ld("reference_slopes").astype(np.float32),
+                "R_slopes": round_storage(ld("reconstructor_slopes"), storage),
+                "R_frame": round_storage(ld("reconstructor_frame"), storage),
+            }
+
+    def _tensor(self, name):
+        return np.load(os.path.join(self.model_dir, name))
+
+    # -- section 3 -------------------------------------------------------------------------------
+    def _check_u16(self, frames):
+        frames = np.asarray(frames)
+        assert frames.dtype == np.uint16
+        flat = frames.reshape(frames.shape[0], -1)
+        status = np.full(frames.shape[0], OK, dtype=object)
+        total = flat.astype(np.uint64).sum(axis=1)
+        status[total == 0] = E_NO_FLUX
+        status[(flat >= self.saturation_adu).any(axis=1)] = E_SATURATED     # checked first
+        return flat, total, status
+
+    def preprocess(self, frames, scale, ref):
+        """x [N, H*W] float32 and status [N] for uint16 or float32 frames (section 3 steps 1-4)."""
+        frames = np.asarray(frames)
+        if frames.dtype == np.uint16:
+            flat, total, status = self._check_u16(frames)
+            ftotal = total.astype(np.float32)           # RN32 of the exact integer (< 2^53 here)
+            pix = flat.astype(np.float32)
+        else:
+            assert frames.dtype == np.float32
+            pix = frames.reshape(frames.shape[0], -1)
+            status = np.full(frames.shape[0], OK, dtype=object)
+            finite = np.isfinite(pix).all(axis=1)
+            with np.errstate(invalid="ignore", over="ignore"):
+                ftotal = lane_sum_f64(np.where(finite[:, None], pix, 0)).astype(np.float32)
+            bad_total = ~np.isfinite(ftotal) | (ftotal <= 0)
+            status[bad_total] = E_NO_FLUX
+            status[~finite] = E_NONFINITE_INPUT
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            sc = (np.float32(scale) / ftotal).astype(np.float32)
+        if frames.dtype == np.float32:
+            status[(status == OK) & ~np.isfinite(sc)] = E_NO_FLUX
+        ok = status == OK
+        sc = np.where(ok, sc, np.float32(0))
+        x = fmaf(np.where(ok[:, None], pix, 0).astype(np.float32), sc[:, None], -ref.reshape(1, -1))
+        return x, status
+
+    # -- paths --------------------------------------------------------------------------------------
+    def _finish(self, y, status):
+        bad = (status == OK) & ~np.isfinite(y).all(axis=1)
+        status[bad] = E_NONFINITE_OUTPUT
+        return y, status
+
+    def cnn(self, frames, upto=None):
+        """modes [N, n_modes] float32, status [N]; `upto` stops after that many layers (debugging)."""
+        m = self.model
+        x_all, status = self.preprocess(frames, self.cnn_scale, self.ref_cnn)
+        keep = np.flatnonzero(status == OK)          # failed frames cost nothing
+        x = x_all[keep]
+        n = x.shape[0]
+        h, w = m["input"]["height"], m["input"]["width"]
+        if m["input"]["layout"] == "full":
+            t = x.reshape(n, 1, h, w)
+        else:
+            hh, ww = 2 * h, 2 * w
+            t = x.reshape(n, 2, h, 2, w).transpose(0, 1, 3, 2, 4).reshape(n, 4, h, w)
+            assert hh * ww == x.shape[1]
+        layers = m["layers"] if upto is None else m["layers"][:upto]
+        for L in layers:
+            kind = L["type"]
+            if kind == "conv2d":
+                b = self._tensor(L["bias"]) if L.get("bias") else None
+                t = conv2d_chain(t, self._tensor(L["weight"]), b, L["padding"])
+            elif kind == "relu":
+                t = relu(t)
+            elif kind == "pupil_gather":
+                t = t.reshape(n, -1)[:, self._tensor(L["indices"]).astype(np.int64)]
+            elif kind == "linear":
+                b = self._tensor(L["bias"]) if L.get("bias") else None
+                wgt = round_storage(self._tensor(L["weight"]), self.storage)
+                t = linear_chain(wgt, t.reshape(n, -1), b)
+            else:
+                raise ValueError(f"unknown layer type {kind}")
+        if upto is not None:
+            return t, status[keep]
+        y = np.zeros((x_all.shape[0], m["n_modes"]), np.float32)
+        y[keep] = t
+        return self._finish(y, status)
+
+    def frame(self, frames):
+        c = self.calib
+        x, status = self.preprocess(frames, np.float32(1.0), c["ref_frame"])
+        return self._finish(linear_chain(c["R_frame"], x), status)
+
+    def slopes_vector(self, frames):
+        """s [N, 2 n_valid] and status (section 5)."""
+        c = self.calib
+        v = c["valid"]
+        n_valid = v.shape[1]
+        frames = np.asarray(frames)
+        if frames.dtype == np.uint16:
+            flat, _, status = self._check_u16(frames)
+            a = [flat[:, v[k]].astype(np.int64) for k in range(4)]
+            ssum = sum(ak.sum(axis=1) for ak in a)
+            status[(status == OK) & (ssum == 0)] = E_NO_FLUX
+            with np.errstate(divide="ignore"):
+                inv_n = (np.float32(n_valid) / ssum.astype(np.float32)).astype(np.float32)
+            nx = (a[0] - a[1] + a[3] - a[2]).astype(np.float32)
+            ny = (a[0] - a[3] + a[1] - a[2]).astype(np.float32)
+        else:
+            flat = frames.reshape(frames.shape[0], -1).astype(np.float32)
+            status = np.full(frames.shape[0], OK, dtype=object)
+            finite = np.isfinite(flat).all(axis=1)
+            flat = np.where(finite[:, None], flat, 0).astype(np.float32)
+            a = [flat[:, v[k]] for k in range(4)]
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                fs = lane_sum_f64(np.concatenate(a, axis=1)).astype(np.float32)
+                inv_n = (np.float32(n_valid) / fs).astype(np.float32)
+                nx = ((a[0] - a[1]) + a[3]) - a[2]
+                ny = ((a[0] - a[3]) + a[1]) - a[2]
+            bad = ~np.isfinite(fs) | (fs <= 0) | ~np.isfinite(inv_n)
+            status[bad] = E_NO_FLUX
+            status[~finite] = E_NONFINITE_INPUT
+        ok = status == OK
+        inv_n = np.where(ok, inv_n, np.float32(0)).astype(np.float32)
+        num = np.where(ok[:, None], np.concatenate([nx, ny], axis=1), 0).astype(np.float32)
+        s = fmaf(num, inv_n[:, None], -c["ref_slopes"][None, :])
+        return s, status
+
+    def slopes(self, frames):
+        s, status = self.slopes_vector(frames)
+        return self._finish(linear_chain(self.calib["R_slopes"], s), status)

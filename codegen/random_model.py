@@ -1,0 +1,127 @@
+"""python -m codegen.random_model --out DIR [--layout full|quadrants] [--seed S] [--channels 16]
+[--blocks 3] [--kernel 5] [--n-modes 400] [--calib DIR | --detector-px 140 --pupil-px 60 --offset-px 35]
+[--bias-linear] [--proj-relu]
+
+A seeded random model in the exported model format (docs/model-format.md), shaped like the paper's
+CNN: `blocks` x (conv k x k -> `channels`, bias, ReLU), a projection conv to 1 channel, the pupil-mask
+gather, a bias-free linear to `n_modes`. The reference frame and the pupil mask come from the
+calibration in --calib, or from a synthetic one of the given geometry (codegen/synthetic.py).
+Weights are He-scaled so activations stay O(1) through the layers (all values are exercised).
+"""
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from . import GENERATOR_VERSION
+from .synthetic import pupil_local_mask, random_calibration
+
+
+def _mask_indices(layout, det_px, pupil_px, valid):
+    if layout == "full":
+        return np.sort(valid.reshape(-1)).astype(np.int32)
+    # quadrants: the final tensor is 1 x H/2 x W/2, each pupil centred in its quadrant; the mask is
+    # the union over the four pupils of their pixels in quadrant coordinates.
+    q = det_px // 2
+    flat = valid.reshape(-1)
+    r, c = flat // det_px, flat % det_px
+    return np.unique((r % q) * q + (c % q)).astype(np.int32)
+
+
+def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_modes=400, calib=None,
+                det_px=140, pupil_px=60, offset_px=35, bias_linear=False, proj_relu=False, name=None):
+    rng = np.random.default_rng(seed)
+    if calib is not None:
+        i0 = np.load(os.path.join(calib, "reference_frame.npy"))
+        valid = np.load(os.path.join(calib, "valid_pixels.npy"))
+        det_px = i0.shape[0]
+    else:
+        cal = random_calibration(seed, det_px, pupil_px, offset_px, n_modes=1)
+        i0, valid = cal["reference_frame"], cal["valid_pixels"]
+    if layout not in ("full", "quadrants"):
+        raise ValueError(f"layout must be full or quadrants, not {layout!r}")
+    if kernel % 2 != 1:
+        raise ValueError(f"kernel must be odd for 'same' padding, not {kernel}")
+    os.makedirs(out, exist_ok=True)
+    cin = 1 if layout == "full" else 4
+    h = det_px if layout == "full" else det_px // 2
+    layers, files = [], {}
+    pad = (kernel - 1) // 2
+    convs = [(channels, True)] * blocks + [(1, proj_relu)]
+    for li, (cout, relu) in enumerate(convs):
+        n = f"conv{li + 1}"
+        fan_in = cin * kernel * kernel
+        w = (rng.standard_normal((cout, cin, kernel, kernel)) * np.sqrt(2.0 / fan_in)).astype(np.float32)
+        b = (rng.standard_normal(cout) * 0.05).astype(np.float32)
+        files[f"{n}.weight.npy"], files[f"{n}.bias.npy"] = w, b
+        torch_name = f"blocks.{li}.conv" if li < blocks else "proj"
+        layers.append({"name": n, "type": "conv2d", "in_channels": cin, "out_channels": cout,
+                       "kernel": kernel, "padding": pad, "weight": f"{n}.weight.npy",
+                       "bias": f"{n}.bias.npy", "torch": torch_name})
+        if relu:
+            layers.append({"name": f"relu{li + 1}", "type": "relu"})
+        cin = cout
+    idx = _mask_indices(layout, det_px, pupil_px, valid)
+    files["mask_indices.npy"] = idx
+    layers.append({"name": "mask", "type": "pupil_gather", "indices": "mask_indices.npy"})
+    fc_w = (rng.standard_normal((n_modes, idx.size)) * np.sqrt(1.0 / idx.size) * 50.0).astype(np.float32)
+    files["fc.weight.npy"] = fc_w
+    fc = {"name": "fc", "type": "linear", "in_features": int(idx.size), "out_features": n_modes,
+          "weight": "fc.weight.npy", "bias": None, "torch": "fc"}
+    if bias_linear:
+        files["fc.bias.npy"] = (rng.standard_normal(n_modes) * 0.5).astype(np.float32)
+        fc["bias"] = "fc.bias.npy"
+    layers.append(fc)
+    files["reference_frame.npy"] = i0.astype(np.float32)
+    manifest = {
+        "format": "pwfs-model", "version": 1,
+        "name": name or f"random_{layout}_s{seed}",
+        "input": {"layout": layout, "channels": 1 if layout == "full" else 4, "height": h, "width": h},
+        "preprocess": {"scale": 1000.0, "reference_frame": "reference_frame.npy"},
+        "layers": layers,
+        "n_modes": n_modes,
+        "provenance": {"random_model": {"seed": seed, "channels": channels, "blocks": blocks,
+                                        "kernel": kernel, "calib": calib},
+                       "code_version": "codegen.random_model " + GENERATOR_VERSION},
+    }
+    for fname, arr in files.items():
+        np.save(os.path.join(out, fname), arr)
+    with open(os.path.join(out, "manifest.json"), "w") as f:
+        json.dump(manifest, f, indent=2)
+        f.write("\n")
+    return manifest
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m codegen.random_model", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--layout", default="full", choices=["full", "quadrants"])
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--channels", type=int, default=16)
+    ap.add_argument("--blocks", type=int, default=3)
+    ap.add_argument("--kernel", type=int, default=5)
+    ap.add_argument("--n-modes", type=int, default=400)
+    ap.add_argument("--calib")
+    ap.add_argument("--detector-px", type=int, default=140)
+    ap.add_argument("--pupil-px", type=int, default=60)
+    ap.add_argument("--offset-px", type=int, default=35)
+    ap.add_argument("--bias-linear", action="store_true")
+    ap.add_argument("--proj-relu", action="store_true")
+    ap.add_argument("--name")
+    a = ap.parse_args(argv)
+    try:
+        m = write_model(a.out, a.seed, a.layout, a.channels, a.blocks, a.kernel, a.n_modes, a.calib,
+                        a.detector_px, a.pupil_px, a.offset_px, a.bias_linear, a.proj_relu, a.name)
+    except (ValueError, OSError, AssertionError) as e:
+        print(f"random_model: {e}", file=sys.stderr)
+        return 2
+    n_par = sum(np.load(os.path.join(a.out, l["weight"])).size for l in m["layers"] if "weight" in l)
+    print(f"random_model: {a.out}: {m['name']}, {len(m['layers'])} layers, {n_par} weights")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

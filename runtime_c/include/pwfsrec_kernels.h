@@ -1,0 +1,72 @@
+/* pwfsrec_kernels.h: the kernels behind the runtime, public so tests (and integrators who drive
+ * ops themselves) can call each variant directly and compare them bit for bit.
+ *
+ * Every kernel takes the op descriptor (shapes, weights), raw input/output pointers into the
+ * workspace, and (part, n_parts): it computes only its share of the outputs,
+ * outputs [n * part / n_parts, n * (part + 1) / n_parts) of its own unit (rows, tiles, blocks,
+ * values). Shares never overlap and no output's fma chain is ever split, so any n_parts gives the
+ * same bits (docs/arithmetic.md). Kernels return PWFSREC_E_ARG on a bad argument and never allocate.
+ * _ref: portable C99 (plain loops, libm fmaf). _avx512: AVX-512F/BW/VL intrinsics; call only where
+ * pwfsrec_cpu_has_avx512() is true. */
+#ifndef PWFSREC_KERNELS_H
+#define PWFSREC_KERNELS_H
+
+#include "pwfsrec.h"
+
+/* [lo, hi) of n units for this part. */
+static inline void pwfsrec_share(int32_t n, int part, int n_parts, int32_t *lo, int32_t *hi)
+{
+    *lo = (int32_t)(((int64_t)n * part) / n_parts);
+    *hi = (int32_t)(((int64_t)n * (part + 1)) / n_parts);
+}
+
+int pwfsrec_cpu_has_avx512(void);
+
+/* Frame validation and totals (section 3; whole frame, every part computes the same). */
+pwfsrec_status pwfsrec_frame_check_u16(const uint16_t *frame, int32_t n_pixels, uint32_t saturation_adu,
+                                       uint64_t *total);
+pwfsrec_status pwfsrec_frame_check_f32(const float *frame, int32_t n_pixels, double *total);
+/* 8-lane float64 sum of section 3 over v[index[i]] (index NULL: v[i]), i < n. */
+double pwfsrec_lane_sum_f64(const float *v, const int32_t *index, int32_t n);
+
+/* PRE_CNN / PRE_FRAME: x = fma(I, scale, -ref) into the op's output layout; unit = frame rows. */
+pwfsrec_status pwfsrec_preprocess_u16_ref(const pwfsrec_op *op, const uint16_t *frame, float scale,
+                                          float *out, int part, int n_parts);
+pwfsrec_status pwfsrec_preprocess_u16_avx512(const pwfsrec_op *op, const uint16_t *frame, float scale,
+                                             float *out, int part, int n_parts);
+pwfsrec_status pwfsrec_preprocess_f32_ref(const pwfsrec_op *op, const float *frame, float scale,
+                                          float *out, int part, int n_parts);
+/* PRE_SLOPES: sum over valid pixels (exact), then s = fma(numerator, inv_n, -ref); unit = j. */
+pwfsrec_status pwfsrec_slopes_sum_u16(const pwfsrec_op *op, const uint16_t *frame, uint64_t *sum);
+pwfsrec_status pwfsrec_slopes_u16_ref(const pwfsrec_op *op, const uint16_t *frame, float inv_n,
+                                      float *out, int part, int n_parts);
+pwfsrec_status pwfsrec_slopes_f32_ref(const pwfsrec_op *op, const float *frame, float inv_n,
+                                      float *out, int part, int n_parts);
+
+/* CONV2D, planar padded tensors (pwfsrec_model.h). ref: unit = output rows; avx512: 16-px tiles. */
+pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts);
+pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, float *out, int part,
+                                         int n_parts);
+
+/* RELU in place (unit = floats) and GATHER (unit = gathered values). */
+pwfsrec_status pwfsrec_relu_f32(const pwfsrec_op *op, float *buf, int part, int n_parts);
+pwfsrec_status pwfsrec_gather_f32(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts);
+
+/* LINEAR / MVM: y[o] = fma chain from bias or +0 over i; unit = 16-row blocks; y holds n_blocks*16. */
+pwfsrec_status pwfsrec_mvm_f32_ref(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+pwfsrec_status pwfsrec_mvm_f16_ref(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+pwfsrec_status pwfsrec_mvm_bf16_ref(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+pwfsrec_status pwfsrec_mvm_f32_avx512(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+pwfsrec_status pwfsrec_mvm_f16_avx512(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+pwfsrec_status pwfsrec_mvm_bf16_avx512(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+
+/* Exact widening of stored 16-bit weights (portable; used by the _ref kernels). */
+float pwfsrec_f16_to_f32(uint16_t h);
+static inline float pwfsrec_bf16_to_f32(uint16_t b)
+{
+    union { uint32_t u; float f; } v;
+    v.u = (uint32_t)b << 16;
+    return v.f;
+}
+
+#endif

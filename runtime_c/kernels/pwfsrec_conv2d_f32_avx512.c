@@ -1,0 +1,98 @@
+/* AVX-512 conv2d: vectorised across output pixels and output channels, never across a reduction.
+ *
+ * The plane is treated as one flat row-major array of row_stride-wide rows, so every tap is a fixed
+ * offset (ky - pad) * row_stride + (kx - pad) and a 16-pixel tile is one unaligned load; the tiles
+ * cover the real pixels from tile_first on, and lanes that fall on the halo are masked off at the
+ * store (tile_mask), so the zero halo is never written. Each output channel group keeps
+ * NC x NT accumulators (16 zmm for NC*NT = 16, 8 zmm for the 1-channel projection) so that enough
+ * independent chains hide the 4-cycle FMA latency: per tap, NT loads and NC*NT FMAs with broadcast
+ * weights ([cin][k][k][group] layout: the NC weights of a tap are contiguous).
+ * Each accumulator is one output's chain in (ci, ky, kx) order from its bias: same bits as the
+ * reference. Unit of work: 16-pixel tiles. */
+#include <immintrin.h>
+
+#include "pwfsrec_kernels.h"
+
+#define CONV_TILES(NC, NT)                                                                          \
+static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float *out,               \
+                                   const float *wg, int32_t c0, int32_t t0, int32_t t1)              \
+{                                                                                                    \
+    const int32_t cin = op->cin, k = op->kernel, pad = op->pad;                                      \
+    const int32_t rs = op->geom.row_stride, ps = op->geom.plane_stride;                              \
+    const __m512 zero = _mm512_setzero_ps();                                                         \
+    for (int32_t t = t0; t + NT <= t1; t += NT) {                                                    \
+        const int32_t q0 = op->tile_first + 16 * t;                                                  \
+        __m512 acc[NT][NC];                                                                          \
+        for (int c = 0; c < NC; c++) {                                                               \
+            const __m512 b = op->bias ? _mm512_set1_ps(op->bias[c0 + c]) : zero;                     \
+            for (int j = 0; j < NT; j++) acc[j][c] = b;                                              \
+        }                                                                                            \
+        const float *wp = wg;                                                                        \
+        for (int32_t ci = 0; ci < cin; ci++) {                                                       \
+            const float *src = in + (size_t)ci * ps + q0 - pad * rs - pad;                           \
+            for (int32_t ky = 0; ky < k; ky++, src += rs) {                                          \
+                for (int32_t kx = 0; kx < k; kx++, wp += NC) {                                       \
+                    __m512 xv[NT];                                                                   \
+                    for (int j = 0; j < NT; j++) xv[j] = _mm512_loadu_ps(src + kx + 16 * j);         \
+                    for (int c = 0; c < NC; c++) {                                                   \
+                        const __m512 wv = _mm512_set1_ps(wp[c]);                                     \
+                        for (int j = 0; j < NT; j++) acc[j][c] = _mm512_fmadd_ps(wv, xv[j], acc[j][c]); \
+                    }                                                                                \
+                }                                                                                    \
+            }                                                                                        \
+        }                                                                                            \
+        for (int j = 0; j < NT; j++) {                                                               \
+            const __mmask16 m = (__mmask16)op->tile_mask[t + j];                                     \
+            for (int c = 0; c < NC; c++) {                                                           \
+                __m512 v = acc[j][c];                                                                \
+                /* (v > 0 ? v : +0): compare-and-zero, not max, so -0 and NaN give +0 */             \
+                if (op->relu) v = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(v, zero, _CMP_GT_OQ), v);   \
+                _mm512_mask_storeu_ps(out + (size_t)(c0 + c) * ps + q0 + 16 * j, m, v);              \
+            }                                                                                        \
+        }                                                                                            \
+    }                                                                                                \
+}
+
+CONV_TILES(16, 1)
+CONV_TILES(8, 2)
+CONV_TILES(4, 4)
+CONV_TILES(2, 8)
+CONV_TILES(1, 8)
+CONV_TILES(8, 1)
+CONV_TILES(4, 1)
+CONV_TILES(2, 1)
+CONV_TILES(1, 1)
+
+pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, float *out, int part,
+                                         int n_parts)
+{
+    if (op == NULL || in == NULL || out == NULL || op->w_blocked == NULL || op->tile_mask == NULL)
+        return PWFSREC_E_ARG;
+    if (op->pad > op->geom.halo || op->kernel != 2 * op->pad + 1) return PWFSREC_E_ARG;
+    int32_t t0, t1;
+    pwfsrec_share(op->n_tiles, part, n_parts, &t0, &t1);
+    const int32_t taps = op->cin * op->kernel * op->kernel;
+    const float *wg = op->w_blocked;
+    int32_t c0 = 0, left = op->cout;
+    /* channel groups 16, 8, 4, 2, 1 in the generator's greedy order (codegen/layout.py) */
+    for (int32_t g = 16; g >= 1; g /= 2) {
+        while (left >= g) {
+            int32_t t = t0;
+            switch (g) {   /* multi-tile blocks first, then the left-over tiles one by one */
+            case 16: conv_tiles_16_1(op, in, out, wg, c0, t, t1); t = t1; break;
+            case 8:  conv_tiles_8_2(op, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 2 * 2;
+                     conv_tiles_8_1(op, in, out, wg, c0, t, t1); break;
+            case 4:  conv_tiles_4_4(op, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 4 * 4;
+                     conv_tiles_4_1(op, in, out, wg, c0, t, t1); break;
+            case 2:  conv_tiles_2_8(op, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 8 * 8;
+                     conv_tiles_2_1(op, in, out, wg, c0, t, t1); break;
+            default: conv_tiles_1_8(op, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 8 * 8;
+                     conv_tiles_1_1(op, in, out, wg, c0, t, t1); break;
+            }
+            wg += (size_t)taps * g;
+            c0 += g;
+            left -= g;
+        }
+    }
+    return PWFSREC_OK;
+}

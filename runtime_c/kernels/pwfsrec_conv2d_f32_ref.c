@@ -1,0 +1,34 @@
+/* Reference conv2d: the canonical chain written as plainly as possible (docs/arithmetic.md
+ * section 4). in/out are planar padded tensors; the halo (>= pad) is zero, so out-of-image taps
+ * read +0.0f and stay in the chain, exactly as the contract requires. Unit of work: output rows. */
+#include <math.h>
+
+#include "pwfsrec_kernels.h"
+
+pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts)
+{
+    if (op == NULL || in == NULL || out == NULL || op->w_oihw == NULL) return PWFSREC_E_ARG;
+    const int32_t cin = op->cin, cout = op->cout, k = op->kernel, pad = op->pad;
+    const int32_t h = op->geom.h, w = op->geom.w, halo = op->geom.halo;
+    const int32_t rs = op->geom.row_stride, ps = op->geom.plane_stride;
+    if (pad > halo || k != 2 * pad + 1) return PWFSREC_E_ARG;
+    int32_t y0, y1;
+    pwfsrec_share(h, part, n_parts, &y0, &y1);
+    for (int32_t co = 0; co < cout; co++) {
+        const float *wc = op->w_oihw + (size_t)co * cin * k * k;
+        for (int32_t y = y0; y < y1; y++) {
+            for (int32_t x = 0; x < w; x++) {
+                float acc = op->bias ? op->bias[co] : 0.0f;
+                for (int32_t ci = 0; ci < cin; ci++) {
+                    const float *src = in + (size_t)ci * ps + (size_t)(y + halo - pad) * rs + (x + halo - pad);
+                    for (int32_t ky = 0; ky < k; ky++)
+                        for (int32_t kx = 0; kx < k; kx++)
+                            acc = fmaf(wc[(ci * k + ky) * k + kx], src[ky * rs + kx], acc);
+                }
+                if (op->relu) acc = (acc > 0.0f) ? acc : 0.0f;
+                out[(size_t)co * ps + (size_t)(y + halo) * rs + (x + halo)] = acc;
+            }
+        }
+    }
+    return PWFSREC_OK;
+}

@@ -1,0 +1,223 @@
+/* Start-up and shutdown (not real-time): descriptor validation, workspace zeroing and prefaulting,
+ * kernel selection, optional memory locking, the pinned worker thread. */
+#define _GNU_SOURCE 1       /* pthread_setaffinity_np, CPU_SET: Linux-specific real-time set-up */
+#include <errno.h>
+#include <sched.h>
+#include <string.h>
+#include <sys/mman.h>
+#include <unistd.h>
+#if defined(__x86_64__)
+#include <xmmintrin.h>
+#endif
+
+#include "pwfsrec_internal.h"
+#include "pwfsrec_kernels.h"
+
+void pwfsrec_options_default(pwfsrec_options *opt)
+{
+    if (opt == NULL) return;
+    opt->threads = 2;
+    opt->start_worker = 1;
+    opt->worker_cpu = 1;
+    opt->caller_cpu = -1;
+    opt->kernels = PWFSREC_KERNELS_AUTO;
+    opt->idle = PWFSREC_IDLE_SPIN;
+    opt->lock_memory = 0;
+    opt->sched_fifo = 0;
+}
+
+size_t pwfsrec_ctx_bytes(const pwfsrec_model *model)
+{
+    return model ? sizeof(pwfsrec_ctx) + model->workspace_bytes + PWFSREC_ALIGN_BYTES : 0;
+}
+
+/* The last float an op touches, to check the generator's plan against workspace_bytes. */
+static int op_fits(const pwfsrec_op *op, size_t ws_floats)
+{
+    int64_t in_end = 0, out_end = 0;
+    const int64_t planes = (int64_t)op->geom.plane_stride;
+    switch (op->type) {
+    case PWFSREC_OP_PRE_CNN:
+        if (op->ref == NULL || op->geom.h <= 0 || op->geom.w <= 0 || op->geom.halo < 0) return 0;
+        out_end = op->out + (op->layout == PWFSREC_LAYOUT_QUADRANTS ? 4 : 1) * planes;
+        break;
+    case PWFSREC_OP_PRE_FRAME:
+        if (op->ref == NULL || op->geom.h <= 0 || op->geom.w <= 0) return 0;
+        out_end = op->out + (int64_t)op->geom.h * op->geom.w;
+        break;
+    case PWFSREC_OP_PRE_SLOPES:
+        if (op->ref == NULL || op->valid == NULL || op->n_valid <= 0) return 0;
+        out_end = op->out + 2 * (int64_t)op->n_valid;
+        break;
+    case PWFSREC_OP_CONV2D:
+        if (op->w_oihw == NULL || op->w_blocked == NULL || op->tile_mask == NULL || op->cin <= 0 ||
+            op->cout <= 0 || op->kernel != 2 * op->pad + 1 || op->pad > op->geom.halo ||
+            op->geom.row_stride != op->geom.w + 2 * op->geom.halo ||
+            planes < (int64_t)(op->geom.h + 2 * op->geom.halo) * op->geom.row_stride + 16 ||
+            (int64_t)op->tile_first + 16 * (int64_t)op->n_tiles > planes)
+            return 0;
+        in_end = op->in + op->cin * planes;
+        out_end = op->out + op->cout * planes;
+        break;
+    case PWFSREC_OP_RELU:
+        in_end = out_end = op->in + (int64_t)op->count;
+        break;
+    case PWFSREC_OP_GATHER:
+        if (op->index == NULL || op->n <= 0) return 0;
+        out_end = op->out + (int64_t)op->n;
+        break;
+    case PWFSREC_OP_LINEAR:
+        if (op->w_rows16 == NULL || op->n_in <= 0 || op->n_out <= 0 ||
+            op->n_blocks != (op->n_out + 15) / 16 || op->wtype < PWFSREC_W_F32 || op->wtype > PWFSREC_W_BF16)
+            return 0;
+        in_end = op->in + (int64_t)op->n_in;
+        out_end = op->out + 16 * (int64_t)op->n_blocks;
+        break;
+    default:
+        return 0;
+    }
+    return op->in >= 0 && op->out >= 0 && in_end <= (int64_t)ws_floats && out_end <= (int64_t)ws_floats;
+}
+
+static int model_ok(const pwfsrec_model *m)
+{
+    if (m->abi != PWFSREC_MODEL_ABI || m->frame_h <= 0 || m->frame_w <= 0 || m->cnn.n_ops <= 0) return 0;
+    const size_t ws_floats = m->workspace_bytes / sizeof(float);
+    const pwfsrec_program *progs[3] = {&m->cnn, &m->slopes, &m->frame};
+    for (int p = 0; p < 3; p++) {
+        const pwfsrec_program *g = progs[p];
+        if (g->n_ops == 0) continue;
+        if (g->ops == NULL || g->n_out <= 0 || g->out < 0 || (size_t)g->out + (size_t)g->n_out > ws_floats) return 0;
+        const int32_t t0 = g->ops[0].type;
+        if (t0 != PWFSREC_OP_PRE_CNN && t0 != PWFSREC_OP_PRE_FRAME && t0 != PWFSREC_OP_PRE_SLOPES) return 0;
+        for (int32_t k = 0; k < g->n_ops; k++)
+            if (!op_fits(&g->ops[k], ws_floats) || (k > 0 && g->ops[k].type <= PWFSREC_OP_PRE_SLOPES)) return 0;
+    }
+    return 1;
+}
+
+/* Read one byte per page so the first real-time frame takes no page faults on weights. */
+static void prefault(const void *p, size_t bytes)
+{
+    if (p == NULL) return;
+    const volatile unsigned char *c = (const volatile unsigned char *)p;
+    unsigned char sink = 0;
+    for (size_t i = 0; i < bytes; i += 4096) sink ^= c[i];
+    if (bytes) sink ^= c[bytes - 1];
+    (void)sink;
+}
+
+static void prefault_model(const pwfsrec_model *m)
+{
+    const pwfsrec_program *progs[3] = {&m->cnn, &m->slopes, &m->frame};
+    for (int p = 0; p < 3; p++) {
+        for (int32_t k = 0; k < progs[p]->n_ops; k++) {
+            const pwfsrec_op *op = &progs[p]->ops[k];
+            if (op->type == PWFSREC_OP_LINEAR) {
+                const size_t el = op->wtype == PWFSREC_W_F32 ? 4 : 2;
+                prefault(op->w_rows16, (size_t)op->n_blocks * 16 * (size_t)op->n_in * el);
+            } else if (op->type == PWFSREC_OP_GATHER) {
+                prefault(op->index, (size_t)op->n * sizeof(int32_t));
+            } else if (op->type == PWFSREC_OP_CONV2D) {
+                const size_t nw = (size_t)op->cout * op->cin * op->kernel * op->kernel * sizeof(float);
+                prefault(op->w_oihw, nw);
+                prefault(op->w_blocked, nw);
+            }
+        }
+    }
+}
+
+static void *worker_main(void *arg)
+{
+    pwfsrec_ctx *ctx = (pwfsrec_ctx *)arg;
+#if defined(__x86_64__)
+    _mm_setcsr(0x1F80u);    /* our own thread: default MXCSR (nearest, no FTZ/DAZ, exceptions masked) */
+#endif
+    uint64_t seen = 0;
+    for (;;) {
+        uint64_t seq;
+        unsigned spins = 0;
+        while ((seq = __atomic_load_n(&ctx->job_seq, __ATOMIC_ACQUIRE)) == seen) {
+            pwfsrec_cpu_relax();
+            /* idle policy only between frames, never inside one: ~2^14 pauses is ~50-100 us */
+            if (ctx->idle == PWFSREC_IDLE_YIELD && ++spins > (1u << 14)) { sched_yield(); spins = 0; }
+        }
+        seen = seq;
+        if (ctx->job_quit) break;
+        const pwfsrec_status st = pwfsrec_run_program(ctx, (pwfsrec_path)ctx->job_path, ctx->job_frame,
+                                                      ctx->job_is_f32, ctx->job_modes, 1, 2, 0);
+        ctx->done_status = (int)st;
+        __atomic_store_n(&ctx->done_seq, seq, __ATOMIC_RELEASE);
+    }
+    return NULL;
+}
+
+static void pin(pthread_t t, int cpu, unsigned *info, unsigned bit)
+{
+    if (cpu < 0) return;
+    cpu_set_t set;
+    CPU_ZERO(&set);
+    CPU_SET(cpu, &set);
+    if (pthread_setaffinity_np(t, sizeof set, &set) == 0) *info |= bit;
+}
+
+pwfsrec_status pwfsrec_init(pwfsrec_ctx *ctx, size_t ctx_bytes, const pwfsrec_model *model,
+                            const pwfsrec_options *opt)
+{
+    if (ctx == NULL || model == NULL) return PWFSREC_E_NULL;
+    pwfsrec_options o;
+    if (opt) o = *opt; else pwfsrec_options_default(&o);
+    if (!model_ok(model)) return PWFSREC_E_MODEL;
+    if (ctx_bytes < pwfsrec_ctx_bytes(model)) return PWFSREC_E_CTX_SIZE;
+    if ((o.threads != 1 && o.threads != 2) || o.kernels < PWFSREC_KERNELS_AUTO || o.kernels > PWFSREC_KERNELS_AVX512 ||
+        (o.idle != PWFSREC_IDLE_SPIN && o.idle != PWFSREC_IDLE_YIELD))
+        return PWFSREC_E_ARG;
+    const int avx512 = pwfsrec_cpu_has_avx512();
+    if (o.kernels == PWFSREC_KERNELS_AVX512 && !avx512) return PWFSREC_E_CPU;
+    if (!pwfsrec_fpenv_ok()) return PWFSREC_E_FPENV;
+
+    memset(ctx, 0, sizeof *ctx);
+    uintptr_t base = (uintptr_t)((unsigned char *)ctx + sizeof *ctx);
+    base = (base + PWFSREC_ALIGN_BYTES - 1) & ~(uintptr_t)(PWFSREC_ALIGN_BYTES - 1);
+    ctx->ws = (float *)base;
+    memset(ctx->ws, 0, model->workspace_bytes);   /* zero halos, and touches every workspace page */
+    ctx->model = model;
+    ctx->threads = o.threads;
+    ctx->idle = o.idle;
+    ctx->kernels = (o.kernels == PWFSREC_KERNELS_REF || !avx512) ? PWFSREC_KERNELS_REF : PWFSREC_KERNELS_AVX512;
+    if (ctx->kernels == PWFSREC_KERNELS_AVX512) ctx->info |= PWFSREC_INFO_AVX512;
+    prefault_model(model);
+    if (o.lock_memory && mlockall(MCL_CURRENT | MCL_FUTURE) == 0) ctx->info |= PWFSREC_INFO_MEMORY_LOCKED;
+    pin(pthread_self(), o.caller_cpu, &ctx->info, 0);
+    if (o.threads == 2 && o.start_worker) {
+        if (pthread_create(&ctx->worker, NULL, worker_main, ctx) != 0) {
+            memset(ctx, 0, sizeof *ctx);
+            return PWFSREC_E_THREAD;
+        }
+        ctx->have_worker = 1;
+        if (o.worker_cpu >= 0 && o.worker_cpu < (int)sysconf(_SC_NPROCESSORS_ONLN))
+            pin(ctx->worker, o.worker_cpu, &ctx->info, PWFSREC_INFO_WORKER_PINNED);
+        if (o.sched_fifo > 0) {
+            struct sched_param sp;
+            memset(&sp, 0, sizeof sp);
+            sp.sched_priority = o.sched_fifo;
+            if (pthread_setschedparam(ctx->worker, SCHED_FIFO, &sp) == 0) ctx->info |= PWFSREC_INFO_SCHED_FIFO;
+        }
+    }
+    __atomic_store_n(&ctx->magic, PWFSREC_MAGIC, __ATOMIC_RELEASE);
+    return PWFSREC_OK;
+}
+
+pwfsrec_status pwfsrec_shutdown(pwfsrec_ctx *ctx)
+{
+    if (ctx == NULL) return PWFSREC_E_NULL;
+    if (ctx->magic != PWFSREC_MAGIC) return PWFSREC_E_NOT_INIT;
+    if (ctx->have_worker) {
+        ctx->job_quit = 1;
+        __atomic_store_n(&ctx->job_seq, ctx->job_seq + 1, __ATOMIC_RELEASE);
+        pthread_join(ctx->worker, NULL);
+        ctx->have_worker = 0;
+    }
+    ctx->magic = 0;
+    return PWFSREC_OK;
+}

@@ -1,0 +1,105 @@
+/* pwfs-reconstruct --frames FRAMES.npy --out MODES.npy [--path cnn|slopes|frame] [--threads 1|2]
+ *                  [--kernels auto|ref|avx512] [--status-out STATUS.npy]
+ * Runs the built library (the model linked into libpwfsrec) over a stack of frames, uint16
+ * [N, H, W] (or float32, through the float entry) and writes float32 [N, n_modes]. This is how
+ * evaluation uses the exact C implementation. A bad frame stops the run with one line naming it
+ * and exit status 2, nothing written; with --status-out its row is NaN instead and the int32
+ * status of every frame is written there. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "npy_io.h"
+#include "pwfsrec.h"
+
+extern const pwfsrec_model PWFS_MODEL;
+
+static int usage(const char *msg)
+{
+    fprintf(stderr, "pwfs-reconstruct: %s\nusage: pwfs-reconstruct --frames F.npy --out M.npy [--path cnn|slopes|frame] "
+                    "[--threads 1|2] [--kernels auto|ref|avx512] [--status-out S.npy]\n", msg);
+    return 2;
+}
+
+int main(int argc, char **argv)
+{
+    const char *frames_path = NULL, *out_path = NULL, *status_path = NULL;
+    pwfsrec_path path = PWFSREC_PATH_CNN;
+    pwfsrec_options opt;
+    pwfsrec_options_default(&opt);
+    opt.idle = PWFSREC_IDLE_YIELD;
+    for (int i = 1; i < argc; i++) {
+        const char *a = argv[i], *v = (i + 1 < argc) ? argv[i + 1] : NULL;
+        if (!strcmp(a, "--help") || !strcmp(a, "-h")) { usage("reconstruct modes from frames"); return 0; }
+        if (v == NULL) return usage("missing value after an option");
+        if (!strcmp(a, "--frames")) frames_path = v;
+        else if (!strcmp(a, "--out")) out_path = v;
+        else if (!strcmp(a, "--status-out")) status_path = v;
+        else if (!strcmp(a, "--path")) {
+            if (!strcmp(v, "cnn")) path = PWFSREC_PATH_CNN;
+            else if (!strcmp(v, "slopes")) path = PWFSREC_PATH_SLOPES;
+            else if (!strcmp(v, "frame")) path = PWFSREC_PATH_FRAME;
+            else return usage("--path must be cnn, slopes or frame");
+        } else if (!strcmp(a, "--threads")) {
+            if (strcmp(v, "1") && strcmp(v, "2")) return usage("--threads must be 1 or 2");
+            opt.threads = atoi(v);
+        } else if (!strcmp(a, "--kernels")) {
+            if (!strcmp(v, "auto")) opt.kernels = PWFSREC_KERNELS_AUTO;
+            else if (!strcmp(v, "ref")) opt.kernels = PWFSREC_KERNELS_REF;
+            else if (!strcmp(v, "avx512")) opt.kernels = PWFSREC_KERNELS_AVX512;
+            else return usage("--kernels must be auto, ref or avx512");
+        } else {
+            return usage("unknown option");
+        }
+        i++;
+    }
+    if (!frames_path || !out_path) return usage("--frames and --out are required");
+    const pwfsrec_model *m = &PWFS_MODEL;
+    const int n_modes = pwfsrec_n_modes(m, path);
+    if (n_modes == 0) { fprintf(stderr, "pwfs-reconstruct: %s\n", pwfsrec_status_string(PWFSREC_E_PATH)); return 2; }
+    char err[512];
+    npy_array fr;
+    if (npy_read(frames_path, &fr, err, sizeof err) != 0) { fprintf(stderr, "pwfs-reconstruct: %s\n", err); return 2; }
+    const int is_f32 = !strcmp(fr.dtype, "<f4");
+    if ((!is_f32 && strcmp(fr.dtype, "<u2")) || fr.ndim != 3 || fr.shape[1] != m->frame_h || fr.shape[2] != m->frame_w) {
+        fprintf(stderr, "pwfs-reconstruct: %s: expected uint16 or float32 [N, %d, %d], got %s with %d dims\n",
+                frames_path, m->frame_h, m->frame_w, fr.dtype, fr.ndim);
+        return 2;
+    }
+    const int64_t n = fr.shape[0];
+    const size_t npx = (size_t)m->frame_h * m->frame_w;
+    void *mem = NULL;
+    if (posix_memalign(&mem, 64, pwfsrec_ctx_bytes(m)) != 0) { fprintf(stderr, "pwfs-reconstruct: out of memory\n"); return 2; }
+    pwfsrec_ctx *ctx = mem;
+    pwfsrec_status st = pwfsrec_init(ctx, pwfsrec_ctx_bytes(m), m, &opt);
+    if (st != PWFSREC_OK) { fprintf(stderr, "pwfs-reconstruct: init: %s\n", pwfsrec_status_string(st)); return 2; }
+    float *modes = malloc((size_t)(n ? n : 1) * (size_t)n_modes * sizeof(float));
+    int32_t *status = malloc((size_t)(n ? n : 1) * sizeof(int32_t));
+    int rc = 0;
+    for (int64_t i = 0; i < n && modes && status; i++) {
+        float *row = modes + (size_t)i * n_modes;
+        st = is_f32 ? pwfsrec_reconstruct_f32(ctx, m, path, (const float *)fr.data + (size_t)i * npx, row)
+                    : pwfsrec_reconstruct(ctx, m, path, (const uint16_t *)fr.data + (size_t)i * npx, row);
+        status[i] = (int32_t)st;
+        if (st != PWFSREC_OK) {
+            if (!status_path) {
+                fprintf(stderr, "pwfs-reconstruct: %s: frame %lld: %s\n", frames_path, (long long)i, pwfsrec_status_string(st));
+                rc = 2;
+                break;
+            }
+            for (int k = 0; k < n_modes; k++) row[k] = NAN;
+        }
+    }
+    pwfsrec_shutdown(ctx);
+    if (rc == 0) {
+        const int64_t shape[2] = {n, n_modes};
+        if (npy_write(out_path, "<f4", 2, shape, modes, 4, err, sizeof err) != 0 ||
+            (status_path && npy_write(status_path, "<i4", 1, shape, status, 4, err, sizeof err) != 0)) {
+            fprintf(stderr, "pwfs-reconstruct: %s\n", err);
+            rc = 2;
+        }
+    }
+    free(modes); free(status); free(fr.data); free(mem);
+    return rc;
+}

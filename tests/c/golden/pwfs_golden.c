@@ -1,0 +1,315 @@
+/* pwfs-golden --dir GOLDEN_DIR [--latency-frames N] [--no-latency]
+ *
+ * Proves a build: every path (CNN, slopes, frame) of the model linked into this binary, for raw and
+ * float frames, with every kernel variant this CPU runs and 1 and 2 threads, must give bit for bit
+ * the outputs of the independent NumPy golden model (codegen/golden.py) stored in GOLDEN_DIR
+ * (written by `python -m codegen.golden_vectors`), the same status for every frame, and leave the
+ * output untouched on error. Then bad-argument checks, layer-by-layer ref vs AVX-512 equality, and
+ * latency percentiles (p50, p99, p99.9, max) over N frames (default 10,000) cycling through the
+ * golden frames. Exit status 0 only when every check passes. */
+#define _GNU_SOURCE 1
+#include <math.h>
+#include <setjmp.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#if defined(__x86_64__)
+#include <xmmintrin.h>
+#endif
+
+#include <cmocka.h>
+
+#include "npy_io.h"
+#include "pwfsrec.h"
+#include "pwfsrec_kernels.h"
+
+extern const pwfsrec_model PWFS_MODEL;
+#define MODEL (&PWFS_MODEL)
+
+static const char *g_dir = ".";
+static long g_latency_frames = 10000;
+static const float SENTINEL = 12345.678f;      /* what an untouched output row holds */
+static const char *PATH_NAMES[3] = {"cnn", "slopes", "frame"};
+
+static int load(const char *name, npy_array *a)
+{
+    char path[4096], err[512];
+    snprintf(path, sizeof path, "%s/%s", g_dir, name);
+    if (npy_read(path, a, err, sizeof err) != 0) {
+        print_error("%s\n", err);
+        return -1;
+    }
+    return 0;
+}
+
+static pwfsrec_ctx *new_ctx(int threads, int kernels, pwfsrec_status *st)
+{
+    void *mem = NULL;
+    if (posix_memalign(&mem, 64, pwfsrec_ctx_bytes(MODEL)) != 0) return NULL;
+    pwfsrec_options o;
+    pwfsrec_options_default(&o);
+    o.threads = threads;
+    o.kernels = kernels;
+    o.idle = PWFSREC_IDLE_YIELD;      /* a shared test machine: do not burn the second core idle */
+    *st = pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o);
+    if (*st != PWFSREC_OK) { free(mem); return NULL; }
+    return mem;
+}
+
+static void free_ctx(pwfsrec_ctx *c)
+{
+    if (c) { pwfsrec_shutdown(c); free(c); }
+}
+
+/* One (path, input kind) against the golden file for each variant and thread count. */
+static void check_path(pwfsrec_path path, int is_f32)
+{
+    if (pwfsrec_n_modes(MODEL, path) == 0) { print_message("  %s: not generated, skipped\n", PATH_NAMES[path]); return; }
+    char name[256];
+    npy_array fr, ex, stx;
+    snprintf(name, sizeof name, "frames_%s.npy", is_f32 ? "f32" : "u16");
+    assert_int_equal(load(name, &fr), 0);
+    snprintf(name, sizeof name, "expected_%s_%s.npy", PATH_NAMES[path], is_f32 ? "f32" : "u16");
+    assert_int_equal(load(name, &ex), 0);
+    snprintf(name, sizeof name, "status_%s_%s.npy", PATH_NAMES[path], is_f32 ? "f32" : "u16");
+    assert_int_equal(load(name, &stx), 0);
+    const int n_modes = pwfsrec_n_modes(MODEL, path);
+    const int64_t n = fr.shape[0];
+    const size_t npx = (size_t)MODEL->frame_h * MODEL->frame_w;
+    assert_int_equal(ex.shape[0], n);
+    assert_int_equal(ex.shape[1], n_modes);
+    float *out = malloc((size_t)n_modes * sizeof(float));
+    const int variants[2] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX512};
+    for (int vi = 0; vi < 2; vi++) {
+        if (variants[vi] == PWFSREC_KERNELS_AVX512 && !pwfsrec_cpu_has_avx512()) {
+            print_message("  avx512: not supported by this CPU, skipped\n");
+            continue;
+        }
+        for (int threads = 1; threads <= 2; threads++) {
+            pwfsrec_status st;
+            pwfsrec_ctx *ctx = new_ctx(threads, variants[vi], &st);
+            assert_non_null(ctx);
+            long ok_frames = 0, err_frames = 0, bad = 0;
+            for (int64_t i = 0; i < n; i++) {
+                for (int k = 0; k < n_modes; k++) out[k] = SENTINEL;
+                st = is_f32 ? pwfsrec_reconstruct_f32(ctx, MODEL, path, (const float *)fr.data + i * npx, out)
+                            : pwfsrec_reconstruct(ctx, MODEL, path, (const uint16_t *)fr.data + i * npx, out);
+                const int32_t want = ((const int32_t *)stx.data)[i];
+                if ((int32_t)st != want) {
+                    print_error("  %s %s %s threads=%d frame %lld: status %d (%s), golden %d\n", PATH_NAMES[path],
+                                is_f32 ? "f32" : "u16", vi ? "avx512" : "ref", threads, (long long)i, (int)st,
+                                pwfsrec_status_string(st), want);
+                    bad++;
+                    continue;
+                }
+                if (st != PWFSREC_OK) {
+                    for (int k = 0; k < n_modes; k++) bad += out[k] != SENTINEL;   /* untouched on error */
+                    err_frames++;
+                    continue;
+                }
+                const float *e = (const float *)ex.data + (size_t)i * n_modes;
+                if (memcmp(out, e, (size_t)n_modes * sizeof(float)) != 0) {
+                    int first = 0;
+                    while (first < n_modes && memcmp(&out[first], &e[first], sizeof(float)) == 0) first++;
+                    print_error("  %s %s %s threads=%d frame %lld: mode %d is %a, golden %a\n", PATH_NAMES[path],
+                                is_f32 ? "f32" : "u16", vi ? "avx512" : "ref", threads, (long long)i, first,
+                                (double)out[first], (double)e[first]);
+                    bad++;
+                }
+                ok_frames++;
+            }
+            print_message("  %-6s %s %-6s threads=%d: %ld frames bit-exact, %ld error frames with the golden "
+                          "status and untouched outputs, %ld mismatches\n", PATH_NAMES[path], is_f32 ? "f32" : "u16",
+                          vi ? "avx512" : "ref", threads, ok_frames, err_frames, bad);
+            assert_int_equal(bad, 0);
+            assert_true(ok_frames > 0);
+            free_ctx(ctx);
+        }
+    }
+    free(out); free(fr.data); free(ex.data); free(stx.data);
+}
+
+static void test_cnn_u16(void **s) { (void)s; check_path(PWFSREC_PATH_CNN, 0); }
+static void test_cnn_f32(void **s) { (void)s; check_path(PWFSREC_PATH_CNN, 1); }
+static void test_slopes_u16(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES, 0); }
+static void test_slopes_f32(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES, 1); }
+static void test_frame_u16(void **s) { (void)s; check_path(PWFSREC_PATH_FRAME, 0); }
+static void test_frame_f32(void **s) { (void)s; check_path(PWFSREC_PATH_FRAME, 1); }
+
+/* Every op's whole output region, ref vs AVX-512, after the same prefix of ops (layer by layer). */
+static void test_layers_ref_vs_avx512(void **s)
+{
+    (void)s;
+    if (!pwfsrec_cpu_has_avx512()) { skip(); return; }
+    npy_array fr;
+    assert_int_equal(load("frames_u16.npy", &fr), 0);
+    pwfsrec_status st;
+    pwfsrec_ctx *a = new_ctx(1, PWFSREC_KERNELS_REF, &st), *b = new_ctx(1, PWFSREC_KERNELS_AVX512, &st);
+    assert_non_null(a);
+    assert_non_null(b);
+    for (int p = 0; p < 3; p++) {
+        const pwfsrec_program *prog = p == 0 ? &MODEL->cnn : p == 1 ? &MODEL->slopes : &MODEL->frame;
+        for (int32_t k = 1; k <= prog->n_ops; k++) {
+            pwfsrec_status sa, sb;
+            const float *oa = pwfsrec_debug_run(a, MODEL, (pwfsrec_path)p, fr.data, k, &sa);
+            const float *ob = pwfsrec_debug_run(b, MODEL, (pwfsrec_path)p, fr.data, k, &sb);
+            assert_int_equal(sa, PWFSREC_OK);
+            assert_int_equal(sb, PWFSREC_OK);
+            const pwfsrec_op *op = &prog->ops[k - 1];
+            /* the full extent the op writes: planes for tensors, blocks for linear, n otherwise */
+            size_t n = op->type == PWFSREC_OP_CONV2D ? (size_t)op->cout * op->geom.plane_stride
+                     : op->type == PWFSREC_OP_LINEAR ? (size_t)op->n_blocks * 16
+                     : op->type == PWFSREC_OP_GATHER ? (size_t)op->n
+                     : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->n_valid
+                     : op->type == PWFSREC_OP_RELU ? (size_t)op->count
+                     : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->geom.h * op->geom.w
+                     : (size_t)(op->layout ? 4 : 1) * op->geom.plane_stride;
+            if (memcmp(oa, ob, n * sizeof(float)) != 0) {
+                print_error("  %s op %d '%s': ref and avx512 differ\n", PATH_NAMES[p], (int)k, op->name);
+                fail();
+            }
+        }
+        if (prog->n_ops) print_message("  %s: %d ops, each output region identical (ref vs avx512)\n",
+                                       PATH_NAMES[p], (int)prog->n_ops);
+    }
+    free_ctx(a); free_ctx(b); free(fr.data);
+}
+
+static void test_bad_arguments(void **s)
+{
+    (void)s;
+    npy_array fr;
+    assert_int_equal(load("frames_u16.npy", &fr), 0);
+    const int n_modes = pwfsrec_n_modes(MODEL, PWFSREC_PATH_CNN);
+    float *out = malloc((size_t)n_modes * sizeof(float));
+    for (int k = 0; k < n_modes; k++) out[k] = SENTINEL;
+    pwfsrec_status st;
+    pwfsrec_ctx *ctx = new_ctx(2, PWFSREC_KERNELS_AUTO, &st);
+    assert_non_null(ctx);
+    assert_int_equal(pwfsrec_reconstruct(NULL, MODEL, PWFSREC_PATH_CNN, fr.data, out), PWFSREC_E_NULL);
+    assert_int_equal(pwfsrec_reconstruct(ctx, MODEL, PWFSREC_PATH_CNN, NULL, out), PWFSREC_E_NULL);
+    assert_int_equal(pwfsrec_reconstruct(ctx, MODEL, PWFSREC_PATH_CNN, fr.data, NULL), PWFSREC_E_NULL);
+    assert_int_equal(pwfsrec_reconstruct(ctx, MODEL, (pwfsrec_path)7, fr.data, out), PWFSREC_E_ARG);
+    /* a context built for another model: same contents, another descriptor */
+    pwfsrec_model other = PWFS_MODEL;
+    assert_int_equal(pwfsrec_reconstruct(ctx, &other, PWFSREC_PATH_CNN, fr.data, out), PWFSREC_E_MODEL);
+#if defined(__x86_64__)
+    const unsigned csr = _mm_getcsr();
+    _mm_setcsr(csr | 0x8000u);      /* flush-to-zero on this thread */
+    assert_int_equal(pwfsrec_reconstruct(ctx, MODEL, PWFSREC_PATH_CNN, fr.data, out), PWFSREC_E_FPENV);
+    _mm_setcsr(csr);
+#endif
+    for (int k = 0; k < n_modes; k++) assert_true(out[k] == SENTINEL);
+    free_ctx(ctx);
+    /* init checks */
+    void *mem = NULL;
+    assert_int_equal(posix_memalign(&mem, 64, pwfsrec_ctx_bytes(MODEL)), 0);
+    pwfsrec_options o;
+    pwfsrec_options_default(&o);
+    assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL) - 1, MODEL, &o), PWFSREC_E_CTX_SIZE);
+    o.threads = 3;
+    assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o), PWFSREC_E_ARG);
+    o.threads = 1;
+    other.abi = 999;
+    assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), &other, &o), PWFSREC_E_MODEL);
+    memset(mem, 0, sizeof(pwfsrec_ctx));
+    assert_int_equal(pwfsrec_reconstruct(mem, MODEL, PWFSREC_PATH_CNN, fr.data, out), PWFSREC_E_NOT_INIT);
+    assert_string_equal(pwfsrec_status_string(PWFSREC_E_SATURATED), "frame has a saturated pixel");
+    assert_string_equal(pwfsrec_status_string((pwfsrec_status)99), "unknown status");
+    free(mem); free(out); free(fr.data);
+}
+
+static int cmp_double(const void *a, const void *b)
+{
+    const double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+static double now_us(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec * 1e6 + (double)t.tv_nsec * 1e-3;
+}
+
+/* Latency, raw frame in to modes out, cycling through the golden frames so each call sees a
+ * different frame; 100 warm-up calls not counted. */
+static void test_latency(void **s)
+{
+    (void)s;
+    if (g_latency_frames <= 0) { skip(); return; }
+    npy_array fr;
+    assert_int_equal(load("frames_u16.npy", &fr), 0);
+    const size_t npx = (size_t)MODEL->frame_h * MODEL->frame_w;
+    double *t = malloc((size_t)g_latency_frames * sizeof(double));
+    float *out = malloc(4096 * sizeof(float));
+    for (int p = 0; p < 3; p++) {
+        if (pwfsrec_n_modes(MODEL, (pwfsrec_path)p) == 0) continue;
+        char name[64];
+        npy_array stx;
+        snprintf(name, sizeof name, "status_%s_u16.npy", PATH_NAMES[p]);
+        assert_int_equal(load(name, &stx), 0);
+        int64_t good[4096];
+        int n_good = 0;          /* frames this path accepts; each call takes the next one */
+        for (int64_t i = 0; i < fr.shape[0] && n_good < 4096; i++)
+            if (((const int32_t *)stx.data)[i] == 0) good[n_good++] = i;
+        free(stx.data);
+        assert_true(n_good > 0);
+        for (int threads = 1; threads <= 2; threads++) {
+            pwfsrec_status st;
+            pwfsrec_ctx *ctx = new_ctx(threads, PWFSREC_KERNELS_AUTO, &st);
+            assert_non_null(ctx);
+            for (long i = -100; i < g_latency_frames; i++) {
+                const uint16_t *f = (const uint16_t *)fr.data + (size_t)good[(i + 100) % n_good] * npx;
+                const double t0 = now_us();
+                st = pwfsrec_reconstruct(ctx, MODEL, (pwfsrec_path)p, f, out);
+                const double t1 = now_us();
+                if (st != PWFSREC_OK) { print_error("latency: %s\n", pwfsrec_status_string(st)); fail(); }
+                if (i >= 0) t[i] = t1 - t0;
+            }
+            qsort(t, (size_t)g_latency_frames, sizeof *t, cmp_double);
+            const long n = g_latency_frames;
+            print_message("  latency %-6s threads=%d kernels=%s: p50 %.1f us  p99 %.1f us  p99.9 %.1f us  max %.1f us "
+                          "(%ld frames)\n", PATH_NAMES[p], threads, pwfsrec_cpu_has_avx512() ? "avx512" : "ref",
+                          t[n / 2], t[(long)(n * 0.99)], t[(long)(n * 0.999)], t[n - 1], n);
+            free_ctx(ctx);
+        }
+    }
+    free(t); free(out); free(fr.data);
+}
+
+int main(int argc, char **argv)
+{
+    for (int i = 1; i < argc; i++) {
+        if (!strcmp(argv[i], "--dir") && i + 1 < argc) g_dir = argv[++i];
+        else if (!strcmp(argv[i], "--latency-frames") && i + 1 < argc) g_latency_frames = atol(argv[++i]);
+        else if (!strcmp(argv[i], "--no-latency")) g_latency_frames = 0;
+        else { fprintf(stderr, "usage: pwfs-golden --dir GOLDEN_DIR [--latency-frames N | --no-latency]\n"); return 2; }
+    }
+    /* the golden vectors must belong to the linked model */
+    char path[4096];
+    snprintf(path, sizeof path, "%s/build_hash.txt", g_dir);
+    FILE *f = fopen(path, "r");
+    char hash[128] = "";
+    if (!f || !fgets(hash, sizeof hash, f)) { fprintf(stderr, "pwfs-golden: %s: cannot read\n", path); return 2; }
+    fclose(f);
+    hash[strcspn(hash, "\r\n")] = '\0';
+    if (strcmp(hash, MODEL->hash_hex) != 0) {
+        fprintf(stderr, "pwfs-golden: %s holds vectors for build %s, but this binary links model '%s' build %s\n",
+                g_dir, hash, MODEL->name, MODEL->hash_hex);
+        return 2;
+    }
+    printf("pwfs-golden: model '%s' build %.16s, golden vectors %s, avx512 %s\n", MODEL->name, MODEL->hash_hex, g_dir,
+           pwfsrec_cpu_has_avx512() ? "yes" : "no");
+    const struct CMUnitTest tests[] = {
+        cmocka_unit_test(test_cnn_u16), cmocka_unit_test(test_cnn_f32), cmocka_unit_test(test_slopes_u16),
+        cmocka_unit_test(test_slopes_f32), cmocka_unit_test(test_frame_u16), cmocka_unit_test(test_frame_f32),
+        cmocka_unit_test(test_layers_ref_vs_avx512), cmocka_unit_test(test_bad_arguments),
+        cmocka_unit_test(test_latency),
+    };
+    return cmocka_run_group_tests(tests, NULL, NULL);
+}
