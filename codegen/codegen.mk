@@ -13,7 +13,9 @@ DEFAULT_MODEL ?= $(BUILD)/models/random_paper_cnn
 DEFAULT_CALIB ?= $(BUILD)/calib/random_paper
 # recursive (=) so a fragment included after this one can still change the defaults
 GEN_MODEL = $(if $(MODEL),$(MODEL),$(DEFAULT_MODEL))
-GEN_CALIB = $(if $(CALIB),$(CALIB),$(DEFAULT_CALIB))
+# CALIB given on the command line (or environment) is used as is; mk/data.mk's default
+# ($(BUILD)/calib/default, made by `make calibrate`) is used once it exists, else DEFAULT_CALIB.
+GEN_CALIB = $(if $(filter command% environment%,$(origin CALIB)),$(CALIB),$(if $(wildcard $(CALIB)/metadata.json),$(CALIB),$(DEFAULT_CALIB)))
 GEN_ARGS = --model $(GEN_MODEL) --calib $(GEN_CALIB) --prefix $(GEN_PREFIX) --storage $(STORAGE) --saturation-adu $(SATURATION_ADU)
 GEN_FILES := $(GEN_DIR)/$(GEN_PREFIX).h $(GEN_DIR)/$(GEN_PREFIX).c $(GEN_DIR)/$(GEN_PREFIX)_weights.S
 GEN_STAMP := $(GEN_DIR)/.stamp
