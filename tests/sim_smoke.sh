@@ -6,7 +6,7 @@ sim=$1
 dir=$2
 rm -rf "$dir" && mkdir -p "$dir"
 small=(--pupil-px 48 --fft-px 120 --detector-px 40 --pupil-det-px 16 --pupil-offset-det-px 10
-       --n-modes 30 --dm-act-across 10)
+       --n-modes 30 --dm-act-across 10 --field-stop-ld 30)
 "$sim" calibrate --out "$dir/calib" "${small[@]}" --threads 2 2>/dev/null
 "$sim" dataset --calib "$dir/calib" --out "$dir/ds0" --frames 6 --magnitude 9 --seed 4 --shard 0/2 \
   --save-noiseless --threads 2 2>/dev/null

@@ -37,6 +37,7 @@ static const param_entry TABLE[] = {
     P_INT(detector_px, 4, 4096, "detector frame side, px"),
     P_INT(pupil_det_px, 2, 4096, "detector px across D in each pupil image"),
     P_INT(pupil_offset_det_px, 1, 4096, "pupil-image centre offset from frame centre, det px"),
+    P_DBL(field_stop_ld, 0, 1000, "field stop diameter, lambda0/D (0 = none)"),
     P_DBL(valid_mod_ld, 0, 200, "modulation radius used to find valid pixels, lambda0/D"),
     P_DBL(valid_threshold, 0.01, 1, "valid pixel: summed-pupil flux >= this * max"),
     P_DBL(zero_point_ph_s_m2_nm, 1, 1e12, "magnitude-0 photon flux, photons/s/m^2/nm"),
@@ -75,6 +76,9 @@ void pwfs_params_default(pwfs_params *p)
     p->detector_px = 140;
     p->pupil_det_px = 60;
     p->pupil_offset_det_px = 35;
+    /* A finite field of view, as PASSATA (the paper's simulator) models it: 2.0 arcsec at
+     * 750 nm on 8 m = 103.4 lambda0/D. Light scattered beyond it is lost. */
+    p->field_stop_ld = 103.4;
     p->valid_mod_ld = 10.0;
     p->valid_threshold = 0.5;
     /* Vega, interpolated at 750 nm between R4 (670/300 nm, 2.08e10) and I (850/300 nm, 1.36e10)
@@ -144,6 +148,14 @@ int pwfs_params_validate(const pwfs_params *p, char *err, size_t errlen)
         snprintf(err, errlen,
                  "fft_px = %d is smaller than the %.1f simulation px the detector spans",
                  p->fft_px, p->detector_px * pwfs_params_sim_per_det(p));
+        return -1;
+    }
+    if (p->field_stop_ld > 0 &&
+        0.5 * p->field_stop_ld * p->lambda0_nm /
+                (p->n_lambda > 1 ? p->lambda0_nm - 0.5 * p->bandwidth_nm : p->lambda0_nm) >
+            0.5 * p->pupil_px) {
+        snprintf(err, errlen, "field_stop_ld exceeds the focal field the pupil sampling holds "
+                              "(pupil_px lambda/D across at the shortest wavelength)");
         return -1;
     }
     if (p->n_lambda > 1 && p->bandwidth_nm >= 2 * p->lambda0_nm) {

@@ -34,6 +34,7 @@ typedef struct {
     int detector_px;          /* detector frame side (paper: 140) */
     int pupil_det_px;         /* detector pixels across D in each pupil image (paper: 60) */
     int pupil_offset_det_px;  /* pupil-image centre distance from the frame centre, per axis */
+    double field_stop_ld;     /* circular field stop diameter in lambda0/D on the sky (0 = none) */
     double valid_mod_ld;      /* modulation used only to define valid pixels (flat, wide) */
     double valid_threshold;   /* valid if summed-pupil flux >= threshold * its max */
 

@@ -24,6 +24,9 @@ struct pwfs_pyramid {
     float point_weight[64];     /* w_k / n_k / (N^4 n_pup) */
     float complex *mask_x;      /* [total_points][N]: separable pyramid factor along x per point */
     float complex *mask_y;      /* [total_points][N] */
+    float *u;                   /* [N] focal coordinate of each FFT bin, focal px */
+    float stop_r2[64];          /* squared field-stop radius per sub-band, focal px^2 (0 = none) */
+    float point_mx[512], point_my[512]; /* modulation offsets per point, focal px */
     rebin_row *rebin;           /* [det], the same along both axes */
     int rebin_lo, rebin_hi;     /* simulation rows/columns that reach the detector */
     fftwf_plan fwd, bwd;
@@ -72,6 +75,14 @@ pwfs_pyramid *pwfs_pyramid_new(const pwfs_params *p, const uint8_t *pupil_mask, 
         if (py->n_points[k] < 4 && r_ld > 0) py->n_points[k] = 4;
         py->total_points += py->n_points[k];
     }
+    if (py->total_points > 512) {
+        snprintf(err, errlen, "more than 512 modulation points (lower mod_radius_ld or n_lambda)");
+        pwfs_pyramid_free(py);
+        return NULL;
+    }
+    py->u = malloc((size_t)N * sizeof *py->u);
+    if (!py->u) goto oom;
+    for (int q = 0; q < N; q++) py->u[q] = (float)focal_u(q, N);
     py->mask_x = malloc((size_t)py->total_points * N * sizeof *py->mask_x);
     py->mask_y = malloc((size_t)py->total_points * N * sizeof *py->mask_y);
     if (!py->mask_x || !py->mask_y) goto oom;
@@ -80,9 +91,14 @@ pwfs_pyramid *pwfs_pyramid_new(const pwfs_params *p, const uint8_t *pupil_mask, 
     for (int k = 0, pt = 0; k < py->n_lambda; k++) {
         const double rho = mod_radius_ld * p->lambda0_nm / py->lambda_nm[k] * px_per_ld;
         py->point_weight[k] = (float)(1.0 / py->n_lambda / py->n_points[k] / (n4 * py->n_pup));
+        /* The stop is a fixed angle on the sky, like the modulation. */
+        const double stop_r = 0.5 * p->field_stop_ld * p->lambda0_nm / py->lambda_nm[k] * px_per_ld;
+        py->stop_r2[k] = p->field_stop_ld > 0 ? (float)(stop_r * stop_r) : 0.0f;
         for (int j = 0; j < py->n_points[k]; j++, pt++) {
             const double t = TWO_PI * j / py->n_points[k];
             const double mx = rho * cos(t), my = rho * sin(t);
+            py->point_mx[pt] = (float)mx;
+            py->point_my[pt] = (float)my;
             for (int q = 0; q < N; q++) {
                 const double u = focal_u(q, N);
                 py->mask_x[(size_t)pt * N + q] = (float complex)cexp(-I * TWO_PI * s * fabs(u + mx) / N);
@@ -143,6 +159,7 @@ void pwfs_pyramid_free(pwfs_pyramid *py)
     if (py->bwd) fftwf_destroy_plan(py->bwd);
     free(py->pupil_idx);
     free(py->ramp);
+    free(py->u);
     free(py->mask_x);
     free(py->mask_y);
     free(py->rebin);
@@ -200,13 +217,20 @@ void pwfs_pyramid_frame(const pwfs_pyramid *py, pwfs_pyramid_work *w, const doub
             /* Real arithmetic on interleaved pairs: C99 complex '*' checks for NaN/Inf on every
              * product (Annex G), which costs more than the FFT here. */
             const float *mxf = (const float *)mx;
+            const float r2 = py->stop_r2[k], pmx = py->point_mx[pt], pmy = py->point_my[pt];
             for (int y = 0; y < N; y++) {
                 const float cr = crealf(my[y]), ci = cimagf(my[y]);
                 const float *f = (const float *)(w->focal + (size_t)y * N);
                 float *o = (float *)(w->out + (size_t)y * N);
+                /* Field stop centred on the apex: the PSF sits at -m_j relative to the mask, so
+                 * in these coordinates the stop is the disc |u + m_j| <= r. */
+                const float dy = py->u[y] + pmy;
+                const float rx2 = r2 > 0 ? r2 - dy * dy : 1e30f;
                 for (int x = 0; x < N; x++) {
-                    const float mr = cr * mxf[2 * x] - ci * mxf[2 * x + 1];
-                    const float mi = cr * mxf[2 * x + 1] + ci * mxf[2 * x];
+                    const float dx = py->u[x] + pmx;
+                    const float pass = dx * dx <= rx2 ? 1.0f : 0.0f;
+                    const float mr = pass * (cr * mxf[2 * x] - ci * mxf[2 * x + 1]);
+                    const float mi = pass * (cr * mxf[2 * x + 1] + ci * mxf[2 * x]);
                     o[2 * x] = f[2 * x] * mr - f[2 * x + 1] * mi;
                     o[2 * x + 1] = f[2 * x] * mi + f[2 * x + 1] * mr;
                 }

@@ -22,6 +22,8 @@ static void small_params(pwfs_params *p)
     p->detector_px = 40;
     p->pupil_offset_det_px = 10;
     p->fft_px = 120;
+    /* The reduced grid holds +/-24 lambda/D of focal field: no stop unless a test sets one. */
+    p->field_stop_ld = 0;
 }
 
 typedef struct {
@@ -131,6 +133,40 @@ static void test_modulation_points_scale_with_wavelength(void **state)
     pwfs_pyramid_free(py);
 }
 
+static double frame_sum(const fixture *f)
+{
+    double total = 0;
+    for (int i = 0; i < 40 * 40; i++) total += f->frame[i];
+    return total;
+}
+
+static void test_field_stop_blocks_light_beyond_it(void **state)
+{
+    (void)state;
+    fixture *f = calloc(1, sizeof *f);
+    small_params(&f->p);
+    pwfs_pupil_mask(&f->p, f->mask);
+    /* A 12 lambda0/D tilt (12 waves of OPD across D at 750 nm): through a 16 lambda0/D stop (radius 8)
+     * it is blocked, without a stop it is transmitted. */
+    for (int r = 0; r < 48; r++)
+        for (int c = 0; c < 48; c++)
+            f->opd[r * 48 + c] = f->mask[r * 48 + c] ? 12 * 750.0 * (c - 23.5) / 48 : 0;
+    run(f, 1);
+    const double open = frame_sum(f);
+    f->p.field_stop_ld = 16;
+    run(f, 1);
+    const double stopped = frame_sum(f);
+    f->p.field_stop_ld = 40;
+    run(f, 1);
+    const double wide = frame_sum(f);
+    print_message("on-detector flux: no stop %.4f, 16 lambda/D stop %.4f, 40 lambda/D stop %.4f\n",
+                  open, stopped, wide);
+    assert_true(open > 0.95);
+    assert_true(stopped < 0.02);
+    assert_true(wide > 0.9);
+    free(f);
+}
+
 static void test_rejects_too_small_fft(void **state)
 {
     (void)state;
@@ -148,6 +184,7 @@ int main(void)
         cmocka_unit_test(test_tip_sign),
         cmocka_unit_test(test_monochromatic_equals_zero_bandwidth),
         cmocka_unit_test(test_modulation_points_scale_with_wavelength),
+        cmocka_unit_test(test_field_stop_blocks_light_beyond_it),
         cmocka_unit_test(test_rejects_too_small_fft),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
