@@ -59,15 +59,22 @@ def _params(meta):
 class Calibration:
     dir: str
     metadata: dict
-    sha256: str                  # declared by the simulator in metadata.json, else SHA-256 of that file
-    declared_sha256: bool        # True when the simulator wrote the hash itself
-    file_sha256: str             # SHA-256 of metadata.json's bytes
+    id: str                      # the simulator's calibration_id (FNV-1a of params + code version)
+    sha256: str                  # SHA-256 of metadata.json: the provenance hash of exported models
     reference_frame: np.ndarray  # (H, W) float32, noiseless flat-wavefront frame I0
     valid_pixels: np.ndarray     # (4, n_valid) int32, flat detector indices, rows I1..I4
 
     @property
     def frame_shape(self):
         return self.reference_frame.shape
+
+    @property
+    def identities(self):
+        """Every name this calibration goes by: its calibration_id, a sha256 it declares, and the
+        SHA-256 of its metadata.json."""
+        m = self.metadata
+        return {v for v in (self.id, m.get("sha256"), (m.get("calibration") or {}).get("sha256"),
+                            self.sha256) if v}
 
 
 def open_calibration(path):
@@ -76,8 +83,6 @@ def open_calibration(path):
     if not os.path.isfile(meta_path):
         raise FileNotFoundError(f"{path}: not a calibration directory (no metadata.json)")
     meta = _read_json(meta_path)
-    file_sha = sha256_file(meta_path)
-    declared = meta.get("sha256") or (meta.get("calibration") or {}).get("sha256")
     ref = np.load(os.path.join(path, "reference_frame.npy")).astype(np.float32)
     valid = np.load(os.path.join(path, "valid_pixels.npy"))
     if ref.ndim != 2:
@@ -86,25 +91,24 @@ def open_calibration(path):
         raise ValueError(f"{path}/valid_pixels.npy: expected [4,n_valid], got shape {valid.shape}")
     if valid.min() < 0 or valid.max() >= ref.size:
         raise ValueError(f"{path}/valid_pixels.npy: indices outside the {ref.shape} frame")
-    return Calibration(path, meta, declared or file_sha, bool(declared), file_sha, ref,
-                       valid.astype(np.int32))
+    return Calibration(path, meta, meta.get("calibration_id") or meta.get("sha256"),
+                       sha256_file(meta_path), ref, valid.astype(np.int32))
 
 
 def check_calibration(ds_meta, ds_dir, calib):
     """Refuses (CalibrationMismatch, one line) a dataset simulated with another calibration.
-    The dataset's metadata["calibration"]["sha256"] decides when the calibration's hash is known;
-    otherwise the parameters are compared (calibration["params"], else the dataset's own params less
-    DATASET_ONLY_PARAMS)."""
+    The dataset's metadata["calibration"] names its calibration by "id" (what pwfs-sim writes: the
+    calibration_id) or "sha256"; when it names one, that decides. Otherwise the parameters are
+    compared: calibration["params"] when recorded, else the dataset's own "params" less
+    DATASET_ONLY_PARAMS (the same list as pwfs-sim's dataset command)."""
     block = ds_meta.get("calibration") if isinstance(ds_meta.get("calibration"), dict) else {}
-    ds_sha = block.get("sha256")
-    if ds_sha:
-        if ds_sha in (calib.sha256, calib.file_sha256):
+    named = [v for v in (block.get("id"), block.get("sha256")) if v]
+    if named:
+        if set(named) & calib.identities:
             return
-        if calib.declared_sha256:
-            raise CalibrationMismatch(
-                f"dataset {ds_dir} was simulated with calibration {ds_sha[:12]}, but {calib.dir} is "
-                f"calibration {calib.sha256[:12]}: use the matching --calib or re-simulate the dataset")
-        # The calibration declares no hash of its own: fall through to the parameters.
+        raise CalibrationMismatch(
+            f"dataset {ds_dir} was simulated with calibration {named[0][:16]}, but {calib.dir} is "
+            f"calibration {(calib.id or calib.sha256)[:16]}: use the matching --calib or re-simulate")
     if isinstance(block.get("params"), dict):
         ds_params, skip = block["params"], frozenset()
     else:
@@ -113,8 +117,8 @@ def check_calibration(ds_meta, ds_dir, calib):
     shared = sorted((set(ds_params) & set(cal_params)) - skip)
     if not shared:
         raise CalibrationMismatch(
-            f"dataset {ds_dir}: metadata.json holds neither a calibration sha256 nor parameters "
-            f"shared with {calib.dir}/metadata.json, so the calibration cannot be checked")
+            f"dataset {ds_dir}: metadata.json names no calibration and shares no parameters with "
+            f"{calib.dir}/metadata.json, so the calibration cannot be checked")
     for k in shared:
         if ds_params[k] != cal_params[k]:
             raise CalibrationMismatch(

@@ -81,7 +81,8 @@ def export_model(ckpt_path, out_dir, name=None, onnx=True):
         "provenance": {
             "dataset_metadata_sha256": pv["train"]["metadata_sha256"],
             "validation_metadata_sha256": pv["val"]["metadata_sha256"],
-            "calibration_sha256": pv["calibration"]["sha256"],
+            "calibration_sha256": pv["calibration"]["sha256"],    # of its metadata.json
+            "calibration_id": pv["calibration"].get("id"),        # pwfs-sim's own name for it
             # Run control (threads, step limits) does not change the result, so it stays out: an
             # interrupted-and-resumed run exports the same bytes as an uninterrupted one.
             "train_config": {k: v for k, v in ck["config"].items() if k not in RUN_CONTROL},

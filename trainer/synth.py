@@ -15,7 +15,13 @@ import os
 
 import numpy as np
 
-from .data import sha256_file
+
+
+def fnv1a64(text):
+    h = 0xCBF29CE484222325
+    for b in text.encode():
+        h = ((h ^ b) * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
+    return f"{h:016x}"
 
 
 def pupil_images(detector_px, pupil_det_px, offset, obstruction=0.125):
@@ -55,10 +61,13 @@ def write_calibration(out, detector_px=36, pupil_det_px=12, offset=9, n_modes=20
         ph = rng.uniform(0, 2 * np.pi, 3)
         g = sum(np.cos(2 * np.pi * (f[j, 0] * xx[idx] + f[j, 1] * yy[idx]) + ph[j]) for j in range(3))
         d[idx, k] = 0.01 * i0.ravel()[idx] * g / 3
-    meta = {"kind": "calibration", "code_version": "trainer.synth",
-            "params": {"detector_px": detector_px, "pupil_det_px": pupil_det_px,
-                       "pupil_offset_det_px": offset, "n_modes": n_modes, "synth_seed": seed,
-                       **params}}
+    p = {"detector_px": detector_px, "pupil_det_px": pupil_det_px, "pupil_offset_det_px": offset,
+         "n_modes": n_modes, "synth_seed": seed, **params}
+    # As pwfs-sim: calibration_id = 64-bit FNV-1a of the parameters and the code version.
+    meta = {"kind": "pwfs-calibration", "format_version": 1,
+            "calibration_id": fnv1a64(json.dumps(p) + "trainer.synth"), "code_version": "trainer.synth",
+            "params": p, "n_modes": n_modes, "n_valid": int(valid.shape[1]),
+            "detector_shape": [detector_px, detector_px]}
     with open(os.path.join(out, "metadata.json"), "w") as f:
         json.dump(meta, f, indent=2)
     np.save(os.path.join(out, "reference_frame.npy"), i0.astype(np.float32))
@@ -98,10 +107,11 @@ def write_dataset(out, calib, n_frames, seed, magnitude=8.0, noiseless=False,
     np.save(os.path.join(out, "linear_slopes.npy"), (c * (1 - rss[:, None] / 1000) + noise).astype(np.float32))
     np.save(os.path.join(out, "pupil_flux_fraction.npy"), (i.sum((1, 2)) / i0.sum()).astype(np.float32))
     params = dict(cmeta["params"], fvalue=fvalue, rms_min_nm=rms_min_nm, rms_max_nm=rms_max_nm)
-    meta = {"kind": "dataset", "code_version": "trainer.synth", "seed": seed, "frames": n_frames,
-            "magnitude": None if noiseless else magnitude, "params": params,
-            "calibration": {"dir": os.path.abspath(calib),
-                            "sha256": sha256_file(os.path.join(calib, "metadata.json"))}}
+    meta = {"kind": "pwfs-dataset", "format_version": 1, "code_version": "trainer.synth",
+            "calibration": {"id": cmeta["calibration_id"], "path": os.path.abspath(calib)},
+            "params": params, "seed": seed, "noiseless": noiseless,
+            "magnitude": None if noiseless else magnitude, "n_frames": n_frames, "n_modes": m,
+            "has_frames_noiseless": noiseless}
     with open(os.path.join(out, "metadata.json"), "w") as f:
         json.dump(meta, f, indent=2)
     return out

@@ -68,13 +68,16 @@ class TrainConfig:
 
 RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min"}
 
-# "paper" is the dataclass defaults; "demo" must train within ~6 minutes on 2 cores (make demo has 20
-# in all), so it takes the quadrant layout, bf16, and smaller batches with a higher learning rate: a
-# few thousand frames at batch 256 would give too few steps for lr 8e-5. Not tuned on real data yet.
+# "paper" is the dataclass defaults (fp32, as the paper; add --bf16=true --channels_last=true for ~4x
+# on this CPU). "demo" must train within ~6 minutes on 2 cores (make demo has 20 in all): quadrant
+# layout, bf16 + channels-last (the fastest pair measured), and batches of 64 at a higher learning
+# rate, since a few thousand frames at batch 256 give too few steps for lr 8e-5. A first check on a
+# reduced real-simulator grid (2,000 frames, batch 64, lr 1e-3) beat the linear reconstructor above
+# ~78 nm; not yet tuned at the full grid.
 PRESETS = {
     "paper": {"ckpt_every_steps": 20},
-    "demo": {"layout": "quadrants", "batch_size": 64, "lr": 5e-4, "max_epochs": 15, "patience": 4,
-             "bf16": True, "time_limit_min": 8.0},
+    "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "max_epochs": 15, "patience": 4,
+             "bf16": True, "channels_last": True, "time_limit_min": 8.0},
 }
 
 
@@ -199,7 +202,8 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
             raise ValueError(f"{ds.dir}: {ds.coeffs.shape[1]} modes, n_modes = {cfg.n_modes}")
     n_train = len(tr) if cfg.max_train_frames <= 0 else min(cfg.max_train_frames, len(tr))
     provenance = {"train": tr.describe(), "val": va.describe(),
-                  "calibration": {"dir": os.path.abspath(calib.dir), "sha256": calib.sha256},
+                  "calibration": {"dir": os.path.abspath(calib.dir), "id": calib.id,
+                                  "sha256": calib.sha256},
                   "n_train_used": n_train, "code_version": git_describe(),
                   "torch_version": torch.__version__}
 

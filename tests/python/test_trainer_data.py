@@ -103,15 +103,17 @@ def test_open_dataset(dirs):
 def test_calibration_mismatch_refused(dirs):
     root, calib_dir, ds_dir = dirs
     other = synth.write_calibration(str(root / "calib_other"), n_modes=6, seed=1)
-    with pytest.raises(data.CalibrationMismatch) as e:
+    # pwfs-sim names the calibration in the dataset's metadata: {"calibration": {"id": ...}}.
+    with pytest.raises(data.CalibrationMismatch, match="simulated with calibration") as e:
         data.open_dataset(ds_dir, data.open_calibration(other))
-    assert "\n" not in str(e.value) and "synth_seed" in str(e.value)
-    # A calibration that declares its hash: the dataset's hash decides.
-    meta = json.load(open(os.path.join(other, "metadata.json")))
-    meta["sha256"] = "f" * 64
-    json.dump(meta, open(os.path.join(other, "metadata.json"), "w"))
-    with pytest.raises(data.CalibrationMismatch, match="simulated with calibration"):
-        data.open_dataset(ds_dir, data.open_calibration(other))
+    assert "\n" not in str(e.value)
+    meta = json.load(open(os.path.join(ds_dir, "metadata.json")))
+    calib = data.open_calibration(calib_dir)
+    assert meta["calibration"]["id"] == calib.id
+    # A dataset that names it by the SHA-256 of the calibration's metadata.json is accepted too.
+    data.check_calibration(dict(meta, calibration={"sha256": calib.sha256}), "ds", calib)
+    with pytest.raises(data.CalibrationMismatch):
+        data.check_calibration(dict(meta, calibration={"sha256": "0" * 64}), "ds", calib)
 
 
 def test_calibration_params_fallback(dirs):
@@ -121,6 +123,9 @@ def test_calibration_params_fallback(dirs):
     del meta["calibration"]                                        # only the params to go by
     meta["params"]["fvalue"] = 2.2                                 # a dataset-only parameter: fine
     data.check_calibration(meta, "ds", calib)
+    with pytest.raises(data.CalibrationMismatch, match="synth_seed = 0"):
+        data.check_calibration(meta, "ds", data.open_calibration(
+            synth.write_calibration(str(root / "calib_seed2"), n_modes=6, seed=2)))
     meta["params"]["pupil_det_px"] = 14
     with pytest.raises(data.CalibrationMismatch, match="pupil_det_px = 14"):
         data.check_calibration(meta, "ds", calib)

@@ -123,7 +123,7 @@ def test_refusals(dirs, tmp_path, capsys):
 
 def test_config_presets_and_overrides():
     assert load_config("paper").lr == 8e-5 and load_config("paper").batch_size == 256
-    d = load_config("demo", ["--lr=1e-3", "--bf16=false", "--max-epochs=3"])
-    assert d.layout == "quadrants" and d.lr == 1e-3 and d.bf16 is False and d.max_epochs == 3
+    d = load_config("demo", ["--lr=2e-3", "--bf16=false", "--max-epochs=3"])
+    assert d.layout == "quadrants" and d.lr == 2e-3 and d.bf16 is False and d.max_epochs == 3
     with pytest.raises(SystemExit):
         load_config("paper", ["--no_such=1"])
