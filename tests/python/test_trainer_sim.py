@@ -18,7 +18,8 @@ from trainer.train import TrainConfig, train  # noqa: E402
 SIM = Path(os.environ.get("PWFS_SIM", ROOT / "build" / "bin" / "pwfs-sim"))
 # 48 px pupil, 40 x 40 detector with 16 px pupil images, 100 KL modes: ~1 s to calibrate.
 GRID = ["--pupil-px", "48", "--fft-px", "120", "--detector-px", "40", "--pupil-det-px", "16",
-        "--pupil-offset-det-px", "10", "--n-modes", "100", "--dm-act-across", "16"]
+        "--pupil-offset-det-px", "10", "--n-modes", "100", "--dm-act-across", "16",
+        "--field-stop-ld", "36"]   # the default 103.4 lambda/D stop needs a larger pupil grid
 pytestmark = pytest.mark.skipif(not SIM.exists(), reason=f"{SIM} not built (make build/bin/pwfs-sim)")
 torch.set_num_threads(2)
 
