@@ -1,0 +1,111 @@
+"""The default build (`make`: build/bin/pwfs-reconstruct and the model linked into libpwfsrec) against
+the independent NumPy golden model, bit for bit, on every path and thread count; the CNN against a
+PyTorch float64 forward of the same manifest; the CLI's bad-input handling."""
+import json
+import os
+import shlex
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+
+from codegen.golden import Golden
+from codegen.golden_vectors import synthetic_frames
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+BUILD = os.path.join(ROOT, "build")
+CLI = os.path.join(BUILD, "bin", "pwfs-reconstruct")
+
+
+@pytest.fixture(scope="module")
+def default_build(tmp_path_factory):
+    args_file = os.path.join(BUILD, "generated", ".args")
+    if not (os.path.isfile(CLI) and os.path.isfile(args_file)):
+        pytest.fail("the default build is missing: run `make generate && make` first")
+    a = shlex.split(open(args_file).read())
+    opts = dict(zip(a[::2], a[1::2]))
+    d = tmp_path_factory.mktemp("cli")
+    g = Golden(opts["--model"], opts["--calib"], opts["--storage"], int(opts["--saturation-adu"]))
+    i0 = np.load(os.path.join(opts["--calib"], "reference_frame.npy"))
+    frames = synthetic_frames(i0, 3, 21, int(opts["--saturation-adu"]), g.calib["valid"])[:3]
+    np.save(d / "frames.npy", frames)
+    return {"dir": d, "golden": g, "frames": frames, "model": opts["--model"]}
+
+
+def run_cli(*args):
+    return subprocess.run([CLI, *map(str, args)], capture_output=True, text=True)
+
+
+@pytest.mark.parametrize("path", ["cnn", "slopes", "frame"])
+def test_cli_is_bit_exact_with_the_golden_model(default_build, path):
+    d, g = default_build["dir"], default_build["golden"]
+    want, st = getattr(g, path)(default_build["frames"])
+    assert all(s == "OK" for s in st)
+    for threads in ("1", "2"):
+        out = d / f"{path}_{threads}.npy"
+        r = run_cli("--frames", d / "frames.npy", "--out", out, "--path", path, "--threads", threads)
+        assert r.returncode == 0, r.stderr
+        got = np.load(out)
+        assert got.dtype == np.float32 and got.shape == want.shape
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32)), \
+            f"{np.sum(got != want)} of {got.size} modes differ ({path}, {threads} threads)"
+
+
+def torch_forward(model_dir, frames):
+    """PyTorch float64 forward straight from the manifest (x = I/sum(I)*scale - scale*I0/sum(I0))."""
+    m = json.load(open(os.path.join(model_dir, "manifest.json")))
+    ld = lambda n: torch.from_numpy(np.load(os.path.join(model_dir, n)).astype(np.float64))  # noqa: E731
+    i0 = ld(m["preprocess"]["reference_frame"])
+    s = m["preprocess"]["scale"]
+    f = torch.from_numpy(frames.astype(np.float64))
+    x = f * (s / f.sum(dim=(1, 2), keepdim=True)) - s * i0 / i0.sum()
+    n, hh, ww = x.shape
+    if m["input"]["layout"] == "full":
+        t = x[:, None]
+    else:
+        h, w = hh // 2, ww // 2
+        t = x.reshape(n, 2, h, 2, w).permute(0, 1, 3, 2, 4).reshape(n, 4, h, w)
+    for L in m["layers"]:
+        if L["type"] == "conv2d":
+            t = torch.nn.functional.conv2d(t, ld(L["weight"]), ld(L["bias"]) if L["bias"] else None,
+                                           padding=L["padding"])
+        elif L["type"] == "relu":
+            t = torch.relu(t)
+        elif L["type"] == "pupil_gather":
+            t = t.reshape(n, -1)[:, torch.from_numpy(np.load(os.path.join(model_dir, L["indices"])).astype(np.int64))]
+        elif L["type"] == "linear":
+            t = torch.nn.functional.linear(t.reshape(n, -1), ld(L["weight"]), ld(L["bias"]) if L["bias"] else None)
+    return t.numpy()
+
+
+def test_cnn_agrees_with_pytorch_float64(default_build):
+    d = default_build["dir"]
+    r = run_cli("--frames", d / "frames.npy", "--out", d / "cnn_t.npy", "--path", "cnn", "--threads", "2")
+    assert r.returncode == 0, r.stderr
+    got = np.load(d / "cnn_t.npy").astype(np.float64)
+    ref = torch_forward(default_build["model"], default_build["frames"])
+    rel = np.abs(got - ref).max() / np.abs(ref).max()
+    assert rel < 1e-5, rel
+    assert rel > 0              # float32 vs float64: exactly equal would mean the test compares nothing
+
+
+def test_cli_bad_input(default_build, tmp_path):
+    frames = default_build["frames"].copy()
+    frames[1, 5, 5] = 65535                       # saturated
+    frames[2] = 0                                 # no flux
+    np.save(tmp_path / "bad.npy", frames)
+    out = tmp_path / "m.npy"
+    r = run_cli("--frames", tmp_path / "bad.npy", "--out", out)
+    assert r.returncode == 2 and not out.exists()
+    assert r.stderr.strip() == f"pwfs-reconstruct: {tmp_path / 'bad.npy'}: frame 1: frame has a saturated pixel"
+    r = run_cli("--frames", tmp_path / "bad.npy", "--out", out, "--status-out", tmp_path / "st.npy")
+    assert r.returncode == 0, r.stderr
+    st, y = np.load(tmp_path / "st.npy"), np.load(out)
+    assert st.tolist() == [0, 10, 11]
+    assert np.all(np.isfinite(y[0])) and np.all(np.isnan(y[1:]))
+    np.save(tmp_path / "wrong.npy", np.zeros((2, 10, 10), np.uint16))
+    r = run_cli("--frames", tmp_path / "wrong.npy", "--out", out)
+    assert r.returncode == 2 and "expected uint16 or float32 [N, 140, 140]" in r.stderr
+    r = run_cli("--frames", tmp_path / "bad.npy", "--out", out, "--threads", "3")
+    assert r.returncode == 2 and "--threads must be 1 or 2" in r.stderr
