@@ -2,18 +2,21 @@
 # A reduced-grid run of every pwfs-sim command, for the sanitizer and valgrind tiers: the point is
 # that each command runs clean (no memory error, no leak, no undefined behaviour), not the numbers.
 set -euo pipefail
-sim=$1
+sim=$1  # may carry a wrapper, e.g. "valgrind -q ... pwfs-sim"
 dir=$2
 rm -rf "$dir" && mkdir -p "$dir"
+# Progress and any sanitizer/valgrind report go to a log, shown when a command fails.
+exec 3>&2 2>"$dir/stderr.log"
+trap 'status=$?; if [ $status -ne 0 ]; then cat "$dir/stderr.log" >&3; fi' EXIT
 small=(--pupil-px 48 --fft-px 120 --detector-px 40 --pupil-det-px 16 --pupil-offset-det-px 10
        --n-modes 30 --dm-act-across 10 --field-stop-ld 30)
-"$sim" calibrate --out "$dir/calib" "${small[@]}" --threads 2 2>/dev/null
-"$sim" dataset --calib "$dir/calib" --out "$dir/ds0" --frames 6 --magnitude 9 --seed 4 --shard 0/2 \
-  --save-noiseless --threads 2 2>/dev/null
-"$sim" dataset --calib "$dir/calib" --out "$dir/ds1" --frames 6 --magnitude 9 --seed 4 --shard 1/2 \
-  --save-noiseless --threads 2 2>/dev/null
-"$sim" merge --out "$dir/ds" "$dir/ds0" "$dir/ds1" 2>/dev/null
-"$sim" noise --from "$dir/ds" --out "$dir/dsn" --magnitude 10 --seed 5 --threads 1 2>/dev/null
+$sim calibrate --out "$dir/calib" "${small[@]}" --threads 2
+$sim dataset --calib "$dir/calib" --out "$dir/ds0" --frames 6 --magnitude 9 --seed 4 --shard 0/2 \
+  --save-noiseless --threads 2
+$sim dataset --calib "$dir/calib" --out "$dir/ds1" --frames 6 --magnitude 9 --seed 4 --shard 1/2 \
+  --save-noiseless --threads 2
+$sim merge --out "$dir/ds" "$dir/ds0" "$dir/ds1"
+$sim noise --from "$dir/ds" --out "$dir/dsn" --magnitude 10 --seed 5 --threads 1
 python3 - "$dir" <<'PY'
 import struct, sys
 # a 48 x 48 float64 .npy of a small ramp, written without NumPy (the system python may lack it)
@@ -24,9 +27,9 @@ with open(sys.argv[1] + "/opd.npy", "wb") as f:
     f.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(hdr)) + hdr.encode())
     f.write(struct.pack("<%dd" % (n * n), *[0.5 * (i % n) for i in range(n * n)]))
 PY
-"$sim" frame --calib "$dir/calib" --phase "$dir/opd.npy" --out "$dir/frame.npy" --magnitude 8 2>/dev/null
+$sim frame --calib "$dir/calib" --phase "$dir/opd.npy" --out "$dir/frame.npy" --magnitude 8
 # Bad input must fail cleanly (exit 2) under the sanitizers too.
-if "$sim" dataset --calib "$dir/nope" --out "$dir/bad" --frames 2 --magnitude 8 --seed 1 2>/dev/null; then
-  echo "sim_smoke: a missing calibration was accepted" >&2; exit 1
+if $sim dataset --calib "$dir/nope" --out "$dir/bad" --frames 2 --magnitude 8 --seed 1; then
+  echo "sim_smoke: a missing calibration was accepted" >&3; exit 1
 fi
-echo "sim_smoke: all commands ran clean ($sim)"
+echo "sim_smoke: all commands ran clean ($sim)" >&3

@@ -24,3 +24,9 @@ test-sanitize:
 	ASAN_OPTIONS=detect_leaks=1 tests/sim_smoke.sh $(BUILD)/asan/bin/pwfs-sim $(BUILD)/asan/smoke
 
 test: test-sanitize
+
+# Valgrind tier for the simulator: the same reduced-grid CLI run under memcheck (a few minutes, so
+# not part of `make test`).
+.PHONY: test-valgrind-sim
+test-valgrind-sim: $(SIM_BIN)
+	tests/sim_smoke.sh "valgrind -q --error-exitcode=99 --leak-check=full --errors-for-leak-kinds=definite $(abspath $(SIM_BIN))" $(BUILD)/valgrind-smoke
