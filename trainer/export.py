@@ -10,6 +10,7 @@ Also here: model_hash (the hash the code generator writes into generated C) and 
 forward of an exported model, the reference the tests and evaluate.py hold the other paths against.
 """
 import argparse
+import filecmp
 import hashlib
 import json
 import os
@@ -103,17 +104,34 @@ def export_model(ckpt_path, out_dir, name=None, onnx=True):
         f.write("\n")
     if onnx:
         write_onnx(tmp, os.path.join(tmp, "model.onnx"))
-    shutil.rmtree(out_dir, ignore_errors=True)
-    os.replace(tmp, out_dir)
+    if _same_files(tmp, out_dir):
+        shutil.rmtree(tmp)            # unchanged: keep the old files and their times (no regeneration)
+    else:
+        shutil.rmtree(out_dir, ignore_errors=True)
+        os.replace(tmp, out_dir)
     return manifest
 
 
-def referenced_files(manifest):
-    """The .npy files a manifest references, in manifest order (reference frame, then per layer)."""
-    files = [manifest["preprocess"]["reference_frame"]]
-    for layer in manifest["layers"]:
-        files += [v for k, v in layer.items() if k in ("weight", "bias", "indices") and v]
-    return files
+def _same_files(a, b):
+    if not os.path.isdir(b) or sorted(os.listdir(a)) != sorted(os.listdir(b)):
+        return False
+    names = os.listdir(a)
+    return filecmp.cmpfiles(a, b, names, shallow=False)[0] == names
+
+
+def referenced_files(obj, out=None):
+    """The .npy names a manifest references, in document order, each once: the model-hash order
+    (the same walk as codegen/manifest.py)."""
+    out = [] if out is None else out
+    if isinstance(obj, dict):
+        for v in obj.values():
+            referenced_files(v, out)
+    elif isinstance(obj, list):
+        for v in obj:
+            referenced_files(v, out)
+    elif isinstance(obj, str) and obj.endswith(".npy") and obj not in out:
+        out.append(obj)
+    return out
 
 
 def model_hash(model_dir):

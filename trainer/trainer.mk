@@ -1,55 +1,52 @@
-# trainer: datasets -> CNN training -> exported model (trainer/README.md). Nothing here is part of
-# `all`: training is minutes to hours. Every path is a variable, so `make demo` (or a user) can point
-# the rules at other data.
+# trainer: datasets -> CNN training -> exported model (trainer/README.md). Uses mk/data.mk's CALIB,
+# DEMO and sim_dataset; every path is a variable.
 #   make train-model [TRAIN_CONFIG=demo|paper|file.json] [TRAIN_ARGS="--bf16=true ..."]
 #   make export-model           -> $(MODEL_DIR)/manifest.json (+ model.onnx)
 #   make test-trainer           the trainer's tests only (~30 s)
 #   make trainer-speed          one training step of both CNNs, fp32 / bf16 / channels-last
-# The code generator's default model is $(TRAINER_DEFAULT_MODEL)/manifest.json: depending on it
-# builds the demo calibration, datasets, training run and export when they are absent.
 TRAIN_CONFIG ?= demo
-TRAINER_DATA ?= $(BUILD)/data
-TRAIN_CALIB ?= $(TRAINER_DATA)/calib
-TRAIN_DATA ?= $(TRAINER_DATA)/train-m8
-VAL_DATA ?= $(TRAINER_DATA)/val-m8
-# The demo's sizes: 3,000 + 300 frames simulate in ~3-5 minutes on 2 cores at the paper's grid.
+TRAIN_MAGNITUDE ?= 8
+TRAIN_FVALUE ?= 2.0
+# The demo's sizes: 3,000 + 300 frames, a few minutes of simulation on 2 cores.
 TRAIN_FRAMES ?= 3000
 VAL_FRAMES ?= 300
-TRAIN_MAGNITUDE ?= 8
+TRAIN_DATA ?= $(DEMO)/train_m$(TRAIN_MAGNITUDE)_p$(TRAIN_FVALUE)
+VAL_DATA ?= $(DEMO)/val_m$(TRAIN_MAGNITUDE)_p$(TRAIN_FVALUE)
 TRAIN_RUN ?= $(BUILD)/runs/$(TRAIN_CONFIG)
 MODEL_DIR ?= $(BUILD)/model/$(TRAIN_CONFIG)
 TRAIN_ARGS ?=
+
+# The code generator's default model: the demo export once it exists (`make demo` or
+# `make export-model`), else codegen's seeded random model. Not built on demand: a plain `make` or
+# `make test` must not start a 20-minute simulate-and-train chain on a fresh checkout.
 TRAINER_DEFAULT_MODEL := $(BUILD)/model/demo
-TRAINER_PY := $(wildcard trainer/*.py)
+DEFAULT_MODEL := $(if $(wildcard $(TRAINER_DEFAULT_MODEL)/manifest.json),$(TRAINER_DEFAULT_MODEL),$(DEFAULT_MODEL))
 
-.PHONY: train-model export-model test-trainer trainer-speed
+.PHONY: trainer-data train-model export-model demo-train test-trainer trainer-speed
 
-# Order-only prerequisites: the simulator binary changes with every commit (its code version), and
-# calibration + datasets + training must not be redone for that. Remove a directory to redo it.
-$(TRAIN_CALIB)/metadata.json: | $(SIM_BIN)
-	@mkdir -p $(dir $(TRAIN_CALIB))
-	$(SIM_BIN) calibrate --out $(TRAIN_CALIB)
+# pwfs-sim decides whether an existing dataset is current (mk/data.mk), so this always asks it.
+# Seeds: 1 train, 2 validation (demo-sim's test set uses 3).
+trainer-data: calibrate
+	@mkdir -p $(dir $(TRAIN_DATA)) $(dir $(VAL_DATA))
+	$(call sim_dataset,$(TRAIN_DATA),$(TRAIN_FRAMES),$(TRAIN_MAGNITUDE),$(TRAIN_FVALUE),1)
+	$(call sim_dataset,$(VAL_DATA),$(VAL_FRAMES),$(TRAIN_MAGNITUDE),$(TRAIN_FVALUE),2)
 
-$(TRAIN_DATA)/metadata.json: | $(TRAIN_CALIB)/metadata.json
-	@mkdir -p $(dir $(TRAIN_DATA))
-	$(SIM_BIN) dataset --calib $(TRAIN_CALIB) --out $(TRAIN_DATA) --frames $(TRAIN_FRAMES) \
-	  --magnitude $(TRAIN_MAGNITUDE) --seed 1
-
-$(VAL_DATA)/metadata.json: | $(TRAIN_CALIB)/metadata.json
-	@mkdir -p $(dir $(VAL_DATA))
-	$(SIM_BIN) dataset --calib $(TRAIN_CALIB) --out $(VAL_DATA) --frames $(VAL_FRAMES) \
-	  --magnitude $(TRAIN_MAGNITUDE) --seed 2
-
-# Training resumes from $(TRAIN_RUN)/ckpt.pt when run again, so an interrupted make just continues
-# (and refuses, naming the cause, when the data or config changed: then remove $(TRAIN_RUN)).
-train-model $(TRAIN_RUN)/best.pt: | $(TRAIN_DATA)/metadata.json $(VAL_DATA)/metadata.json $(VENV_STAMP)
+# Resumes from $(TRAIN_RUN)/ckpt.pt, or says it is done; refuses, naming the cause, when the data or
+# the config changed (then remove $(TRAIN_RUN)).
+train-model: trainer-data | $(VENV_STAMP)
 	$(PY) -m trainer.train --config $(TRAIN_CONFIG) --train $(TRAIN_DATA) --val $(VAL_DATA) \
-	  --calib $(TRAIN_CALIB) --out $(TRAIN_RUN) $(TRAIN_ARGS)
+	  --calib $(CALIB) --out $(TRAIN_RUN) $(TRAIN_ARGS)
 
-$(MODEL_DIR)/manifest.json: $(TRAIN_RUN)/best.pt $(TRAINER_PY) | $(VENV_STAMP)
+# Deterministic, and an unchanged export leaves the files untouched, so codegen does not regenerate.
+export-model: train-model
 	$(PY) -m trainer.export --ckpt $(TRAIN_RUN)/best.pt --out $(MODEL_DIR)
 
-export-model: $(MODEL_DIR)/manifest.json
+# The trainer's part of `make demo`: train and export, then generate and build the C library from
+# that model. (Golden check and evaluation to follow.)
+demo: demo-train
+demo-train: export-model
+	$(MAKE) --no-print-directory generate all MODEL=$(MODEL_DIR) CALIB=$(CALIB)
+	@echo "demo: model $(MODEL_DIR), run log $(TRAIN_RUN)/log.json"
 
 test-trainer: | $(VENV_STAMP)
 	$(PY) -m pytest -q tests/python/test_trainer*.py $(PYTEST_ARGS)

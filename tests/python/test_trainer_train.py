@@ -84,6 +84,10 @@ def test_export_roundtrip(dirs, tmp_path, layout, bn):
     names = sorted(os.listdir(tmp_path / "m1"))
     assert names == sorted(os.listdir(tmp_path / "m2")) and "model.onnx" in names
     assert filecmp.cmpfiles(tmp_path / "m1", tmp_path / "m2", names, shallow=False)[0] == names
+    # Exporting the same model again leaves the files (and their times) alone: no needless regeneration.
+    t0 = os.stat(tmp_path / "m1" / "manifest.json").st_mtime_ns
+    export.export_model(ckpt, str(tmp_path / "m1"))
+    assert os.stat(tmp_path / "m1" / "manifest.json").st_mtime_ns == t0
     # The manifest follows docs/model-format.md; BN is folded away.
     assert man["format"] == "pwfs-model" and man["version"] == 1 and man["n_modes"] == 8
     assert man["input"] == {"layout": layout, "channels": 1 if layout == "full" else 4,
