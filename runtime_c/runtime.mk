@@ -113,3 +113,25 @@ EXTRA_C_TESTS += $(BUILD)/tests/golden_default
 endif
 .PHONY: golden
 golden: $(EXTRA_C_TESTS)
+
+# ---- The example, against the installed library -------------------------------------------------
+.PHONY: example
+example: $(BUILD)/example/rtc_loop
+$(BUILD)/example/rtc_loop: examples/rtc_loop.c $(RT_LIB) $(RT_PC)
+	$(MAKE) --no-print-directory install PREFIX=$(abspath $(BUILD)/example/prefix) > /dev/null
+	$(CC) $(CSTD) $(WARN) -O2 $< $$(PKG_CONFIG_PATH=$(abspath $(BUILD)/example/prefix)/lib/pkgconfig pkg-config --cflags --libs --static pwfsrec) -o $@
+	$@
+
+# ---- Runtime sanitizer and valgrind tiers (make test-runtime-sanitize; part of make test) ---------
+# ASan + UBSan already cover the golden sets through tests/tests.mk's test-sanitize tier (it rebuilds
+# EXTRA_C_TESTS with the sanitizers). Here: the worker and barrier under TSan (clang), and valgrind's
+# memcheck on the small set (both kernel variants, 1 and 2 threads).
+TSAN_BUILD := $(BUILD)/tsan
+.PHONY: test-runtime-sanitize test-tsan test-valgrind
+test-runtime-sanitize: test-tsan test-valgrind
+test-tsan:
+	$(MAKE) --no-print-directory BUILD=$(TSAN_BUILD) CC=clang EXTRA_CFLAGS="-fsanitize=thread -fno-omit-frame-pointer" $(TSAN_BUILD)/golden/small/pwfs-golden $(TSAN_BUILD)/golden/small/vectors/build_hash.txt
+	TSAN_OPTIONS="halt_on_error=1 second_deadlock_stack=1" $(TSAN_BUILD)/golden/small/pwfs-golden --dir $(TSAN_BUILD)/golden/small/vectors --latency-frames 300
+test-valgrind: $(GOLDEN_ROOT)/small/pwfs-golden $(GOLDEN_ROOT)/small/vectors/build_hash.txt
+	valgrind -q --error-exitcode=3 --leak-check=full --errors-for-leak-kinds=definite $(GOLDEN_ROOT)/small/pwfs-golden --dir $(GOLDEN_ROOT)/small/vectors --latency-frames 50
+test: test-runtime-sanitize example

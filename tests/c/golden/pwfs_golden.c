@@ -200,7 +200,8 @@ static void test_bad_arguments(void **s)
 #if defined(__x86_64__)
     const unsigned csr = _mm_getcsr();
     _mm_setcsr(csr | 0x8000u);      /* flush-to-zero on this thread */
-    assert_int_equal(pwfsrec_reconstruct(ctx, MODEL, PWFSREC_PATH_CNN, fr.data, out), PWFSREC_E_FPENV);
+    if (_mm_getcsr() & 0x8000u)      /* valgrind does not model MXCSR: there the bit never sets */
+        assert_int_equal(pwfsrec_reconstruct(ctx, MODEL, PWFSREC_PATH_CNN, fr.data, out), PWFSREC_E_FPENV);
     _mm_setcsr(csr);
 #endif
     for (int k = 0; k < n_modes; k++) assert_true(out[k] == SENTINEL);
