@@ -313,13 +313,17 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
+                lv = loss.detach()
+                if world > 1:                                   # the global batch's loss, for the log
+                    torch.distributed.all_reduce(lv)
+                lv = float(lv) / world
                 st["step_in_epoch"] += 1
                 st["global_step"] += 1
-                st["epoch_loss_sum"] += float(loss.detach()) / world
+                st["epoch_loss_sum"] += lv
                 if bar is not None:
                     bar.update(1)
                     last = st["curves"][-1] if st["curves"] else None
-                    bar.set_postfix(loss=f"{float(loss.detach()) / world:.4g}",
+                    bar.set_postfix(loss=f"{lv:.4g}",
                                     val_rss_nm=f"{last['val_rss_nm']:.2f}" if last else "-")
                 if cfg.ckpt_every_steps and st["global_step"] % cfg.ckpt_every_steps == 0:
                     save_ckpt()
