@@ -12,6 +12,7 @@ read one batch at a time.
 """
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass
 
@@ -189,16 +190,30 @@ def open_dataset(path, calib, frames="auto"):
 # Preprocessing: frame -> reduced intensity -> scaling -> layout
 
 def reference_term(reference_frame, scale):
-    """ref = float32(scale * I0 / sum(I0)), computed in float64 (docs/model-format.md)."""
-    i0 = np.asarray(reference_frame, dtype=np.float64)
-    return (scale * i0 / i0.sum()).astype(np.float32)
+    """ref = float32((scale * I0) / fsum(I0)) in float64 (docs/arithmetic.md section 2)."""
+    i0 = np.asarray(reference_frame, dtype=np.float32).astype(np.float64)
+    return ((scale * i0) / math.fsum(i0.ravel())).astype(np.float32)
+
+
+def fmaf(a, b, c):
+    """C's fmaf for float32 arrays (broadcast): exact float64 product, TwoSum, round to odd, then
+    one rounding to float32 (docs/arithmetic.md section 1); float32(a*b + c) in float64 would round
+    twice and differ on near-midpoint cases."""
+    p = np.asarray(a, np.float32).astype(np.float64) * np.asarray(b, np.float32).astype(np.float64)
+    c = np.asarray(c, np.float32).astype(np.float64)
+    s = p + c
+    bb = s - p
+    e = (p - (s - bb)) + (c - bb)                       # exact error of s
+    bits = np.ascontiguousarray(s).view(np.int64)
+    fix = (e != 0) & ((bits & 1) == 0)                  # inexact with an even last bit: make it odd
+    bits = np.where(fix, bits + np.where(np.signbit(e) == np.signbit(s), 1, -1), bits)
+    return bits.view(np.float64).astype(np.float32)
 
 
 def reduced_intensity(frames, ref, scale):
-    """x = I * (scale / sum(I)) - ref, float32; frames (N, H, W) uint16 or float, ref (H, W).
-    As the C runtime: the integer sum is exact, s = float32(scale) / float32(total) in float32, then
-    one rounding of I*s - ref. The product of a uint16 and a float32 is exact in float64, so this is
-    fmaf(I, s, -ref) up to a rare double rounding (one ulp)."""
+    """x = fmaf(I, s, -ref) with s = float32(scale) / float32(sum(I)), float32; frames (N, H, W)
+    uint16 or float, ref (H, W). For uint16 frames this is the C runtime's preprocessing bit for bit
+    (docs/arithmetic.md section 3): the integer sum is exact. Float frames are summed in float64."""
     frames = np.asarray(frames)
     if np.issubdtype(frames.dtype, np.integer):
         total = frames.sum(axis=(1, 2), dtype=np.int64)
@@ -207,8 +222,7 @@ def reduced_intensity(frames, ref, scale):
     if np.any(total <= 0):
         raise ValueError(f"frame {int(np.argmax(total <= 0))} has no flux (sum <= 0)")
     s = np.float32(scale) / total.astype(np.float32)                         # (N,) float32
-    x = frames.astype(np.float64) * s.astype(np.float64)[:, None, None] - ref.astype(np.float64)
-    return x.astype(np.float32)                                              # (N, H, W)
+    return fmaf(frames.astype(np.float32), s[:, None, None], -ref)           # (N, H, W)
 
 
 def to_layout(x, layout):

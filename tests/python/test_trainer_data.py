@@ -1,5 +1,6 @@
 """trainer/data.py: datasets in the simulator's format, calibration checks, preprocessing, layouts, masks."""
 import json
+import math
 import os
 import sys
 
@@ -42,9 +43,35 @@ def test_reduced_intensity_float32_scale():
     x = data.reduced_intensity(fr, ref, 1000.0)
     s = (np.float32(1000) / fr.sum((1, 2)).astype(np.float32)).astype(np.float64)
     exact = fr * s[:, None, None] - ref
-    assert np.all(np.abs(x - exact) <= np.spacing(np.abs(exact).astype(np.float32)))
+    assert np.all(np.abs(x - exact) <= 0.5 * np.spacing(np.abs(exact).astype(np.float32)))
     with pytest.raises(ValueError, match="no flux"):
         data.reduced_intensity(np.zeros((1, 2, 2), np.uint16), ref[:2, :2], 1000.0)
+
+
+def test_fmaf_single_rounding():
+    # a*b = 1.5 + 2^-23 + 2^-24 exactly: the midpoint between L = 1.5 + 2^-23 (odd last bit) and
+    # 1.5 + 2^-22. c = -2^-60 puts the exact sum just below it, so fmaf gives L. Through float64 the
+    # sum rounds onto the midpoint first, then ties-to-even goes up: one ulp wrong.
+    a, b, c = np.float32(1.5), np.float32(1 + 2.0 ** -23), np.float32(-(2.0 ** -60))
+    assert data.fmaf(np.array([a]), np.array([b]), np.array([c]))[0] == np.float32(1.5 + 2.0 ** -23)
+    assert np.float32(np.float64(a) * np.float64(b) + np.float64(c)) == np.float32(1.5 + 2.0 ** -22)
+
+
+def test_preprocessing_matches_codegen_golden(dirs):
+    # The trainer's input is the C runtime's input, bit for bit (codegen's golden model holds the contract).
+    golden = pytest.importorskip("codegen.golden")
+    _, calib_dir, ds_dir = dirs
+    calib = data.open_calibration(calib_dir)
+    frames = np.asarray(data.open_dataset(ds_dir, calib).frames[:])
+    g = golden.Golden.__new__(golden.Golden)
+    g.saturation_adu = 65535
+    ref = data.reference_term(calib.reference_frame, 1000.0)
+    i0 = calib.reference_frame.astype(np.float64)
+    np.testing.assert_array_equal(ref, ((1000.0 * i0) / math.fsum(i0.ravel())).astype(np.float32))
+    want, status = g.preprocess(frames, 1000.0, ref)
+    got = data.reduced_intensity(frames, ref, 1000.0).reshape(len(frames), -1)
+    assert (status == golden.OK).all()
+    assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
 
 
 def test_frame_and_pixel_scaling(dirs):
