@@ -316,11 +316,12 @@ class Preprocess:
                    s["pixel_mean"], s["pixel_std"])
 
 
-def load_batch(ds, idx, pre, n_modes):
-    """x (B, C, h, w) float32, y (B, n_modes) float32 nm, rms (B,) float32 nm for frame indices idx.
-    Indices are read in increasing order: memory-mapped reads then walk the file forward."""
+def load_batch(ds, idx, pre, n_modes, cache=None):
+    """x (B, C, h, w) float32, y (B, n_modes) float32 nm, rms (B,) float32 nm for frame indices idx,
+    x from cache (pre applied to every frame beforehand) when given. Indices are read in increasing
+    order: memory-mapped reads then walk the file forward."""
     idx = np.sort(np.asarray(idx))
-    x = pre(ds.frames[idx])
+    x = cache[idx] if cache is not None else pre(ds.frames[idx])
     y = np.array(ds.coeffs[idx, :n_modes], dtype=np.float32)    # a copy: torch wants writable
     rms = np.array(ds.rms_nm[idx], dtype=np.float32)
     return x, y, rms

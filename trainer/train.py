@@ -44,6 +44,8 @@ class TrainConfig:
     scaling: str = "fixed"        # "fixed" x scale (paper; the only one the model format exports), "frame", "pixel"
     scale: float = 1000.0         # the paper's fixed input scale
     max_train_frames: int = 0     # use only the first N training frames (0: all), for quick runs
+    cache_inputs: bool = True     # preprocess the training set once into RAM (1.3 GB at the paper's
+                                  # 17,100 frames): per batch it costs ~0.45 s per 256 frames on 2 cores
     # Optimisation (paper: AdamW, lr 8e-5, weight decay 1e-5, batch 256, MSE, early stopping).
     lr: float = 8e-5
     weight_decay: float = 1e-5    # decoupled, as AdamW in Keras and PyTorch: p -= lr * wd * p
@@ -59,14 +61,14 @@ class TrainConfig:
     bf16: bool = False            # bf16 autocast: ~1.8x faster on this CPU (AMX), a little less exact
     channels_last: bool = False   # NHWC activations: ~2x faster in fp32 on this CPU
     eval_batch_size: int = 256
-    # Run control: may differ between an interrupted run and its resumption.
+    # Run control: may differ between an interrupted run and its resumption (with cache_inputs above).
     threads: int = 2              # torch CPU threads (the dev machines have 2 shared cores)
     ckpt_every_steps: int = 0     # also save mid-epoch every N steps (0: at epoch ends only)
     max_steps: int = 0            # stop (resumable) after this many steps in total; 0: no limit
     time_limit_min: float = 0.0   # stop (resumable) at the first epoch end after this; 0: no limit
 
 
-RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min"}
+RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "cache_inputs"}
 
 # "paper" is the dataclass defaults (fp32, as the paper; add --bf16=true --channels_last=true for ~4x
 # on this CPU). "demo" must train within ~6 minutes on 2 cores (make demo has 20 in all): quadrant
@@ -266,6 +268,9 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         net = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
     amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
     x_val = pre(va.frames[:])                                        # (Nv, C, h, w) float32, in RAM
+    x_train = None
+    if cfg.cache_inputs:                                             # (N, C, h, w) float32, in RAM
+        x_train = np.concatenate([pre(tr.frames[i:i + 512]) for i in range(0, n_train, 512)])
     y_val = np.array(va.coeffs[:, :cfg.n_modes], dtype=np.float32)  # (Nv, n_modes)
 
     def snapshot():
@@ -301,7 +306,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
                     save_ckpt()
                     return st
                 b = batches[st["step_in_epoch"]]
-                x, y, rms = data.load_batch(tr, b[rank::world], pre, cfg.n_modes)
+                x, y, rms = data.load_batch(tr, b[rank::world], pre, cfg.n_modes, x_train)
                 x, y, rms = (torch.from_numpy(a).to(device) for a in (x, y, rms))
                 if cfg.channels_last:
                     x = x.contiguous(memory_format=torch.channels_last)

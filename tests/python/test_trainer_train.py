@@ -51,7 +51,7 @@ def test_training_reduces_loss(dirs, tmp_path):
 
 def test_resume_gives_identical_weights(dirs, tmp_path):
     kw = dict(max_epochs=2, batchnorm=True)                      # BN: its buffers must resume too
-    a = run(dirs, tmp_path / "a", **kw)
+    a = run(dirs, tmp_path / "a", cache_inputs=False, **kw)      # the cache changes nothing either
     b = run(dirs, tmp_path / "b", max_steps=11, **kw)            # interrupted mid-epoch 1
     assert b["status"] == "stopped" and b["global_step"] == 11 and b["step_in_epoch"] == 3
     b = run(dirs, tmp_path / "b", **kw)                          # resumed
