@@ -253,6 +253,8 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
     if st["status"] == "done":
         if main:
             print(f"train: {out_dir} is already done (best epoch {st['best_epoch']})", file=sys.stderr)
+        if world > 1:
+            torch.distributed.destroy_process_group()
         return st
 
     st["status"], st["stop_reason"] = "running", None

@@ -73,10 +73,13 @@ def test_resume_gives_identical_weights(dirs, tmp_path):
         run(dirs, tmp_path / "b", max_epochs=3, batchnorm=True)
 
 
-@pytest.mark.parametrize("layout,bn", [("full", False), ("quadrants", True)])
-def test_export_roundtrip(dirs, tmp_path, layout, bn):
+@pytest.mark.parametrize("layout,bn,fast", [("full", False, False), ("quadrants", True, True)])
+def test_export_roundtrip(dirs, tmp_path, layout, bn, fast):
     import onnxruntime as ort
-    run(dirs, tmp_path / "run", max_epochs=1, layout=layout, batchnorm=bn)
+    # fast: trained with bf16 autocast and channels-last; the export is the fp32 weights either way.
+    st = run(dirs, tmp_path / "run", max_epochs=1, layout=layout, batchnorm=bn, bf16=fast,
+             channels_last=fast)
+    assert np.isfinite(st["curves"][0]["val_mse"])
     ckpt = str(tmp_path / "run" / "best.pt")
     man = export.export_model(ckpt, str(tmp_path / "m1"))
     export.export_model(ckpt, str(tmp_path / "m2"))
