@@ -135,3 +135,14 @@ test-tsan:
 test-valgrind: $(GOLDEN_ROOT)/small/pwfs-golden $(GOLDEN_ROOT)/small/vectors/build_hash.txt
 	valgrind -q --error-exitcode=3 --leak-check=full --errors-for-leak-kinds=definite $(GOLDEN_ROOT)/small/pwfs-golden --dir $(GOLDEN_ROOT)/small/vectors --latency-frames 50
 test: test-runtime-sanitize example
+
+# ---- Fuzz target on the frame-input path (libFuzzer, clang), short run in make test --------------
+FUZZ_BUILD := $(BUILD)/fuzz
+FUZZ_SECONDS ?= 15
+.PHONY: test-fuzz
+test-fuzz:
+	$(MAKE) --no-print-directory BUILD=$(FUZZ_BUILD) CC=clang EXTRA_CFLAGS="-fsanitize=fuzzer-no-link,address,undefined -fno-sanitize-recover=all" $(FUZZ_BUILD)/lib/libpwfsrec_core.a $(FUZZ_BUILD)/golden/small/obj/model.o $(FUZZ_BUILD)/golden/small/obj/weights.o
+	clang $(CSTD) $(WARN) -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -Iruntime_c/include -DPWFS_MODEL=g_small_model tests/c/golden/fuzz_frame.c $(FUZZ_BUILD)/golden/small/obj/model.o $(FUZZ_BUILD)/golden/small/obj/weights.o $(FUZZ_BUILD)/lib/libpwfsrec_core.a -lm -pthread -o $(FUZZ_BUILD)/fuzz_frame
+	@mkdir -p $(FUZZ_BUILD)/corpus
+	set -o pipefail; $(FUZZ_BUILD)/fuzz_frame -max_total_time=$(FUZZ_SECONDS) -max_len=16384 -print_final_stats=1 $(FUZZ_BUILD)/corpus 2>&1 | tail -4
+test: test-fuzz

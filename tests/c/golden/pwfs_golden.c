@@ -274,9 +274,9 @@ static void test_latency(void **s)
             }
             qsort(t, (size_t)g_latency_frames, sizeof *t, cmp_double);
             const long n = g_latency_frames;
-            print_message("  latency %-6s threads=%d kernels=%s: p50 %.1f us  p99 %.1f us  p99.9 %.1f us  max %.1f us "
+            print_message("  latency %-6s threads=%d kernels=%s: min %.1f us  p50 %.1f us  p99 %.1f us  p99.9 %.1f us  max %.1f us "
                           "(%ld frames)\n", PATH_NAMES[p], threads, pwfsrec_cpu_has_avx512() ? "avx512" : "ref",
-                          t[n / 2], t[(long)(n * 0.99)], t[(long)(n * 0.999)], t[n - 1], n);
+                          t[0], t[n / 2], t[(long)(n * 0.99)], t[(long)(n * 0.999)], t[n - 1], n);
             free_ctx(ctx);
         }
     }
