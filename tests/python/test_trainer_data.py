@@ -156,3 +156,18 @@ def test_calibration_params_fallback(dirs):
     meta["params"]["pupil_det_px"] = 14
     with pytest.raises(data.CalibrationMismatch, match="pupil_det_px = 14"):
         data.check_calibration(meta, "ds", calib)
+
+
+def test_noiseless_dataset(dirs):
+    root, calib_dir, _ = dirs
+    calib = data.open_calibration(calib_dir)
+    nl = synth.write_dataset(str(root / "nl"), calib_dir, n_frames=5, seed=4, noiseless=True)
+    ds = data.open_dataset(nl, calib)                       # auto: no frames.npy, so the float frames
+    assert ds.frames_kind == "noiseless" and ds.frames.dtype == np.float32
+    with pytest.raises(FileNotFoundError, match="frames.npy"):
+        data.open_dataset(nl, calib, frames="noisy")
+    x = data.Preprocess(calib.reference_frame, "full")(ds.frames[:])
+    # Float frames sum in float64; the result is still I*s - ref rounded once.
+    s = (np.float32(1000) / ds.frames[:].sum((1, 2), dtype=np.float64).astype(np.float32)).astype(np.float64)
+    exact = ds.frames[:].astype(np.float64) * s[:, None, None] - data.reference_term(calib.reference_frame, 1000.0)
+    assert np.all(np.abs(x[:, 0] - exact) <= 0.5 * np.spacing(np.abs(exact).astype(np.float32)))
