@@ -53,17 +53,6 @@ static void im_item(void *ctx, int t, int mode)
         j->D_frame[(size_t)i * j->n_modes + mode] = (float)((fp[i] / tp - fm[i] / tm) / (2 * a));
 }
 
-static int save(const char *dir, const char *name, npy_dtype t, int ndim, const size_t *shape,
-                const void *data, char *err, size_t errlen)
-{
-    char path[4400];
-    if (pwfs_path(path, sizeof path, dir, name)) {
-        snprintf(err, errlen, "path too long: %.300s", dir);
-        return -1;
-    }
-    return npy_write(path, t, ndim, shape, data, err, errlen);
-}
-
 static int up_to_date(const char *dir, const char *id)
 {
     static const char *FILES[] = {"pupil.npy", "kl_modes.npy", "kl_variances.npy",
@@ -274,19 +263,19 @@ int pwfs_cmd_calibrate(int argc, char **argv)
         const size_t s_ds[2] = {(size_t)ns, (size_t)nm}, s_rs[2] = {(size_t)nm, (size_t)ns};
         const size_t s_df[2] = {(size_t)npix, (size_t)nm}, s_rf[2] = {(size_t)nm, (size_t)npix};
         const size_t s_ks[1] = {(size_t)ks}, s_kf[1] = {(size_t)kf};
-        if (save(od.tmp, "pupil.npy", NPY_U8, 2, s_pp, pupil, err, sizeof err) ||
-            save(od.tmp, "kl_modes.npy", NPY_F32, 3, s_modes, modes_full, err, sizeof err) ||
-            save(od.tmp, "kl_variances.npy", NPY_F64, 1, s_nm, variances, err, sizeof err) ||
-            save(od.tmp, "reference_frame.npy", NPY_F32, 2, s_hh, ref, err, sizeof err) ||
-            save(od.tmp, "pupil_footprint.npy", NPY_U8, 2, s_hh, footprint, err, sizeof err) ||
-            save(od.tmp, "valid_pixels.npy", NPY_I32, 2, s_valid, valid, err, sizeof err) ||
-            save(od.tmp, "reference_slopes.npy", NPY_F32, 1, s_ns, ref_slopes, err, sizeof err) ||
-            save(od.tmp, "interaction_slopes.npy", NPY_F32, 2, s_ds, D_s, err, sizeof err) ||
-            save(od.tmp, "reconstructor_slopes.npy", NPY_F32, 2, s_rs, R_s, err, sizeof err) ||
-            save(od.tmp, "interaction_frame.npy", NPY_F32, 2, s_df, D_f, err, sizeof err) ||
-            save(od.tmp, "reconstructor_frame.npy", NPY_F32, 2, s_rf, R_f, err, sizeof err) ||
-            save(od.tmp, "svd_slopes.npy", NPY_F64, 1, s_ks, sv_s, err, sizeof err) ||
-            save(od.tmp, "svd_frame.npy", NPY_F64, 1, s_kf, sv_f, err, sizeof err))
+        if (npy_write_in(od.tmp, "pupil.npy", NPY_U8, 2, s_pp, pupil, err, sizeof err) ||
+            npy_write_in(od.tmp, "kl_modes.npy", NPY_F32, 3, s_modes, modes_full, err, sizeof err) ||
+            npy_write_in(od.tmp, "kl_variances.npy", NPY_F64, 1, s_nm, variances, err, sizeof err) ||
+            npy_write_in(od.tmp, "reference_frame.npy", NPY_F32, 2, s_hh, ref, err, sizeof err) ||
+            npy_write_in(od.tmp, "pupil_footprint.npy", NPY_U8, 2, s_hh, footprint, err, sizeof err) ||
+            npy_write_in(od.tmp, "valid_pixels.npy", NPY_I32, 2, s_valid, valid, err, sizeof err) ||
+            npy_write_in(od.tmp, "reference_slopes.npy", NPY_F32, 1, s_ns, ref_slopes, err, sizeof err) ||
+            npy_write_in(od.tmp, "interaction_slopes.npy", NPY_F32, 2, s_ds, D_s, err, sizeof err) ||
+            npy_write_in(od.tmp, "reconstructor_slopes.npy", NPY_F32, 2, s_rs, R_s, err, sizeof err) ||
+            npy_write_in(od.tmp, "interaction_frame.npy", NPY_F32, 2, s_df, D_f, err, sizeof err) ||
+            npy_write_in(od.tmp, "reconstructor_frame.npy", NPY_F32, 2, s_rf, R_f, err, sizeof err) ||
+            npy_write_in(od.tmp, "svd_slopes.npy", NPY_F64, 1, s_ks, sv_s, err, sizeof err) ||
+            npy_write_in(od.tmp, "svd_frame.npy", NPY_F64, 1, s_kf, sv_f, err, sizeof err))
             goto fail;
     }
     {
@@ -335,7 +324,7 @@ fail:
     fprintf(stderr, "pwfs-sim calibrate: %s\n", err);
     if (od.tmp[0]) pwfs_outdir_abort(&od);
 done:
-    if (job.work)
+    if (job.work && job.opd && job.frame_plus && job.frame_minus && job.tmp_a && job.tmp_b)
         for (int t = 0; t < threads; t++) {
             pwfs_pyramid_work_free(job.work[t]);
             free(job.opd[t]);

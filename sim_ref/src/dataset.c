@@ -106,17 +106,6 @@ static int dataset_param(const char *name)
     return 0;
 }
 
-static int save(const char *dir, const char *name, npy_dtype t, int ndim, const size_t *shape,
-                const void *data, char *err, size_t errlen)
-{
-    char path[4400];
-    if (pwfs_path(path, sizeof path, dir, name)) {
-        snprintf(err, errlen, "path too long: %.300s", dir);
-        return -1;
-    }
-    return npy_write(path, t, ndim, shape, data, err, errlen);
-}
-
 static int already_done(const char *dir, const char *id)
 {
     char path[4400], err[256], have[17];
@@ -477,15 +466,15 @@ static int run(int argc, char **argv, int is_noise)
 
     {
         const size_t s_maps[3] = {(size_t)n, (size_t)p.pupil_px, (size_t)p.pupil_px};
-        if ((j.noisy && save(od.tmp, "frames.npy", NPY_U16, 3, s_frames, j.frames, err, sizeof err)) ||
+        if ((j.noisy && npy_write_in(od.tmp, "frames.npy", NPY_U16, 3, s_frames, j.frames, err, sizeof err)) ||
             (keep_noiseless && !is_noise &&
-             save(od.tmp, "frames_noiseless.npy", NPY_F32, 3, s_frames, j.noiseless, err, sizeof err)) ||
-            (a.save_maps && save(od.tmp, "maps_nm.npy", NPY_F32, 3, s_maps, j.maps, err, sizeof err)) ||
-            save(od.tmp, "coeffs.npy", NPY_F32, 2, s_nm, j.coeffs, err, sizeof err) ||
-            save(od.tmp, "rms_nm.npy", NPY_F32, 1, s_n, j.rms, err, sizeof err) ||
-            save(od.tmp, "rss_nm.npy", NPY_F32, 1, s_n, j.rss, err, sizeof err) ||
-            save(od.tmp, "pupil_flux_fraction.npy", NPY_F32, 1, s_n, j.flux, err, sizeof err) ||
-            save(od.tmp, "linear_slopes.npy", NPY_F32, 2, s_nm, j.linear, err, sizeof err) ||
+             npy_write_in(od.tmp, "frames_noiseless.npy", NPY_F32, 3, s_frames, j.noiseless, err, sizeof err)) ||
+            (a.save_maps && npy_write_in(od.tmp, "maps_nm.npy", NPY_F32, 3, s_maps, j.maps, err, sizeof err)) ||
+            npy_write_in(od.tmp, "coeffs.npy", NPY_F32, 2, s_nm, j.coeffs, err, sizeof err) ||
+            npy_write_in(od.tmp, "rms_nm.npy", NPY_F32, 1, s_n, j.rms, err, sizeof err) ||
+            npy_write_in(od.tmp, "rss_nm.npy", NPY_F32, 1, s_n, j.rss, err, sizeof err) ||
+            npy_write_in(od.tmp, "pupil_flux_fraction.npy", NPY_F32, 1, s_n, j.flux, err, sizeof err) ||
+            npy_write_in(od.tmp, "linear_slopes.npy", NPY_F32, 2, s_nm, j.linear, err, sizeof err) ||
             write_metadata(od.tmp, &a, &j, group, id, n, seconds, is_noise ? a.from : NULL, err,
                            sizeof err))
             goto fail;

@@ -72,6 +72,17 @@ int npy_write(const char *path, npy_dtype dtype, int ndim, const size_t *shape, 
     return 0;
 }
 
+int npy_write_in(const char *dir, const char *name, npy_dtype dtype, int ndim, const size_t *shape,
+                 const void *data, char *err, size_t errlen)
+{
+    char path[4400];
+    if (snprintf(path, sizeof path, "%s/%s", dir, name) >= (int)sizeof path) {
+        snprintf(err, errlen, "path too long: %.300s", dir);
+        return -1;
+    }
+    return npy_write(path, dtype, ndim, shape, data, err, errlen);
+}
+
 int npy_read(const char *path, npy_array *out, char *err, size_t errlen)
 {
     memset(out, 0, sizeof *out);

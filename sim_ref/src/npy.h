@@ -23,6 +23,9 @@ size_t npy_count(const npy_array *a);
 /* Returns 0, or -1 with one line in err. */
 int npy_write(const char *path, npy_dtype dtype, int ndim, const size_t *shape, const void *data,
               char *err, size_t errlen);
+/* npy_write to dir/name. */
+int npy_write_in(const char *dir, const char *name, npy_dtype dtype, int ndim, const size_t *shape,
+                 const void *data, char *err, size_t errlen);
 int npy_read(const char *path, npy_array *out, char *err, size_t errlen);
 void npy_free(npy_array *a);
 
