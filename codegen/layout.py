@@ -5,7 +5,7 @@ Conventions shared with runtime_c/include/pwfsrec_model.h:
   plane_stride floats apart (a multiple of 16 with >= 16 floats of slack, so a 16-lane tile may
   read past the last row's halo without leaving the plane); halo = the largest conv padding;
 - conv weights: w_oihw as in the model (reference kernel) and w_blocked for the SIMD kernel:
-  output channels in greedy groups of 16, 8, 4, 2, 1, each group [cin][k][k][group];
+  output channels in greedy groups of 8, 4, 2, 1, each group [cin][k][k][group];
 - 16-pixel tiles over the flattened plane starting at the first real pixel; tile_mask[t] has bit l
   set when pixel tile_first + 16 t + l is a real pixel (not halo), so stores skip the halo;
 - linear / MVM weights: rows in blocks of 16, [n_blocks][n_in][16], padding rows zero, stored as
@@ -24,9 +24,10 @@ def align(n, a=ALIGN_FLOATS):
 
 
 def channel_groups(cout):
-    """Greedy split of output channels into SIMD register groups: 16s, then 8, 4, 2, 1."""
+    """Greedy split of output channels into SIMD register groups: 8s, then 4, 2, 1 (8 channels x 3
+    pixel tiles = 24 accumulators: 3 loads + 8 broadcasts per 24 FMAs, so the FMA ports bind)."""
     groups, left = [], cout
-    for g in (16, 8, 4, 2, 1):
+    for g in (8, 4, 2, 1):
         while left >= g:
             groups.append(g)
             left -= g

@@ -53,7 +53,7 @@ typedef struct {
     pwfsrec_geom geom;
     int32_t cin, cout, kernel, pad, relu;
     const float *w_oihw;      /* [cout][cin][k][k]: the reference kernel's plain layout */
-    const float *w_blocked;   /* per channel group (16,8,4,2,1 greedy): [cin][k][k][group], optimised */
+    const float *w_blocked;   /* per channel group (8,4,2,1 greedy): [cin][k][k][group], optimised */
     const float *bias;        /* [cout] or NULL */
     const uint16_t *tile_mask;/* per 16-pixel tile of the flattened plane: lanes that are real pixels */
     int32_t tile_first;       /* flat offset of the first real pixel in a plane */

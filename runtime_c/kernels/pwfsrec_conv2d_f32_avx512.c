@@ -4,7 +4,7 @@
  * offset (ky - pad) * row_stride + (kx - pad) and a 16-pixel tile is one unaligned load; the tiles
  * cover the real pixels from tile_first on, and lanes that fall on the halo are masked off at the
  * store (tile_mask), so the zero halo is never written. Each output channel group keeps
- * NC x NT accumulators (16 zmm for NC*NT = 16, 8 zmm for the 1-channel projection) so that enough
+ * NC x NT accumulators (24 zmm for 8 channels x 3 tiles, 16 for 4x4 and 2x8, 8 for the 1-channel projection) so that enough
  * independent chains hide the 4-cycle FMA latency: per tap, NT loads and NC*NT FMAs with broadcast
  * weights ([cin][k][k][group] layout: the NC weights of a tap are contiguous).
  * Each accumulator is one output's chain in (ci, ky, kx) order from its bias: same bits as the
@@ -53,8 +53,7 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float 
     }                                                                                                \
 }
 
-CONV_TILES(16, 1)
-CONV_TILES(8, 2)
+CONV_TILES(8, 3)
 CONV_TILES(4, 4)
 CONV_TILES(2, 8)
 CONV_TILES(1, 8)
@@ -74,13 +73,12 @@ pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, 
     const int32_t taps = op->cin * op->kernel * op->kernel;
     const float *wg = op->w_blocked;
     int32_t c0 = 0, left = op->cout;
-    /* channel groups 16, 8, 4, 2, 1 in the generator's greedy order (codegen/layout.py) */
-    for (int32_t g = 16; g >= 1; g /= 2) {
+    /* channel groups 8, 4, 2, 1 in the generator's greedy order (codegen/layout.py) */
+    for (int32_t g = 8; g >= 1; g /= 2) {
         while (left >= g) {
             int32_t t = t0;
             switch (g) {   /* multi-tile blocks first, then the left-over tiles one by one */
-            case 16: conv_tiles_16_1(op, in, out, wg, c0, t, t1); t = t1; break;
-            case 8:  conv_tiles_8_2(op, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 2 * 2;
+            case 8:  conv_tiles_8_3(op, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 3 * 3;
                      conv_tiles_8_1(op, in, out, wg, c0, t, t1); break;
             case 4:  conv_tiles_4_4(op, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 4 * 4;
                      conv_tiles_4_1(op, in, out, wg, c0, t, t1); break;
