@@ -21,6 +21,16 @@ TRAIN_ARGS ?=
 # `make test` must not start a 20-minute simulate-and-train chain on a fresh checkout.
 TRAINER_DEFAULT_MODEL := $(BUILD)/model/demo
 DEFAULT_MODEL := $(if $(wildcard $(TRAINER_DEFAULT_MODEL)/manifest.json),$(TRAINER_DEFAULT_MODEL),$(DEFAULT_MODEL))
+# An explicit `make generate` without MODEL asks for the trained default model, and builds it
+# (calibrate, simulate, train, export: ~15-20 min on 2 cores) when it is absent; `make` and
+# `make test` alone never start that chain.
+ifneq ($(filter generate,$(MAKECMDGOALS)),)
+ifeq ($(MODEL),)
+DEFAULT_MODEL := $(TRAINER_DEFAULT_MODEL)
+$(TRAINER_DEFAULT_MODEL)/manifest.json:
+	$(MAKE) --no-print-directory export-model TRAIN_CONFIG=demo MODEL_DIR=$(TRAINER_DEFAULT_MODEL)
+endif
+endif
 
 .PHONY: trainer-data train-model export-model demo-train test-trainer trainer-speed
 

@@ -295,7 +295,7 @@ int pwfs_cmd_calibrate(int argc, char **argv)
         fprintf(f, "  \"n_pupil_px\": %d,\n  \"n_modes\": %d,\n  \"n_valid\": %d,\n  \"n_slopes\": %d,\n",
                 n_pup, nm, n_valid, ns);
         fprintf(f, "  \"n_footprint_px\": %d,\n", pwfs_pupil_footprint(&p, footprint));
-        fprintf(f, "  \"detector_shape\": [%d, %d],\n", H, H);
+        fprintf(f, "  \"detector_shape\": [%d, %d],\n  \"saturation_adu\": 65535,\n", H, H);
         fprintf(f, "  \"focal_px_per_lambda_over_d\": %.6g,\n", (double)p.fft_px / P);
         fprintf(f, "  \"wavelengths_nm\": [");
         write_int_list(f, py, 1);
