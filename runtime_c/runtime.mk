@@ -1,6 +1,7 @@
 # runtime_c: libpwfsrec (runtime + the generated model), headers, pkg-config, the CLI and the golden
-# harness. Kernels come in pairs (_ref portable C99, _avx512 intrinsics) linked into one library
-# and chosen at run time (pwfsrec_cpu_has_avx512), so tests compare them inside one binary.
+# harness. Kernels come in sets (_ref portable C99, _avx2 and _avx512 intrinsics) linked into one
+# library and chosen at run time (pwfsrec_cpu_has_avx512 / _avx2), so tests compare them inside one
+# binary.
 RT_LIB := $(BUILD)/lib/libpwfsrec.a
 RT_CORE_LIB := $(BUILD)/lib/libpwfsrec_core.a
 RT_INC_DIR := $(BUILD)/include
@@ -12,7 +13,11 @@ RT_OBJ := $(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_SRC))
 # -ffp-contract=off: no compiler-made FMAs (clang contracts a*b+c by default); the arithmetic is
 # exactly the explicit fmaf calls (docs/arithmetic.md). Never -ffast-math.
 RT_CFLAGS := $(CFLAGS_BASE) -ffp-contract=off -fno-strict-aliasing -pthread -Iruntime_c/include -Iruntime_c/kernels
-RT_AVX512_FLAGS := -O3 -mavx512f -mavx512bw -mavx512vl -mfma
+# The SIMD kernels' own optimisation level (after OPT on their command line); `make test-o0` sets
+# it to -O0 with OPT=-O0 to check that optimisation changes no bit.
+RT_SIMD_OPT ?= -O3
+RT_AVX512_FLAGS := $(RT_SIMD_OPT) -mavx512f -mavx512bw -mavx512vl -mfma
+RT_AVX2_FLAGS := $(RT_SIMD_OPT) -mavx2 -mfma -mf16c
 RT_LIBS := -lm -pthread
 GEN_OBJ := $(BUILD)/obj/generated/$(GEN_PREFIX).o $(BUILD)/obj/generated/$(GEN_PREFIX)_weights.o
 PREFIX ?= /usr/local
@@ -22,6 +27,9 @@ all: $(RT_LIB) $(RT_PC) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden
 $(BUILD)/obj/runtime/%_avx512.o: runtime_c/%_avx512.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) $(RT_AVX512_FLAGS) -c $< -o $@
+$(BUILD)/obj/runtime/%_avx2.o: runtime_c/%_avx2.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
+	@mkdir -p $(@D)
+	$(CC) $(RT_CFLAGS) $(RT_AVX2_FLAGS) -c $< -o $@
 $(BUILD)/obj/runtime/%.o: runtime_c/%.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h runtime_c/src/*.h)
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) -c $< -o $@
@@ -135,7 +143,7 @@ $(BUILD)/example/rtc_loop: examples/rtc_loop.c $(RT_LIB) $(RT_PC)
 # ---- Runtime sanitizer and valgrind tiers (make test-runtime-sanitize; part of make test) ---------
 # ASan + UBSan already cover the golden sets through tests/tests.mk's test-sanitize tier (it rebuilds
 # EXTRA_C_TESTS with the sanitizers). Here: the worker and barrier under TSan (clang), and valgrind's
-# memcheck on the small set (both kernel variants, 1 and 2 threads).
+# memcheck on the small set (every kernel variant, 1 and 2 threads).
 TSAN_BUILD := $(BUILD)/tsan
 .PHONY: test-runtime-sanitize test-tsan test-valgrind
 test-runtime-sanitize: test-tsan test-valgrind
@@ -145,6 +153,15 @@ test-tsan:
 test-valgrind: $(GOLDEN_ROOT)/small/pwfs-golden $(GOLDEN_ROOT)/small/vectors/build_hash.txt
 	valgrind -q --error-exitcode=3 --leak-check=full --errors-for-leak-kinds=definite $(GOLDEN_ROOT)/small/pwfs-golden --dir $(GOLDEN_ROOT)/small/vectors --latency-frames 50
 test: test-runtime-sanitize example
+
+# ---- -O0 build of the small set: optimisation changes no bit (every variant, its own build tree) --
+# OPT=-O0 for the runtime, the model and the harness, RT_SIMD_OPT=-O0 for the intrinsics kernels.
+O0_BUILD := $(BUILD)/o0
+.PHONY: test-o0
+test-o0:
+	$(MAKE) --no-print-directory BUILD=$(O0_BUILD) OPT="-O0 -g" RT_SIMD_OPT=-O0 $(O0_BUILD)/tests/golden_small
+	$(O0_BUILD)/tests/golden_small --latency-frames 100
+test: test-o0
 
 # ---- Fuzz target on the frame-input path (libFuzzer, clang), short run in make test --------------
 FUZZ_BUILD := $(BUILD)/fuzz

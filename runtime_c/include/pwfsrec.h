@@ -48,7 +48,11 @@ typedef enum {
 const char *pwfsrec_status_string(pwfsrec_status st);
 
 typedef enum { PWFSREC_PATH_CNN = 0, PWFSREC_PATH_SLOPES = 1, PWFSREC_PATH_FRAME = 2 } pwfsrec_path;
-typedef enum { PWFSREC_KERNELS_AUTO = 0, PWFSREC_KERNELS_REF = 1, PWFSREC_KERNELS_AVX512 = 2 } pwfsrec_kernels;
+/* AUTO: AVX-512 where the CPU has it, else AVX2 (+FMA, F16C), else the portable reference. A forced
+ * variant the CPU lacks makes init return PWFSREC_E_CPU. Every variant gives the same bits. */
+typedef enum {
+    PWFSREC_KERNELS_AUTO = 0, PWFSREC_KERNELS_REF = 1, PWFSREC_KERNELS_AVX512 = 2, PWFSREC_KERNELS_AVX2 = 3
+} pwfsrec_kernels;
 /* What the worker does between frames: SPIN is the RTC choice (lowest wake-up latency, burns the
  * core); YIELD spins ~50 us then calls sched_yield() (shared machines, tests). */
 typedef enum { PWFSREC_IDLE_SPIN = 0, PWFSREC_IDLE_YIELD = 1 } pwfsrec_idle;
@@ -96,6 +100,7 @@ typedef struct pwfsrec_ctx {
 #define PWFSREC_INFO_MEMORY_LOCKED 2u
 #define PWFSREC_INFO_SCHED_FIFO 4u
 #define PWFSREC_INFO_AVX512 8u
+#define PWFSREC_INFO_AVX2 16u
 
 /* Bytes of context storage a model needs (what <prefix>_CTX_BYTES states at compile time). */
 size_t pwfsrec_ctx_bytes(const pwfsrec_model *model);

@@ -7,7 +7,9 @@
  * values). Shares never overlap and no output's fma chain is ever split, so any n_parts gives the
  * same bits (docs/arithmetic.md). Kernels return PWFSREC_E_ARG on a bad argument and never allocate.
  * _ref: portable C99 (plain loops, libm fmaf). _avx512: AVX-512F/BW/VL intrinsics; call only where
- * pwfsrec_cpu_has_avx512() is true. */
+ * pwfsrec_cpu_has_avx512() is true. _avx2: AVX2 + FMA + F16C intrinsics (256-bit), the same
+ * vectorisation at half the width; call only where pwfsrec_cpu_has_avx2() is true. All three give
+ * the same bits. */
 #ifndef PWFSREC_KERNELS_H
 #define PWFSREC_KERNELS_H
 
@@ -21,6 +23,8 @@ static inline void pwfsrec_share(int32_t n, int part, int n_parts, int32_t *lo, 
 }
 
 int pwfsrec_cpu_has_avx512(void);
+/* AVX2, FMA and F16C (the _avx2 kernels), with the OS saving ymm state. */
+int pwfsrec_cpu_has_avx2(void);
 
 /* Frame validation and totals (section 3; whole frame, every part computes the same). */
 pwfsrec_status pwfsrec_frame_check_u16(const uint16_t *frame, int32_t n_pixels, uint32_t saturation_adu,
@@ -34,6 +38,8 @@ pwfsrec_status pwfsrec_preprocess_u16_ref(const pwfsrec_op *op, const uint16_t *
                                           float *out, int part, int n_parts);
 pwfsrec_status pwfsrec_preprocess_u16_avx512(const pwfsrec_op *op, const uint16_t *frame, float scale,
                                              float *out, int part, int n_parts);
+pwfsrec_status pwfsrec_preprocess_u16_avx2(const pwfsrec_op *op, const uint16_t *frame, float scale,
+                                           float *out, int part, int n_parts);
 pwfsrec_status pwfsrec_preprocess_f32_ref(const pwfsrec_op *op, const float *frame, float scale,
                                           float *out, int part, int n_parts);
 /* PRE_SLOPES: sum over valid pixels (exact), then s = fma(numerator, inv_n, -ref); unit = j. */
@@ -43,10 +49,11 @@ pwfsrec_status pwfsrec_slopes_u16_ref(const pwfsrec_op *op, const uint16_t *fram
 pwfsrec_status pwfsrec_slopes_f32_ref(const pwfsrec_op *op, const float *frame, float inv_n,
                                       float *out, int part, int n_parts);
 
-/* CONV2D, planar padded tensors (pwfsrec_model.h). ref: unit = output rows; avx512: 16-px tiles. */
+/* CONV2D, planar padded tensors (pwfsrec_model.h). ref: unit = output rows; avx512/avx2: 16-px tiles. */
 pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts);
 pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, float *out, int part,
                                          int n_parts);
+pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts);
 
 /* RELU in place (unit = floats) and GATHER (unit = gathered values). */
 pwfsrec_status pwfsrec_relu_f32(const pwfsrec_op *op, float *buf, int part, int n_parts);
@@ -59,6 +66,9 @@ pwfsrec_status pwfsrec_mvm_bf16_ref(const pwfsrec_op *op, const float *x, float 
 pwfsrec_status pwfsrec_mvm_f32_avx512(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
 pwfsrec_status pwfsrec_mvm_f16_avx512(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
 pwfsrec_status pwfsrec_mvm_bf16_avx512(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+pwfsrec_status pwfsrec_mvm_f32_avx2(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+pwfsrec_status pwfsrec_mvm_f16_avx2(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
+pwfsrec_status pwfsrec_mvm_bf16_avx2(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
 
 /* Exact widening of stored 16-bit weights (portable; used by the _ref kernels). */
 float pwfsrec_f16_to_f32(uint16_t h);

@@ -1,4 +1,8 @@
-/* Run-time ISA detection for the kernel dispatch (both variants are linked into every binary). */
+/* Run-time ISA detection for the kernel dispatch (every variant is linked into every binary). */
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#include <cpuid.h>
+#endif
+
 #include "pwfsrec_kernels.h"
 
 int pwfsrec_cpu_has_avx512(void)
@@ -7,6 +11,21 @@ int pwfsrec_cpu_has_avx512(void)
     __builtin_cpu_init();
     return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
            __builtin_cpu_supports("avx512vl");
+#else
+    return 0;
+#endif
+}
+
+int pwfsrec_cpu_has_avx2(void)
+{
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+    /* avx2 and fma through the compiler's table (it also checks that the OS saves ymm state);
+     * F16C (CPUID.1:ECX bit 29) directly, as not every compiler's table names it */
+    __builtin_cpu_init();
+    if (!__builtin_cpu_supports("avx2") || !__builtin_cpu_supports("fma")) return 0;
+    unsigned a, b, c, d;
+    if (!__get_cpuid(1, &a, &b, &c, &d)) return 0;
+    return (c >> 29) & 1u;
 #else
     return 0;
 #endif

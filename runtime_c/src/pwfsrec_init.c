@@ -169,11 +169,13 @@ pwfsrec_status pwfsrec_init(pwfsrec_ctx *ctx, size_t ctx_bytes, const pwfsrec_mo
     if (opt) o = *opt; else pwfsrec_options_default(&o);
     if (!model_ok(model)) return PWFSREC_E_MODEL;
     if (ctx_bytes < pwfsrec_ctx_bytes(model)) return PWFSREC_E_CTX_SIZE;
-    if ((o.threads != 1 && o.threads != 2) || o.kernels < PWFSREC_KERNELS_AUTO || o.kernels > PWFSREC_KERNELS_AVX512 ||
+    if ((o.threads != 1 && o.threads != 2) || o.kernels < PWFSREC_KERNELS_AUTO || o.kernels > PWFSREC_KERNELS_AVX2 ||
         (o.idle != PWFSREC_IDLE_SPIN && o.idle != PWFSREC_IDLE_YIELD))
         return PWFSREC_E_ARG;
     const int avx512 = pwfsrec_cpu_has_avx512();
+    const int avx2 = pwfsrec_cpu_has_avx2();
     if (o.kernels == PWFSREC_KERNELS_AVX512 && !avx512) return PWFSREC_E_CPU;
+    if (o.kernels == PWFSREC_KERNELS_AVX2 && !avx2) return PWFSREC_E_CPU;
     if (!pwfsrec_fpenv_ok()) return PWFSREC_E_FPENV;
 
     memset(ctx, 0, sizeof *ctx);
@@ -184,8 +186,12 @@ pwfsrec_status pwfsrec_init(pwfsrec_ctx *ctx, size_t ctx_bytes, const pwfsrec_mo
     ctx->model = model;
     ctx->threads = o.threads;
     ctx->idle = o.idle;
-    ctx->kernels = (o.kernels == PWFSREC_KERNELS_REF || !avx512) ? PWFSREC_KERNELS_REF : PWFSREC_KERNELS_AVX512;
+    if (o.kernels == PWFSREC_KERNELS_AUTO)
+        ctx->kernels = avx512 ? PWFSREC_KERNELS_AVX512 : avx2 ? PWFSREC_KERNELS_AVX2 : PWFSREC_KERNELS_REF;
+    else
+        ctx->kernels = o.kernels;   /* REF, or a SIMD variant checked above */
     if (ctx->kernels == PWFSREC_KERNELS_AVX512) ctx->info |= PWFSREC_INFO_AVX512;
+    if (ctx->kernels == PWFSREC_KERNELS_AVX2) ctx->info |= PWFSREC_INFO_AVX2;
     prefault_model(model);
     if (o.lock_memory && mlockall(MCL_CURRENT | MCL_FUTURE) == 0) ctx->info |= PWFSREC_INFO_MEMORY_LOCKED;
     pin(pthread_self(), o.caller_cpu, &ctx->info, 0);

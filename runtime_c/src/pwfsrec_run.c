@@ -85,23 +85,26 @@ static pwfsrec_status frame_scale(const pwfsrec_model *m, const pwfsrec_op *pre,
     return PWFSREC_OK;
 }
 
+/* The dispatcher: ctx->kernels (fixed at init) picks the variant of each vectorised kernel. */
+#define PICK(k, name, ...)                                                                          \
+    ((k) == PWFSREC_KERNELS_AVX512 ? name##_avx512(__VA_ARGS__)                                     \
+     : (k) == PWFSREC_KERNELS_AVX2 ? name##_avx2(__VA_ARGS__) : name##_ref(__VA_ARGS__))
+
 static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const void *frame, int is_f32,
                              float scale, int part, int n_parts)
 {
     float *ws = ctx->ws;
-    const int fast = ctx->kernels == PWFSREC_KERNELS_AVX512;
+    const int k = ctx->kernels;
     switch (op->type) {
     case PWFSREC_OP_PRE_CNN:
     case PWFSREC_OP_PRE_FRAME:
         if (is_f32) return pwfsrec_preprocess_f32_ref(op, (const float *)frame, scale, ws + op->out, part, n_parts);
-        return fast ? pwfsrec_preprocess_u16_avx512(op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts)
-                    : pwfsrec_preprocess_u16_ref(op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
+        return PICK(k, pwfsrec_preprocess_u16, op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
     case PWFSREC_OP_PRE_SLOPES:
         if (is_f32) return pwfsrec_slopes_f32_ref(op, (const float *)frame, scale, ws + op->out, part, n_parts);
         return pwfsrec_slopes_u16_ref(op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
     case PWFSREC_OP_CONV2D:
-        return fast ? pwfsrec_conv2d_f32_avx512(op, ws + op->in, ws + op->out, part, n_parts)
-                    : pwfsrec_conv2d_f32_ref(op, ws + op->in, ws + op->out, part, n_parts);
+        return PICK(k, pwfsrec_conv2d_f32, op, ws + op->in, ws + op->out, part, n_parts);
     case PWFSREC_OP_RELU:
         return pwfsrec_relu_f32(op, ws + op->in, part, n_parts);
     case PWFSREC_OP_GATHER:
@@ -109,14 +112,11 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
     case PWFSREC_OP_LINEAR:
         switch (op->wtype) {
         case PWFSREC_W_F32:
-            return fast ? pwfsrec_mvm_f32_avx512(op, ws + op->in, ws + op->out, part, n_parts)
-                        : pwfsrec_mvm_f32_ref(op, ws + op->in, ws + op->out, part, n_parts);
+            return PICK(k, pwfsrec_mvm_f32, op, ws + op->in, ws + op->out, part, n_parts);
         case PWFSREC_W_F16:
-            return fast ? pwfsrec_mvm_f16_avx512(op, ws + op->in, ws + op->out, part, n_parts)
-                        : pwfsrec_mvm_f16_ref(op, ws + op->in, ws + op->out, part, n_parts);
+            return PICK(k, pwfsrec_mvm_f16, op, ws + op->in, ws + op->out, part, n_parts);
         case PWFSREC_W_BF16:
-            return fast ? pwfsrec_mvm_bf16_avx512(op, ws + op->in, ws + op->out, part, n_parts)
-                        : pwfsrec_mvm_bf16_ref(op, ws + op->in, ws + op->out, part, n_parts);
+            return PICK(k, pwfsrec_mvm_bf16, op, ws + op->in, ws + op->out, part, n_parts);
         }
         return PWFSREC_E_MODEL;
     }

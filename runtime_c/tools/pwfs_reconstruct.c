@@ -1,5 +1,5 @@
 /* pwfs-reconstruct --frames FRAMES.npy --out MODES.npy [--path cnn|slopes|frame] [--threads 1|2]
- *                  [--kernels auto|ref|avx512] [--status-out STATUS.npy]
+ *                  [--kernels auto|ref|avx2|avx512] [--status-out STATUS.npy]
  * Runs the built library (the model linked into libpwfsrec) over a stack of frames, uint16
  * [N, H, W] (or float32, through the float entry) and writes float32 [N, n_modes]. This is how
  * evaluation uses the exact C implementation. A bad frame stops the run with one line naming it
@@ -18,7 +18,7 @@ extern const pwfsrec_model PWFS_MODEL;
 static int usage(const char *msg)
 {
     fprintf(stderr, "pwfs-reconstruct: %s\nusage: pwfs-reconstruct --frames F.npy --out M.npy [--path cnn|slopes|frame] "
-                    "[--threads 1|2] [--kernels auto|ref|avx512] [--status-out S.npy]\n", msg);
+                    "[--threads 1|2] [--kernels auto|ref|avx2|avx512] [--status-out S.npy]\n", msg);
     return 2;
 }
 
@@ -48,7 +48,8 @@ int main(int argc, char **argv)
             if (!strcmp(v, "auto")) opt.kernels = PWFSREC_KERNELS_AUTO;
             else if (!strcmp(v, "ref")) opt.kernels = PWFSREC_KERNELS_REF;
             else if (!strcmp(v, "avx512")) opt.kernels = PWFSREC_KERNELS_AVX512;
-            else return usage("--kernels must be auto, ref or avx512");
+            else if (!strcmp(v, "avx2")) opt.kernels = PWFSREC_KERNELS_AVX2;
+            else return usage("--kernels must be auto, ref, avx2 or avx512");
         } else {
             return usage("unknown option");
         }

@@ -4,9 +4,10 @@
  * float frames, with every kernel variant this CPU runs and 1 and 2 threads, must give bit for bit
  * the outputs of the independent NumPy golden model (codegen/golden.py) stored in GOLDEN_DIR
  * (written by `python -m codegen.golden_vectors`), the same status for every frame, and leave the
- * output untouched on error. Then bad-argument checks, layer-by-layer ref vs AVX-512 equality, and
+ * output untouched on error. Then bad-argument checks, layer-by-layer equality of every variant with
+ * ref (AVX2, AVX-512), and
  * latency percentiles (p50, p99, p99.9, max) over N frames (default 10,000) cycling through the
- * golden frames. Exit status 0 only when every check passes. */
+ * golden frames, for each SIMD variant the CPU runs. Exit status 0 only when every check passes. */
 #define _GNU_SOURCE 1
 #include <math.h>
 #include <setjmp.h>
@@ -34,6 +35,19 @@ static const char *g_dir = ".";
 static long g_latency_frames = 10000;
 static const float SENTINEL = 12345.678f;      /* what an untouched output row holds */
 static const char *PATH_NAMES[3] = {"cnn", "slopes", "frame"};
+
+/* Every kernel variant, in the order the checks run them; `supported` says whether this CPU runs it. */
+#define N_VARIANTS 3
+static const int VARIANTS[N_VARIANTS] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX2, PWFSREC_KERNELS_AVX512};
+static const char *variant_name(int kernels)
+{
+    return kernels == PWFSREC_KERNELS_AVX512 ? "avx512" : kernels == PWFSREC_KERNELS_AVX2 ? "avx2" : "ref";
+}
+static int supported(int kernels)
+{
+    return kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_cpu_has_avx512()
+         : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_cpu_has_avx2() : 1;
+}
 
 static int load(const char *name, npy_array *a)
 {
@@ -83,15 +97,15 @@ static void check_path(pwfsrec_path path, int is_f32)
     assert_int_equal(ex.shape[0], n);
     assert_int_equal(ex.shape[1], n_modes);
     float *out = malloc((size_t)n_modes * sizeof(float));
-    const int variants[2] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX512};
-    for (int vi = 0; vi < 2; vi++) {
-        if (variants[vi] == PWFSREC_KERNELS_AVX512 && !pwfsrec_cpu_has_avx512()) {
-            print_message("  avx512: not supported by this CPU, skipped\n");
+    for (int vi = 0; vi < N_VARIANTS; vi++) {
+        const char *vname = variant_name(VARIANTS[vi]);
+        if (!supported(VARIANTS[vi])) {
+            print_message("  %s: not supported by this CPU, skipped\n", vname);
             continue;
         }
         for (int threads = 1; threads <= 2; threads++) {
             pwfsrec_status st;
-            pwfsrec_ctx *ctx = new_ctx(threads, variants[vi], &st);
+            pwfsrec_ctx *ctx = new_ctx(threads, VARIANTS[vi], &st);
             assert_non_null(ctx);
             long ok_frames = 0, err_frames = 0, bad = 0;
             for (int64_t i = 0; i < n; i++) {
@@ -101,7 +115,7 @@ static void check_path(pwfsrec_path path, int is_f32)
                 const int32_t want = ((const int32_t *)stx.data)[i];
                 if ((int32_t)st != want) {
                     print_error("  %s %s %s threads=%d frame %lld: status %d (%s), golden %d\n", PATH_NAMES[path],
-                                is_f32 ? "f32" : "u16", vi ? "avx512" : "ref", threads, (long long)i, (int)st,
+                                is_f32 ? "f32" : "u16", vname, threads, (long long)i, (int)st,
                                 pwfsrec_status_string(st), want);
                     bad++;
                     continue;
@@ -116,7 +130,7 @@ static void check_path(pwfsrec_path path, int is_f32)
                     int first = 0;
                     while (first < n_modes && memcmp(&out[first], &e[first], sizeof(float)) == 0) first++;
                     print_error("  %s %s %s threads=%d frame %lld: mode %d is %a, golden %a\n", PATH_NAMES[path],
-                                is_f32 ? "f32" : "u16", vi ? "avx512" : "ref", threads, (long long)i, first,
+                                is_f32 ? "f32" : "u16", vname, threads, (long long)i, first,
                                 (double)out[first], (double)e[first]);
                     bad++;
                 }
@@ -124,7 +138,7 @@ static void check_path(pwfsrec_path path, int is_f32)
             }
             print_message("  %-6s %s %-6s threads=%d: %ld frames bit-exact, %ld error frames with the golden "
                           "status and untouched outputs, %ld mismatches\n", PATH_NAMES[path], is_f32 ? "f32" : "u16",
-                          vi ? "avx512" : "ref", threads, ok_frames, err_frames, bad);
+                          vname, threads, ok_frames, err_frames, bad);
             assert_int_equal(bad, 0);
             assert_true(ok_frames > 0);
             free_ctx(ctx);
@@ -140,43 +154,57 @@ static void test_slopes_f32(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES,
 static void test_frame_u16(void **s) { (void)s; check_path(PWFSREC_PATH_FRAME, 0); }
 static void test_frame_f32(void **s) { (void)s; check_path(PWFSREC_PATH_FRAME, 1); }
 
-/* Every op's whole output region, ref vs AVX-512, after the same prefix of ops (layer by layer). */
-static void test_layers_ref_vs_avx512(void **s)
+/* Every op's whole output region, ref vs each SIMD variant this CPU runs (AVX2, AVX-512), after
+ * the same prefix of ops (layer by layer): all variants give identical bits at every layer. */
+static void test_layers_all_variants(void **s)
 {
     (void)s;
-    if (!pwfsrec_cpu_has_avx512()) { skip(); return; }
     npy_array fr;
     assert_int_equal(load("frames_u16.npy", &fr), 0);
     pwfsrec_status st;
-    pwfsrec_ctx *a = new_ctx(1, PWFSREC_KERNELS_REF, &st), *b = new_ctx(1, PWFSREC_KERNELS_AVX512, &st);
-    assert_non_null(a);
-    assert_non_null(b);
-    for (int p = 0; p < 3; p++) {
-        const pwfsrec_program *prog = p == 0 ? &MODEL->cnn : p == 1 ? &MODEL->slopes : &MODEL->frame;
-        for (int32_t k = 1; k <= prog->n_ops; k++) {
-            pwfsrec_status sa, sb;
-            const float *oa = pwfsrec_debug_run(a, MODEL, (pwfsrec_path)p, fr.data, k, &sa);
-            const float *ob = pwfsrec_debug_run(b, MODEL, (pwfsrec_path)p, fr.data, k, &sb);
-            assert_int_equal(sa, PWFSREC_OK);
-            assert_int_equal(sb, PWFSREC_OK);
-            const pwfsrec_op *op = &prog->ops[k - 1];
-            /* the full extent the op writes: planes for tensors, blocks for linear, n otherwise */
-            size_t n = op->type == PWFSREC_OP_CONV2D ? (size_t)op->cout * op->geom.plane_stride
-                     : op->type == PWFSREC_OP_LINEAR ? (size_t)op->n_blocks * 16
-                     : op->type == PWFSREC_OP_GATHER ? (size_t)op->n
-                     : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->n_valid
-                     : op->type == PWFSREC_OP_RELU ? (size_t)op->count
-                     : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->geom.h * op->geom.w
-                     : (size_t)(op->layout ? 4 : 1) * op->geom.plane_stride;
-            if (memcmp(oa, ob, n * sizeof(float)) != 0) {
-                print_error("  %s op %d '%s': ref and avx512 differ\n", PATH_NAMES[p], (int)k, op->name);
-                fail();
+    int n_compared = 0;
+    for (int vi = 0; vi < N_VARIANTS; vi++) {
+        if (VARIANTS[vi] == PWFSREC_KERNELS_REF) continue;
+        const char *vname = variant_name(VARIANTS[vi]);
+        if (!supported(VARIANTS[vi])) { print_message("  %s: not supported by this CPU, skipped\n", vname); continue; }
+        /* a fresh ref context per variant, so both contexts run the same sequence of paths (the paths
+         * share workspace, so what one path left there must be the same on both sides) */
+        pwfsrec_ctx *a = new_ctx(1, PWFSREC_KERNELS_REF, &st), *b = new_ctx(1, VARIANTS[vi], &st);
+        assert_non_null(a);
+        assert_non_null(b);
+        n_compared++;
+        for (int p = 0; p < 3; p++) {
+            const pwfsrec_program *prog = p == 0 ? &MODEL->cnn : p == 1 ? &MODEL->slopes : &MODEL->frame;
+            for (int32_t k = 1; k <= prog->n_ops; k++) {
+                pwfsrec_status sa, sb;
+                const float *oa = pwfsrec_debug_run(a, MODEL, (pwfsrec_path)p, fr.data, k, &sa);
+                const float *ob = pwfsrec_debug_run(b, MODEL, (pwfsrec_path)p, fr.data, k, &sb);
+                assert_int_equal(sa, PWFSREC_OK);
+                assert_int_equal(sb, PWFSREC_OK);
+                const pwfsrec_op *op = &prog->ops[k - 1];
+                /* the full extent the op writes: planes for tensors, blocks for linear, n otherwise */
+                size_t n = op->type == PWFSREC_OP_CONV2D ? (size_t)op->cout * op->geom.plane_stride
+                         : op->type == PWFSREC_OP_LINEAR ? (size_t)op->n_blocks * 16
+                         : op->type == PWFSREC_OP_GATHER ? (size_t)op->n
+                         : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->n_valid
+                         : op->type == PWFSREC_OP_RELU ? (size_t)op->count
+                         : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->geom.h * op->geom.w
+                         : (size_t)(op->layout ? 4 : 1) * op->geom.plane_stride;
+                if (memcmp(oa, ob, n * sizeof(float)) != 0) {
+                    size_t first = 0;
+                    while (first < n && memcmp(&oa[first], &ob[first], sizeof(float)) == 0) first++;
+                    print_error("  %s op %d '%s': ref and %s differ at value %zu (%a vs %a)\n", PATH_NAMES[p], (int)k,
+                                op->name, vname, first, (double)oa[first], (double)ob[first]);
+                    fail();
+                }
             }
+            if (prog->n_ops) print_message("  %s: %d ops, each output region identical (ref vs %s)\n",
+                                           PATH_NAMES[p], (int)prog->n_ops, vname);
         }
-        if (prog->n_ops) print_message("  %s: %d ops, each output region identical (ref vs avx512)\n",
-                                       PATH_NAMES[p], (int)prog->n_ops);
+        free_ctx(a); free_ctx(b);
     }
-    free_ctx(a); free_ctx(b); free(fr.data);
+    free(fr.data);
+    if (n_compared == 0) skip();
 }
 
 static void test_bad_arguments(void **s)
@@ -215,6 +243,9 @@ static void test_bad_arguments(void **s)
     o.threads = 3;
     assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o), PWFSREC_E_ARG);
     o.threads = 1;
+    o.kernels = PWFSREC_KERNELS_AVX2 + 1;     /* no such variant */
+    assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o), PWFSREC_E_ARG);
+    o.kernels = PWFSREC_KERNELS_AUTO;
     other.abi = 999;
     assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), &other, &o), PWFSREC_E_MODEL);
     memset(mem, 0, sizeof(pwfsrec_ctx));
@@ -260,24 +291,30 @@ static void test_latency(void **s)
             if (((const int32_t *)stx.data)[i] == 0) good[n_good++] = i;
         free(stx.data);
         assert_true(n_good > 0);
-        for (int threads = 1; threads <= 2; threads++) {
-            pwfsrec_status st;
-            pwfsrec_ctx *ctx = new_ctx(threads, PWFSREC_KERNELS_AUTO, &st);
-            assert_non_null(ctx);
-            for (long i = -100; i < g_latency_frames; i++) {
-                const uint16_t *f = (const uint16_t *)fr.data + (size_t)good[(i + 100) % n_good] * npx;
-                const double t0 = now_us();
-                st = pwfsrec_reconstruct(ctx, MODEL, (pwfsrec_path)p, f, out);
-                const double t1 = now_us();
-                if (st != PWFSREC_OK) { print_error("latency: %s\n", pwfsrec_status_string(st)); fail(); }
-                if (i >= 0) t[i] = t1 - t0;
+        for (int vi = N_VARIANTS - 1; vi >= 0; vi--) {
+            /* each SIMD variant the CPU runs, avx512 first; ref only where there is none */
+            const int kv = VARIANTS[vi];
+            if (!supported(kv) || (kv == PWFSREC_KERNELS_REF && (pwfsrec_cpu_has_avx512() || pwfsrec_cpu_has_avx2())))
+                continue;
+            for (int threads = 1; threads <= 2; threads++) {
+                pwfsrec_status st;
+                pwfsrec_ctx *ctx = new_ctx(threads, kv, &st);
+                assert_non_null(ctx);
+                for (long i = -100; i < g_latency_frames; i++) {
+                    const uint16_t *f = (const uint16_t *)fr.data + (size_t)good[(i + 100) % n_good] * npx;
+                    const double t0 = now_us();
+                    st = pwfsrec_reconstruct(ctx, MODEL, (pwfsrec_path)p, f, out);
+                    const double t1 = now_us();
+                    if (st != PWFSREC_OK) { print_error("latency: %s\n", pwfsrec_status_string(st)); fail(); }
+                    if (i >= 0) t[i] = t1 - t0;
+                }
+                qsort(t, (size_t)g_latency_frames, sizeof *t, cmp_double);
+                const long n = g_latency_frames;
+                print_message("  latency %-6s threads=%d kernels=%s: min %.1f us  p50 %.1f us  p99 %.1f us  p99.9 %.1f us  max %.1f us "
+                              "(%ld frames)\n", PATH_NAMES[p], threads, variant_name(kv),
+                              t[0], t[n / 2], t[(long)(n * 0.99)], t[(long)(n * 0.999)], t[n - 1], n);
+                free_ctx(ctx);
             }
-            qsort(t, (size_t)g_latency_frames, sizeof *t, cmp_double);
-            const long n = g_latency_frames;
-            print_message("  latency %-6s threads=%d kernels=%s: min %.1f us  p50 %.1f us  p99 %.1f us  p99.9 %.1f us  max %.1f us "
-                          "(%ld frames)\n", PATH_NAMES[p], threads, pwfsrec_cpu_has_avx512() ? "avx512" : "ref",
-                          t[0], t[n / 2], t[(long)(n * 0.99)], t[(long)(n * 0.999)], t[n - 1], n);
-            free_ctx(ctx);
         }
     }
     free(t); free(out); free(fr.data);
@@ -304,12 +341,12 @@ int main(int argc, char **argv)
                 g_dir, hash, MODEL->name, MODEL->hash_hex);
         return 2;
     }
-    printf("pwfs-golden: model '%s' build %.16s, golden vectors %s, avx512 %s\n", MODEL->name, MODEL->hash_hex, g_dir,
-           pwfsrec_cpu_has_avx512() ? "yes" : "no");
+    printf("pwfs-golden: model '%s' build %.16s, golden vectors %s, avx2 %s, avx512 %s\n", MODEL->name,
+           MODEL->hash_hex, g_dir, pwfsrec_cpu_has_avx2() ? "yes" : "no", pwfsrec_cpu_has_avx512() ? "yes" : "no");
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_cnn_u16), cmocka_unit_test(test_cnn_f32), cmocka_unit_test(test_slopes_u16),
         cmocka_unit_test(test_slopes_f32), cmocka_unit_test(test_frame_u16), cmocka_unit_test(test_frame_f32),
-        cmocka_unit_test(test_layers_ref_vs_avx512), cmocka_unit_test(test_bad_arguments),
+        cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_bad_arguments),
         cmocka_unit_test(test_latency),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);

@@ -1,0 +1,100 @@
+/* AVX2 + FMA conv2d: the AVX-512 kernel's scheme at 256 bits, vectorised across output pixels and
+ * output channels, never across a reduction.
+ *
+ * The unit of work is still the generator's 16-pixel tile of the flat row-major plane (tile_first,
+ * tile_mask, n_tiles), each tile as two 8-lane halves: half h is lanes [8h, 8h + 8) of the tile and
+ * is stored with the matching 8 bits of tile_mask (vmaskmovps), so the zero halo is never written.
+ * Each pass keeps NC x 2NT = 8 ymm accumulators (4 channels x 1 tile, 2 x 2, 1 x 4) so 8
+ * independent chains hide the FMA latency within the 16 ymm registers; the 8-channel group of the
+ * [cin][k][k][group] weight layout runs as two 4-channel passes (weight stride WS = group size).
+ * Each accumulator lane is one output's chain in (ci, ky, kx) order from its bias: the same bits as
+ * pwfsrec_conv2d_f32_ref and _avx512. Compiled with -mavx2 -mfma -mf16c on this file only. */
+#include <immintrin.h>
+
+#include "pwfsrec_kernels.h"
+
+/* the 8 bits of a tile mask that belong to half h, as a vmaskmovps lane mask */
+static inline __m256i half_mask(uint16_t tile_mask, int h)
+{
+    const __m256i bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    const __m256i m = _mm256_set1_epi32((int)((tile_mask >> (8 * h)) & 0xFFu));
+    return _mm256_cmpeq_epi32(_mm256_and_si256(m, bit), bit);
+}
+
+#define CONV_TILES(NC, NT)                                                                          \
+static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float *out,               \
+                                   const float *wg, int32_t ws, int32_t c0, int32_t t0, int32_t t1) \
+{                                                                                                    \
+    const int32_t cin = op->cin, k = op->kernel, pad = op->pad;                                      \
+    const int32_t rs = op->geom.row_stride, ps = op->geom.plane_stride;                              \
+    const __m256 zero = _mm256_setzero_ps();                                                         \
+    for (int32_t t = t0; t + NT <= t1; t += NT) {                                                    \
+        const int32_t q0 = op->tile_first + 16 * t;                                                  \
+        __m256 acc[2 * NT][NC];                                                                      \
+        for (int c = 0; c < NC; c++) {                                                               \
+            const __m256 b = op->bias ? _mm256_set1_ps(op->bias[c0 + c]) : zero;                     \
+            for (int j = 0; j < 2 * NT; j++) acc[j][c] = b;                                          \
+        }                                                                                            \
+        const float *wp = wg;                                                                        \
+        for (int32_t ci = 0; ci < cin; ci++) {                                                       \
+            const float *src = in + (size_t)ci * ps + q0 - pad * rs - pad;                           \
+            for (int32_t ky = 0; ky < k; ky++, src += rs) {                                          \
+                for (int32_t kx = 0; kx < k; kx++, wp += ws) {                                       \
+                    __m256 wv[NC];                                                                   \
+                    for (int c = 0; c < NC; c++) wv[c] = _mm256_broadcast_ss(wp + c);                \
+                    for (int j = 0; j < 2 * NT; j++) {                                               \
+                        const __m256 xv = _mm256_loadu_ps(src + kx + 8 * j);                         \
+                        for (int c = 0; c < NC; c++) acc[j][c] = _mm256_fmadd_ps(wv[c], xv, acc[j][c]); \
+                    }                                                                                \
+                }                                                                                    \
+            }                                                                                        \
+        }                                                                                            \
+        for (int j = 0; j < 2 * NT; j++) {                                                           \
+            const __m256i m = half_mask(op->tile_mask[t + j / 2], j % 2);                            \
+            for (int c = 0; c < NC; c++) {                                                           \
+                __m256 v = acc[j][c];                                                                \
+                /* (v > 0 ? v : +0): compare-and-zero, not max, so -0 and NaN give +0 */             \
+                if (op->relu) v = _mm256_and_ps(v, _mm256_cmp_ps(v, zero, _CMP_GT_OQ));              \
+                _mm256_maskstore_ps(out + (size_t)(c0 + c) * ps + q0 + 8 * j, m, v);                 \
+            }                                                                                        \
+        }                                                                                            \
+    }                                                                                                \
+}
+
+CONV_TILES(4, 1)
+CONV_TILES(2, 2)
+CONV_TILES(2, 1)
+CONV_TILES(1, 4)
+CONV_TILES(1, 1)
+
+pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts)
+{
+    if (op == NULL || in == NULL || out == NULL || op->w_blocked == NULL || op->tile_mask == NULL)
+        return PWFSREC_E_ARG;
+    if (op->pad > op->geom.halo || op->kernel != 2 * op->pad + 1) return PWFSREC_E_ARG;
+    int32_t t0, t1;
+    pwfsrec_share(op->n_tiles, part, n_parts, &t0, &t1);
+    const int32_t taps = op->cin * op->kernel * op->kernel;
+    const float *wg = op->w_blocked;
+    int32_t c0 = 0, left = op->cout;
+    /* channel groups 8, 4, 2, 1 in the generator's greedy order (codegen/layout.py) */
+    for (int32_t g = 8; g >= 1; g /= 2) {
+        while (left >= g) {
+            int32_t t = t0;
+            switch (g) {   /* multi-tile blocks first, then the left-over tiles one by one */
+            case 8:  conv_tiles_4_1(op, in, out, wg, 8, c0, t0, t1);          /* channels 0..3 */
+                     conv_tiles_4_1(op, in, out, wg + 4, 8, c0 + 4, t0, t1);  /* channels 4..7 */
+                     break;
+            case 4:  conv_tiles_4_1(op, in, out, wg, 4, c0, t0, t1); break;
+            case 2:  conv_tiles_2_2(op, in, out, wg, 2, c0, t, t1); t = t0 + (t1 - t0) / 2 * 2;
+                     conv_tiles_2_1(op, in, out, wg, 2, c0, t, t1); break;
+            default: conv_tiles_1_4(op, in, out, wg, 1, c0, t, t1); t = t0 + (t1 - t0) / 4 * 4;
+                     conv_tiles_1_1(op, in, out, wg, 1, c0, t, t1); break;
+            }
+            wg += (size_t)taps * g;
+            c0 += g;
+            left -= g;
+        }
+    }
+    return PWFSREC_OK;
+}
