@@ -1,0 +1,30 @@
+/* bench_floor.h: the hardware floors the kernels are compared with (bench/README.md). */
+#ifndef PWFS_BENCH_FLOOR_H
+#define PWFS_BENCH_FLOOR_H
+
+#include <stddef.h>
+
+typedef struct {
+    size_t bytes;            /* bytes read per pass (the buffer, rounded up to 1 KiB) */
+    int threads;
+    long passes;
+    double min_ns, median_ns, p99_ns, max_ns;
+} bench_bw_result;
+
+/* A plain read loop (AVX-512 loads, xor into 8 accumulators) over one buffer of `bytes`, split in
+ * halves between two threads pinned to CPUs 0 and 1 (threads == 2) or read by one thread on CPU 0.
+ * Passes are repeated for `seconds` (after 5 warm-up passes); each pass is timed from the release of
+ * both threads to the last one's finish. 0 on success. */
+int bench_floor_bw(size_t bytes, int threads, double seconds, bench_bw_result *r);
+
+typedef struct {
+    int cpu;                 /* -1: both CPUs at once (sum) */
+    long reps;
+    double best_gflops, median_gflops;
+} bench_fma_result;
+
+/* Single-precision AVX-512 FMA throughput: 16 independent zmm accumulators (vfmadd231ps), on `cpu`
+ * (or, cpu == -1, on CPUs 0 and 1 concurrently, GFLOP/s summed). 0 on success; -1 without AVX-512. */
+int bench_floor_fma(int cpu, double seconds, bench_fma_result *r);
+
+#endif

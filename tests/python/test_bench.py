@@ -1,0 +1,66 @@
+"""Smoke run of `make bench` (bench/): a few hundred calls per kernel into build/bench-smoke, then only
+the shape of its output is checked: latency.json parses and has the keys issue 5 gives (machine,
+kernels, peers, histograms), latency.md and the histogram PNGs exist. Never a timing assertion."""
+import json
+import os
+import subprocess
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+OUT = os.path.join(ROOT, "build", "bench-smoke")
+KERNEL_KEYS = ("threads", "dtype", "p50_us", "p90_us", "p99_us", "p999_us", "p9999_us", "max_us", "floor_us",
+               "bytes", "flops", "calls")
+PEER_KEYS = ("threads", "p50_us", "p99_us", "p999_us", "p9999_us", "max_us", "calls")
+
+
+@pytest.fixture(scope="module")
+def smoke():
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS")}
+    r = subprocess.run(["make", "--no-print-directory", "-C", ROOT, "bench-smoke", f"BENCH_SMOKE_OUT={OUT}"],
+                       capture_output=True, text=True, env=env, timeout=1800)
+    assert r.returncode == 0, f"make bench-smoke failed:\n{r.stdout[-3000:]}\n{r.stderr[-6000:]}"
+    with open(os.path.join(OUT, "latency.json")) as f:
+        return json.load(f)
+
+
+def test_json_has_the_issue_5_schema(smoke):
+    assert {"machine", "kernels", "peers", "histograms"} <= set(smoke)
+    assert smoke["machine"]["cpus_online"] >= 1 and "openblas_corenames" in smoke["machine"]
+    assert "steal_whole_run" in smoke["machine"]
+    families = {k["kernel"] for k in smoke["kernels"].values()}
+    assert families == {"cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame"}
+    for name, k in smoke["kernels"].items():
+        for key in KERNEL_KEYS:
+            assert key in k, f"{name} lacks {key}"
+        assert k["threads"] in (1, 2) and k["dtype"] in ("fp32", "fp16", "bf16")
+        assert all(isinstance(k[q], (int, float)) for q in KERNEL_KEYS[2:])
+    for dtype in ("fp32", "fp16", "bf16"):
+        for threads in (1, 2):
+            assert f"mvm_slopes_{dtype}_{threads}t" in smoke["kernels"]
+
+
+def test_peers_and_histograms(smoke):
+    for name in ("openblas_sgemv_slopes", "openblas_sgemv_slopes_skylakex", "onnxruntime_cnn_paper",
+                 "torch_cnn_paper", "onnxruntime_cnn_quadrant", "torch_cnn_quadrant"):
+        assert name in smoke["peers"], name
+        for key in PEER_KEYS:
+            assert key in smoke["peers"][name], f"{name} lacks {key}"
+    assert smoke["peers"]["openblas_sgemv_slopes"]["corename"]
+    h = smoke["histograms"]
+    n_bins = len(h["edges_us"]) - 1
+    for name in list(smoke["kernels"]) + list(smoke["peers"]):
+        s = h["series"][name]
+        assert len(s["counts"]) == n_bins
+        entry = smoke["kernels"].get(name) or smoke["peers"][name]
+        assert sum(s["counts"]) == entry["calls"]
+
+
+def test_report_and_plots_exist(smoke):
+    md = open(os.path.join(OUT, "latency.md")).read()
+    assert "## Targets" in md and "## Kernels" in md
+    for fam in ("cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame"):
+        p = os.path.join(OUT, f"hist_{fam}.png")
+        assert os.path.getsize(p) > 1000
+        with open(p, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
