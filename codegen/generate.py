@@ -137,11 +137,14 @@ def _wtype(storage):
     return {"fp32": "PWFSREC_W_F32", "fp16": "PWFSREC_W_F16", "bf16": "PWFSREC_W_BF16"}[storage]
 
 
-def _plan_linear(kind, calib, arr, storage):
+def _plan_linear(kind, calib, arr, storage, base):
+    """The linear paths work above `base`, the end of the CNN's region: the CNN keeps the zero halos
+    of its padded tensors between calls, so nothing else may write there."""
     r = calib["reconstructor_" + kind]
     n_modes, n_in = r.shape
     blocked, nb = L.rows16(r, storage)
-    x_off, out_off = 0, L.align(n_in)
+    x_off = L.align(base)
+    out_off = x_off + L.align(n_in)
     wn = arr.add(f"{kind}_R_rows16", blocked, f"reconstructor_{kind}.npy: [{nb}][{n_in}][16] {storage}")
     if kind == "frame":
         s0 = math.fsum(calib["reference_frame"].astype(np.float64).reshape(-1))
@@ -185,7 +188,7 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
     if calib is not None:
         for kind in ("slopes", "frame"):
             try:
-                programs[kind] = _plan_linear(kind, calib, arr, storage)
+                programs[kind] = _plan_linear(kind, calib, arr, storage, programs["cnn"]["end"])
             except ValueError as e:           # fp16 range
                 raise InputError(f"{calib_dir}: reconstructor_{kind}: {e}") from None
     ws_floats = max(p["end"] for p in programs.values())

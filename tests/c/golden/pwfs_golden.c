@@ -147,6 +147,61 @@ static void check_path(pwfsrec_path path, int is_f32)
     free(out); free(fr.data); free(ex.data); free(stx.data);
 }
 
+/* All paths interleaved on one context, frame after frame: no path may disturb another's state
+ * (the CNN keeps zero halos in the workspace between calls). */
+static void test_mixed_paths(void **s)
+{
+    (void)s;
+    const pwfsrec_path paths[3] = {PWFSREC_PATH_CNN, PWFSREC_PATH_SLOPES, PWFSREC_PATH_FRAME};
+    npy_array fr, ex[3], stx[3];
+    char name[256];
+    assert_int_equal(load("frames_u16.npy", &fr), 0);
+    int present[3] = {0, 0, 0}, max_modes = 1;
+    for (int p = 0; p < 3; p++) {
+        if (pwfsrec_n_modes(MODEL, paths[p]) == 0) continue;
+        present[p] = 1;
+        snprintf(name, sizeof name, "expected_%s_u16.npy", PATH_NAMES[paths[p]]);
+        assert_int_equal(load(name, &ex[p]), 0);
+        snprintf(name, sizeof name, "status_%s_u16.npy", PATH_NAMES[paths[p]]);
+        assert_int_equal(load(name, &stx[p]), 0);
+        if (pwfsrec_n_modes(MODEL, paths[p]) > max_modes) max_modes = pwfsrec_n_modes(MODEL, paths[p]);
+    }
+    const int64_t n = fr.shape[0];
+    const size_t npx = (size_t)MODEL->frame_h * MODEL->frame_w;
+    float *out = malloc((size_t)max_modes * sizeof(float));
+    long checked = 0, bad = 0;
+    for (int vi = 0; vi < N_VARIANTS; vi++) {
+        if (!supported(VARIANTS[vi])) continue;
+        for (int threads = 1; threads <= 2; threads++) {
+            pwfsrec_status st;
+            pwfsrec_ctx *ctx = new_ctx(threads, VARIANTS[vi], &st);
+            assert_non_null(ctx);
+            for (int64_t i = 0; i < n; i++)
+                for (int p = 0; p < 3; p++) {
+                    if (!present[p]) continue;
+                    const int nm = pwfsrec_n_modes(MODEL, paths[p]);
+                    st = pwfsrec_reconstruct(ctx, MODEL, paths[p], (const uint16_t *)fr.data + i * npx, out);
+                    if ((int32_t)st != ((const int32_t *)stx[p].data)[i]) { bad++; continue; }
+                    if (st != PWFSREC_OK) continue;
+                    checked++;
+                    if (memcmp(out, (const float *)ex[p].data + (size_t)i * nm, (size_t)nm * sizeof(float)) != 0) {
+                        print_error("  mixed: %s %s threads=%d frame %lld differs from golden\n",
+                                    PATH_NAMES[paths[p]], variant_name(VARIANTS[vi]), threads, (long long)i);
+                        bad++;
+                    }
+                }
+            free_ctx(ctx);
+        }
+    }
+    print_message("  mixed paths on one context: %ld outputs bit-exact, %ld mismatches\n", checked - bad, bad);
+    assert_int_equal(bad, 0);
+    assert_true(checked > 0);
+    free(out);
+    free(fr.data);
+    for (int p = 0; p < 3; p++)
+        if (present[p]) { free(ex[p].data); free(stx[p].data); }
+}
+
 static void test_cnn_u16(void **s) { (void)s; check_path(PWFSREC_PATH_CNN, 0); }
 static void test_cnn_f32(void **s) { (void)s; check_path(PWFSREC_PATH_CNN, 1); }
 static void test_slopes_u16(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES, 0); }
@@ -346,6 +401,7 @@ int main(int argc, char **argv)
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_cnn_u16), cmocka_unit_test(test_cnn_f32), cmocka_unit_test(test_slopes_u16),
         cmocka_unit_test(test_slopes_f32), cmocka_unit_test(test_frame_u16), cmocka_unit_test(test_frame_f32),
+        cmocka_unit_test(test_mixed_paths),
         cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_bad_arguments),
         cmocka_unit_test(test_latency),
     };
