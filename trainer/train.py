@@ -75,10 +75,11 @@ RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "ca
 # layout, bf16 + channels-last (the fastest pair measured), and batches of 64 at a higher learning
 # rate, since a few thousand frames at batch 256 give too few steps for lr 8e-5. A first check on a
 # reduced real-simulator grid (2,000 frames, batch 64, lr 1e-3) beat the linear reconstructor above
-# ~78 nm; not yet tuned at the full grid.
+# ~78 nm. At the full grid 15 epochs were too few (still improving; crossover 127 nm); the 8-minute
+# limit now ends the run (epoch ~49: crossover 109 nm).
 PRESETS = {
     "paper": {"ckpt_every_steps": 20},
-    "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "max_epochs": 15, "patience": 4,
+    "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "max_epochs": 60, "patience": 8,
              "bf16": True, "channels_last": True, "time_limit_min": 8.0},
 }
 
