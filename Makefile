@@ -35,6 +35,7 @@ include mk/data.mk
 -include codegen/codegen.mk
 -include runtime_c/runtime.mk
 -include trainer/trainer.mk
+include mk/reproduce.mk
 -include bench/bench.mk
 include tests/tests.mk
 
