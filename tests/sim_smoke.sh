@@ -10,7 +10,8 @@ exec 3>&2 2>"$dir/stderr.log"
 trap 'status=$?; if [ $status -ne 0 ]; then cat "$dir/stderr.log" >&3; fi' EXIT
 small=(--pupil-px 48 --fft-px 120 --detector-px 40 --pupil-det-px 16 --pupil-offset-det-px 10
        --n-modes 30 --dm-act-across 10 --field-stop-ld 30)
-$sim calibrate --out "$dir/calib" "${small[@]}" --threads 2
+# CALIB_THREADS=1 keeps OpenBLAS single-threaded (its own pool is invisible to TSan).
+$sim calibrate --out "$dir/calib" "${small[@]}" --threads "${CALIB_THREADS:-2}"
 $sim dataset --calib "$dir/calib" --out "$dir/ds0" --frames 6 --magnitude 9 --seed 4 --shard 0/2 \
   --save-noiseless --threads 2
 $sim dataset --calib "$dir/calib" --out "$dir/ds1" --frames 6 --magnitude 9 --seed 4 --shard 1/2 \

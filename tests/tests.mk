@@ -25,8 +25,14 @@ test-sanitize:
 
 test: test-sanitize
 
-# Valgrind tier for the simulator: the same reduced-grid CLI run under memcheck (a few minutes, so
-# not part of `make test`).
-.PHONY: test-valgrind-sim
+# Valgrind tier for the simulator: the same reduced-grid CLI run under memcheck (~30 s).
+.PHONY: test-valgrind-sim test-tsan-sim
+test: test-valgrind-sim test-tsan-sim
 test-valgrind-sim: $(SIM_BIN)
 	tests/sim_smoke.sh "valgrind -q --error-exitcode=99 --leak-check=full --errors-for-leak-kinds=definite $(abspath $(SIM_BIN))" $(BUILD)/valgrind-smoke
+
+# TSan tier for the simulator's worker threads (clang). OpenBLAS stays single-threaded: its own thread
+# pool synchronises in ways TSan cannot see and would be reported as races.
+test-tsan-sim:
+	$(MAKE) --no-print-directory BUILD=$(BUILD)/tsan-sim CC=clang EXTRA_CFLAGS="-fsanitize=thread -fno-omit-frame-pointer" $(BUILD)/tsan-sim/bin/pwfs-sim
+	CALIB_THREADS=1 OPENBLAS_NUM_THREADS=1 TSAN_OPTIONS="halt_on_error=1" tests/sim_smoke.sh $(BUILD)/tsan-sim/bin/pwfs-sim $(BUILD)/tsan-sim/smoke

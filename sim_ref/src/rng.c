@@ -73,6 +73,21 @@ double pwfs_rng_gamma(pwfs_rng *r, double shape)
     }
 }
 
+/* ln(k!) without lgamma, which writes the global signgam and so races between threads: exact sums
+ * below 64, Stirling's series above (truncation < 1e-16 relative there). */
+static double log_factorial(double k)
+{
+    if (k < 64) {
+        double s = 0;
+        for (int i = 2; i <= (int)k; i++) s += log((double)i);
+        return s;
+    }
+    const double half_log_two_pi = 0.91893853320467274178;
+    const double k2 = k * k;
+    return (k + 0.5) * log(k) - k + half_log_two_pi +
+           (1.0 / 12.0 - (1.0 / 360.0 - 1.0 / (1260.0 * k2)) / k2) / k;
+}
+
 uint32_t pwfs_rng_poisson(pwfs_rng *r, double mean)
 {
     if (!(mean > 0.0)) return 0;
@@ -98,7 +113,7 @@ uint32_t pwfs_rng_poisson(pwfs_rng *r, double mean)
         if (us >= 0.07 && v <= vr) return (uint32_t)k;
         if (k < 0.0 || (us < 0.013 && v > us)) continue;
         if (log(v) + log(inv_alpha) - log(a / (us * us) + b) <=
-            -mean + k * log_mean - lgamma(k + 1.0))
+            -mean + k * log_mean - log_factorial(k))
             return (uint32_t)k;
     }
 }
