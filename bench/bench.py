@@ -798,11 +798,12 @@ def render_md(doc, pngs):
                  f"{r['both_concurrent']['best_gflops']:.1f} ({r['both_concurrent']['median_gflops']:.1f}).")
     L.append(f"- Compute floors use the best single-core value x threads: {m['fma_peak_gflops_per_core']:.1f} GFLOP/s "
              f"per core, {m['fma_peak_gflops_2_cores']:.1f} on 2 cores.")
-    L += ["", "Read loop (floor = best pass):", "",
-          "| read buffer | threads | passes | best us | GB/s (best) | median us | GB/s (median) | p99 us |",
-          "|---|---|---|---|---|---|---|---|"]
+    L += ["", "Read loop (floor = best pass of the better of two patterns: one sequential stream per thread, or 8 "
+          "interleaved streams per thread, each for half the time):", "",
+          "| read buffer | threads | pattern | passes | best us | GB/s (best) | median us | GB/s (median) | p99 us |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for key, r in sorted(doc["floors"]["bandwidth"].items(), key=lambda kv: (kv[1]["bytes"], kv[1]["threads"])):
-        L.append(f"| {r['bytes'] / 1e6:,.2f} MB | {r['threads']} | {r['passes']:,} | {r['min_ns'] / 1e3:,.1f} | "
+        L.append(f"| {r['bytes'] / 1e6:,.2f} MB | {r['threads']} | {r.get('pattern', '')} | {r['passes']:,} | {r['min_ns'] / 1e3:,.1f} | "
                  f"{r['best_gbps']:.1f} | {r['median_ns'] / 1e3:,.1f} | {r['median_gbps']:.1f} | {r['p99_ns'] / 1e3:,.1f} |")
     L += ["", "## Targets (issue 5 section 2; this run, 2 threads unless stated)", ""]
     for t in doc["targets"]:

@@ -21,6 +21,7 @@ typedef struct {
     volatile uint64_t done;              /* pass number thread 1 finished */
     unsigned char pad2[64];
     volatile int quit;
+    int mode;
     volatile uint64_t sink;
 } bw_shared;
 
@@ -44,6 +45,34 @@ static uint64_t read_range(const unsigned char *p, size_t n)
     return lanes[0] ^ lanes[3] ^ lanes[7];
 }
 
+/* The same bytes as 8 interleaved streams (8 sub-ranges, one line of each per step): more misses in
+ * flight for buffers that do not fit the caches, where one sequential stream under-reads. */
+static uint64_t read_range8(const unsigned char *p, size_t n)
+{
+    const size_t sub = n / 8;            /* n is a multiple of 512, so sub of 64 */
+    __m512i a0 = _mm512_setzero_si512(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0, a7 = a0;
+    for (size_t i = 0; i < sub; i += 64) {
+        a0 = _mm512_xor_si512(a0, _mm512_load_si512((const void *)(p + i)));
+        a1 = _mm512_xor_si512(a1, _mm512_load_si512((const void *)(p + sub + i)));
+        a2 = _mm512_xor_si512(a2, _mm512_load_si512((const void *)(p + 2 * sub + i)));
+        a3 = _mm512_xor_si512(a3, _mm512_load_si512((const void *)(p + 3 * sub + i)));
+        a4 = _mm512_xor_si512(a4, _mm512_load_si512((const void *)(p + 4 * sub + i)));
+        a5 = _mm512_xor_si512(a5, _mm512_load_si512((const void *)(p + 5 * sub + i)));
+        a6 = _mm512_xor_si512(a6, _mm512_load_si512((const void *)(p + 6 * sub + i)));
+        a7 = _mm512_xor_si512(a7, _mm512_load_si512((const void *)(p + 7 * sub + i)));
+    }
+    a0 = _mm512_xor_si512(_mm512_xor_si512(_mm512_xor_si512(a0, a1), _mm512_xor_si512(a2, a3)),
+                          _mm512_xor_si512(_mm512_xor_si512(a4, a5), _mm512_xor_si512(a6, a7)));
+    uint64_t lanes[8];
+    _mm512_storeu_si512((void *)lanes, a0);
+    return lanes[0] ^ lanes[3] ^ lanes[7];
+}
+
+static uint64_t read_mode(int mode, const unsigned char *p, size_t n)
+{
+    return mode ? read_range8(p, n) : read_range(p, n);
+}
+
 static void *bw_helper(void *arg)
 {
     bw_shared *s = (bw_shared *)arg;
@@ -54,7 +83,7 @@ static void *bw_helper(void *arg)
         while ((g = __atomic_load_n(&s->go, __ATOMIC_ACQUIRE)) == seen && !s->quit) _mm_pause();
         if (s->quit) break;
         seen = g;
-        s->sink ^= read_range(s->buf + s->half, s->half);
+        s->sink ^= read_mode(s->mode, s->buf + s->half, s->half);
         __atomic_store_n(&s->done, g, __ATOMIC_RELEASE);
     }
     return NULL;
@@ -66,7 +95,7 @@ static int cmp_double(const void *a, const void *b)
     return (x > y) - (x < y);
 }
 
-int bench_floor_bw(size_t bytes, int threads, double seconds, bench_bw_result *r)
+int bench_floor_bw(size_t bytes, int threads, int mode, double seconds, bench_bw_result *r)
 {
     memset(r, 0, sizeof *r);
     if (threads != 1 && threads != 2) return -1;
@@ -81,6 +110,7 @@ int bench_floor_bw(size_t bytes, int threads, double seconds, bench_bw_result *r
     memset(s, 0, sizeof *s);
     s->buf = buf;
     s->half = threads == 2 ? total / 2 : total;
+    s->mode = mode;
     bench_pin_self(0);
     pthread_t th;
     if (threads == 2 && pthread_create(&th, NULL, bw_helper, s) != 0) { free(buf); free(t); free(s); return -1; }
@@ -91,7 +121,7 @@ int bench_floor_bw(size_t bytes, int threads, double seconds, bench_bw_result *r
         const uint64_t t0 = bench_now_ns();
         pass++;
         if (threads == 2) __atomic_store_n(&s->go, pass, __ATOMIC_RELEASE);
-        sink ^= read_range(buf, s->half);
+        sink ^= read_mode(mode, buf, s->half);
         if (threads == 2)
             while (__atomic_load_n(&s->done, __ATOMIC_ACQUIRE) != pass) _mm_pause();
         const uint64_t t1 = bench_now_ns();
@@ -106,6 +136,7 @@ int bench_floor_bw(size_t bytes, int threads, double seconds, bench_bw_result *r
     qsort(t, (size_t)n, sizeof *t, cmp_double);
     r->bytes = total;
     r->threads = threads;
+    r->mode = mode;
     r->passes = n;
     r->min_ns = t[0];
     r->median_ns = t[n / 2];

@@ -7,15 +7,17 @@
 typedef struct {
     size_t bytes;            /* bytes read per pass (the buffer, rounded up to 1 KiB) */
     int threads;
+    int mode;                /* 0: one sequential stream per thread, 1: 8 interleaved streams per thread */
     long passes;
     double min_ns, median_ns, p99_ns, max_ns;
 } bench_bw_result;
 
 /* A plain read loop (AVX-512 loads, xor into 8 accumulators) over one buffer of `bytes`, split in
- * halves between two threads pinned to CPUs 0 and 1 (threads == 2) or read by one thread on CPU 0.
+ * halves between two threads pinned to CPUs 0 and 1 (threads == 2) or read by one thread on CPU 0;
+ * each thread's part read as one sequential stream (mode 0) or as 8 interleaved ones (mode 1).
  * Passes are repeated for `seconds` (after 5 warm-up passes); each pass is timed from the release of
  * both threads to the last one's finish. 0 on success. */
-int bench_floor_bw(size_t bytes, int threads, double seconds, bench_bw_result *r);
+int bench_floor_bw(size_t bytes, int threads, int mode, double seconds, bench_bw_result *r);
 
 typedef struct {
     int cpu;                 /* -1: both CPUs at once (sum) */

@@ -305,19 +305,36 @@ static int cmd_run(int argc, char **argv)
 }
 
 /* ---- floors -------------------------------------------------------------------------------------- */
+static void print_bw(FILE *f, const bench_bw_result *r)
+{
+    fprintf(f, "{\"passes\": %ld, \"min_ns\": %.0f, \"median_ns\": %.0f, \"p99_ns\": %.0f, \"max_ns\": %.0f, "
+               "\"median_gbps\": %.3f, \"best_gbps\": %.3f}",
+            r->passes, r->min_ns, r->median_ns, r->p99_ns, r->max_ns, (double)r->bytes / r->median_ns,
+            (double)r->bytes / r->min_ns);
+}
+
+/* Both access patterns, half the time each; the reported floor is the pattern with the better best
+ * pass (its median beside it). */
 static int cmd_floor_bw(int argc, char **argv)
 {
     const double bytes = opt_num(argc, argv, "--bytes", 0);
     const int threads = (int)opt_num(argc, argv, "--threads", 2);
     const double seconds = opt_num(argc, argv, "--seconds", 1.0);
     if (bytes < 1024) die("--bytes: at least 1024");
-    bench_bw_result r;
-    if (bench_floor_bw((size_t)bytes, threads, seconds, &r) != 0) die("bandwidth loop failed");
+    bench_bw_result r[2];
+    for (int mode = 0; mode < 2; mode++)
+        if (bench_floor_bw((size_t)bytes, threads, mode, seconds / 2, &r[mode]) != 0) die("bandwidth loop failed");
+    const bench_bw_result *b = r[1].min_ns < r[0].min_ns ? &r[1] : &r[0];
     FILE *f = open_out(argc, argv);
-    fprintf(f, "{\"bytes_requested\": %.0f, \"bytes\": %zu, \"threads\": %d, \"passes\": %ld, \"min_ns\": %.0f, "
-               "\"median_ns\": %.0f, \"p99_ns\": %.0f, \"max_ns\": %.0f, \"median_gbps\": %.3f, \"best_gbps\": %.3f}\n",
-            bytes, r.bytes, r.threads, r.passes, r.min_ns, r.median_ns, r.p99_ns, r.max_ns, (double)r.bytes / r.median_ns,
-            (double)r.bytes / r.min_ns);
+    fprintf(f, "{\"bytes_requested\": %.0f, \"bytes\": %zu, \"threads\": %d, \"pattern\": \"%s\", \"passes\": %ld, "
+               "\"min_ns\": %.0f, \"median_ns\": %.0f, \"p99_ns\": %.0f, \"max_ns\": %.0f, \"median_gbps\": %.3f, "
+               "\"best_gbps\": %.3f, \"sequential\": ",
+            bytes, b->bytes, b->threads, b->mode ? "8 streams" : "sequential", b->passes, b->min_ns, b->median_ns,
+            b->p99_ns, b->max_ns, (double)b->bytes / b->median_ns, (double)b->bytes / b->min_ns);
+    print_bw(f, &r[0]);
+    fprintf(f, ", \"streams8\": ");
+    print_bw(f, &r[1]);
+    fprintf(f, "}\n");
     if (f != stdout) fclose(f);
     return 0;
 }
