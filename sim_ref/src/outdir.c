@@ -2,6 +2,8 @@
 
 #include <dirent.h>
 #include <errno.h>
+#include <signal.h>
+#include <stdlib.h>
 #include <stdio.h>
 #include <string.h>
 #include <sys/stat.h>
@@ -55,6 +57,39 @@ static int make_parents(const char *path)
     return 0;
 }
 
+/* Removes DIR.tmp.<pid> left by runs that were killed (their process is gone), so an interrupted
+ * long run does not leave gigabytes behind when it is started again. */
+static void remove_stale_tmp(const char *final)
+{
+    char parent[4096];
+    const char *slash = strrchr(final, '/');
+    const char *base = slash ? slash + 1 : final;
+    if (slash) {
+        size_t n = (size_t)(slash - final);
+        if (n == 0) n = 1; /* "/x" */
+        if (n >= sizeof parent) return;
+        memcpy(parent, final, n);
+        parent[n] = 0;
+    } else {
+        strcpy(parent, ".");
+    }
+    const size_t bl = strlen(base);
+    DIR *d = opendir(parent);
+    if (!d) return;
+    struct dirent *e;
+    char path[8400];
+    while ((e = readdir(d)) != NULL) {
+        if (strncmp(e->d_name, base, bl) != 0 || strncmp(e->d_name + bl, ".tmp.", 5) != 0) continue;
+        char *end;
+        long pid = strtol(e->d_name + bl + 5, &end, 10);
+        if (*end || pid <= 0 || (kill((pid_t)pid, 0) != 0 && errno == ESRCH)) {
+            snprintf(path, sizeof path, "%s/%s", parent, e->d_name);
+            if (pid > 0 && *end == 0) remove_flat_dir(path);
+        }
+    }
+    closedir(d);
+}
+
 int pwfs_outdir_begin(pwfs_outdir *o, const char *final, char *err, size_t errlen)
 {
     size_t len = strlen(final);
@@ -66,6 +101,7 @@ int pwfs_outdir_begin(pwfs_outdir *o, const char *final, char *err, size_t errle
     memcpy(o->final, final, len);
     o->final[len] = 0;
     snprintf(o->tmp, sizeof o->tmp, "%s.tmp.%ld", o->final, (long)getpid());
+    remove_stale_tmp(o->final);
     if (pwfs_is_dir(o->tmp)) remove_flat_dir(o->tmp);
     if (make_parents(o->tmp) != 0 || mkdir(o->tmp, 0777) != 0) {
         snprintf(err, errlen, "cannot create %s: %s", o->tmp, strerror(errno));
