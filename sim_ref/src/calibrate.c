@@ -73,7 +73,8 @@ static int up_to_date(const char *dir, const char *id)
     return same;
 }
 
-static void write_int_list(FILE *f, const pwfs_pyramid *py, int lambdas)
+/* The sub-band wavelengths (lambdas = 1) or their modulation point counts, comma-separated. */
+static void write_band_list(FILE *f, const pwfs_pyramid *py, int lambdas)
 {
     for (int k = 0; k < pwfs_pyramid_n_lambda(py); k++) {
         if (lambdas)
@@ -298,9 +299,9 @@ int pwfs_cmd_calibrate(int argc, char **argv)
         fprintf(f, "  \"detector_shape\": [%d, %d],\n  \"saturation_adu\": 65535,\n", H, H);
         fprintf(f, "  \"focal_px_per_lambda_over_d\": %.6g,\n", (double)p.fft_px / P);
         fprintf(f, "  \"wavelengths_nm\": [");
-        write_int_list(f, py, 1);
+        write_band_list(f, py, 1);
         fprintf(f, "],\n  \"modulation_points\": [");
-        write_int_list(f, py, 0);
+        write_band_list(f, py, 0);
         fprintf(f, "],\n  \"photons_per_frame_mag0\": %.9g,\n", pwfs_params_photons(&p, 0.0));
         fprintf(f, "  \"reference_detector_fraction\": %.9g,\n", ref_total);
         fprintf(f, "  \"reference_flux_fraction\": %.9g,\n", ref_in_pupil);

@@ -204,14 +204,13 @@ static int write_metadata(const char *dir, const ds_args *a, const ds_job *j, co
     return pwfs_textfile_commit(&tf, err, errlen);
 }
 
-static int parse_args(int argc, char **argv, int is_noise, ds_args *a, pwfs_params *over,
-                      char *set_names[], char *set_values[], int *n_set, char *err, size_t errlen)
+static int parse_args(int argc, char **argv, int is_noise, ds_args *a, char *set_names[],
+                      char *set_values[], int *n_set, char *err, size_t errlen)
 {
     memset(a, 0, sizeof *a);
     a->threads = pwfs_default_threads();
     a->shard_n = 1;
     *n_set = 0;
-    (void)over;
     for (int i = 0; i < argc; i++) {
         const char *f = argv[i];
         if (!strcmp(f, "--noiseless") && !is_noise) {
@@ -313,7 +312,7 @@ static int run(int argc, char **argv, int is_noise)
     memset(&od, 0, sizeof od);
     ds_job j;
     memset(&j, 0, sizeof j);
-    if (parse_args(argc, argv, is_noise, &a, &p, set_names, set_values, &n_set, err, sizeof err)) {
+    if (parse_args(argc, argv, is_noise, &a, set_names, set_values, &n_set, err, sizeof err)) {
         fprintf(stderr, "pwfs-sim %s: %s\n", cmd, err);
         return 2;
     }
