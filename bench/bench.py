@@ -690,6 +690,7 @@ class Bench:
             import matplotlib
             matplotlib.use("Agg")
             import matplotlib.pyplot as plt
+            import matplotlib.ticker
         except ImportError as ex:
             self.notes.append(f"no PNGs: {ex}")
             return []
@@ -721,6 +722,7 @@ class Bench:
                         transform=ax.get_xaxis_transform())
             ax.set_xscale("log")
             ax.set_yscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.set_xlabel("latency per call, us (log scale; 20 bins per decade)")
             ax.set_ylabel("calls per bin (log scale)")
             ax.set_title(f"{fam}: raw frame in -> modes out (peers dashed; 1 thread dotted)")
