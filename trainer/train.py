@@ -55,6 +55,9 @@ class TrainConfig:
     weight_b: float = 0.975       # per nm of the map RMS (rms_nm.npy)
     max_epochs: int = 500         # a bound; early stopping ends the run first
     patience: int = 10            # epochs without a better validation MSE before stopping
+    lr_decay: float = 1.0         # multiply lr by this after lr_patience epochs without a better
+    lr_patience: int = 3          # validation MSE (Keras' ReduceLROnPlateau); 1.0: constant (paper)
+    min_lr: float = 1e-6
     seed: int = 0                 # weights and the per-epoch shuffle; resume needs nothing else
     # Speed; none of these change what is learnt beyond float rounding.
     device: str = "auto"          # "auto": CUDA when present, else CPU
@@ -81,6 +84,10 @@ PRESETS = {
     "paper": {"ckpt_every_steps": 20},
     "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "max_epochs": 60, "patience": 8,
              "bf16": True, "channels_last": True, "time_limit_min": 8.0},
+    # Paper-scale data on 2 CPU cores (make reproduce REPRO_CONFIG=cpu): the demo's fast settings,
+    # with the lr cut on plateaus since the epochs are few and long; bound the run by time_limit_min.
+    "cpu": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
+            "max_epochs": 200, "patience": 8, "bf16": True, "channels_last": True, "ckpt_every_steps": 100},
 }
 
 
@@ -213,7 +220,9 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False) if os.path.exists(ckpt_path) else None
     if ck is not None:
         # Resume: the run must be the same run (config, data, calibration), run control aside.
-        old = {k: v for k, v in ck["config"].items() if k not in RUN_CONTROL}
+        # Keys added since the checkpoint was written take their defaults (which keep old behaviour).
+        saved = dict(dataclasses.asdict(TrainConfig()), **ck["config"])
+        old = {k: v for k, v in saved.items() if k not in RUN_CONTROL}
         new = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_CONTROL}
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
         if diff:
@@ -242,7 +251,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         model = init_seeded(mcfg, mask, cfg.seed)
         st = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val_mse": float("inf"),
               "best_val_rss_nm": float("inf"), "best_epoch": -1, "bad_epochs": 0, "curves": [],
-              "epoch_loss_sum": 0.0, "status": "running"}
+              "epoch_loss_sum": 0.0, "status": "running", "lr": cfg.lr, "lr_bad_epochs": 0}
         provenance["code_version_at_start"] = provenance["code_version"]
 
     if main:
@@ -264,7 +273,9 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         model.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if ck is not None:
-        opt.load_state_dict(ck["optimizer"])
+        opt.load_state_dict(ck["optimizer"])       # carries the current (possibly decayed) lr
+    st.setdefault("lr", cfg.lr)
+    st.setdefault("lr_bad_epochs", 0)
     net = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
@@ -341,7 +352,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
             val_mse, val_rss = validate(model, x_val, y_val, cfg, device, amp)
             row = {"epoch": st["epoch"], "steps": st["global_step"],
                    "train_loss": st["epoch_loss_sum"] / max(len(batches), 1),
-                   "val_mse": val_mse, "val_rss_nm": val_rss, "seconds": time.time() - t_epoch}
+                   "val_mse": val_mse, "val_rss_nm": val_rss, "lr": st["lr"], "seconds": time.time() - t_epoch}
             st["curves"].append(row)
             if main:
                 print(f"epoch {row['epoch']}: loss {row['train_loss']:.4g}, val mse {val_mse:.4g} nm^2, "
@@ -349,12 +360,21 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
             st["epoch"] += 1
             st["step_in_epoch"], st["epoch_loss_sum"] = 0, 0.0
             if val_mse < st["best_val_mse"]:
-                st.update(best_val_mse=val_mse, best_val_rss_nm=val_rss, best_epoch=row["epoch"], bad_epochs=0)
+                st.update(best_val_mse=val_mse, best_val_rss_nm=val_rss, best_epoch=row["epoch"], bad_epochs=0,
+                          lr_bad_epochs=0)
                 if main:
                     save_atomic(dict(snapshot(), epoch=row["epoch"], val_mse=val_mse, val_rss_nm=val_rss),
                                 best_path)
             else:
                 st["bad_epochs"] += 1
+                st["lr_bad_epochs"] += 1
+                if cfg.lr_decay < 1.0 and st["lr_bad_epochs"] >= cfg.lr_patience and st["lr"] > cfg.min_lr:
+                    # A plateau at a high lr is mostly gradient noise; a smaller step finds the floor.
+                    st["lr"], st["lr_bad_epochs"] = max(st["lr"] * cfg.lr_decay, cfg.min_lr), 0
+                    for g in opt.param_groups:
+                        g["lr"] = st["lr"]
+                    if main:
+                        print(f"train: lr -> {st['lr']:.3g}", file=sys.stderr)
             if st["bad_epochs"] >= cfg.patience:
                 break
             if cfg.time_limit_min and time.time() - t_start > 60 * cfg.time_limit_min:

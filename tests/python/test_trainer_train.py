@@ -49,6 +49,21 @@ def test_training_reduces_loss(dirs, tmp_path):
     assert run(dirs, tmp_path, max_epochs=4)["global_step"] == 32
 
 
+def test_lr_decays_on_plateau_and_resumes(dirs, tmp_path):
+    # lr 0.3 is far too large for this problem, so validation stalls and the plateau rule must fire;
+    # patience 1 makes it fire at the first epoch without a better validation MSE.
+    kw = dict(lr=0.3, max_epochs=6, patience=6, lr_decay=0.1, lr_patience=1, min_lr=1e-4)
+    a = run(dirs, tmp_path / "a", **kw)
+    lrs = [r["lr"] for r in a["curves"]]
+    assert lrs[0] == 0.3 and min(lrs) < 0.3 and all(x >= 1e-4 for x in lrs)
+    for prev, cur in zip(lrs, lrs[1:]):           # only ever decays, by the factor
+        assert cur == prev or cur == pytest.approx(max(prev * 0.1, 1e-4))
+    b = run(dirs, tmp_path / "b", max_steps=3 * 8 + 2, **kw)      # interrupted mid-epoch 3
+    b = run(dirs, tmp_path / "b", **kw)
+    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in a["curves"]]
+    assert strip == [{k: v for k, v in r.items() if k != "seconds"} for r in b["curves"]]
+
+
 def test_resume_gives_identical_weights(dirs, tmp_path):
     kw = dict(max_epochs=2, batchnorm=True)                      # BN: its buffers must resume too
     a = run(dirs, tmp_path / "a", cache_inputs=False, **kw)      # the cache changes nothing either
