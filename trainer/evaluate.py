@@ -663,9 +663,9 @@ def magnitude_models(R):
 
 
 def fvalue_groups(R):
-    """f-value robustness: models trained at the same magnitude with the same sample weighting on
-    different f-values, and the test sets at that magnitude for those f-values. [] when there is not
-    a pair of each."""
+    """f-value robustness: models trained at the same magnitude with the same sample weighting (on
+    one or several f-values), and the test sets at that magnitude for every f-value there is. []
+    when there are not two such test sets."""
     groups = {}
     for k, c in model_list(R):
         mag, fv = c.train_cond.get("magnitude"), c.train_cond.get("fvalue")
@@ -674,10 +674,12 @@ def fvalue_groups(R):
         groups.setdefault((mag, c.sample_weights), {}).setdefault(fv, (k, c))
     out = []
     for (mag, sw), by_fv in groups.items():
-        if len(by_fv) < 2:
-            continue
-        tests = {fv: find_test(R, mag, fv) for fv in by_fv}
-        tests = {fv: t for fv, t in tests.items() if t is not None}
+        # Every f-value tested at this magnitude: with models trained on one f-value only, this is
+        # still how that model fares on turbulence of other spectral slopes.
+        tests = {}
+        for t in R["tests"]:
+            if _same(t.magnitude, mag) and t.fvalue is not None:
+                tests.setdefault(float(t.fvalue), t)
         if len(tests) >= 2:
             out.append({"magnitude": mag, "sample_weights": sw, "models": by_fv, "tests": tests})
     return out
@@ -796,7 +798,9 @@ def summarize(R):
                 rows[f"model p{fv_model:.1f} on test p{fv_test:.1f}"] = _stats(t.x, t.res[k], lo, hi)[0]
             rows[f"linear on test p{fv_test:.1f}"] = (_stats(t.x, t.res["linear"], lo, hi)[0]
                                                       if "linear" in t.res else None)
-        rob.append({"magnitude": g["magnitude"], "window_150_nm": rows})
+        rob.append({"magnitude": g["magnitude"], "sample_weights": g["sample_weights"],
+                    "trained_fvalues": sorted(float(f) for f in g["models"]),
+                    "tested_fvalues": sorted(g["tests"]), "window_150_nm": rows})
     abl = []
     for g in ablation_groups(R):
         t = g["test"]

@@ -277,8 +277,8 @@ def fig_fvalue(R, M, out):
     title = "f-value robustness"
     groups = ev.fvalue_groups(R)
     if not groups:
-        return _skip(title, "needs models trained on two f-values (--compare LABEL=RUN) and test sets "
-                            "at both (test_m{mag}_p{fvalue}); make reproduce supplies them")
+        return _skip(title, "needs test sets at two f-values (test_m{mag}_p{fvalue}) and, for the full "
+                            "figure, models trained on each (--compare LABEL=RUN); make reproduce supplies them")
     g = groups[0]
     tests = sorted(g["tests"].items())
     fig, axes = plt.subplots(len(tests), 2, figsize=(11, 4 * len(tests)), squeeze=False)
@@ -317,9 +317,9 @@ def fig_fvalue(R, M, out):
         ax.set_ylabel("RMS error, nm")
         ax.grid(alpha=0.3, which="both")
     return {"file": _save(fig, out, "fvalue_robustness.png"), "title": title,
-            "caption": "Models trained on each f-value, tested on both (paper Figs. 'f_summary' and "
-                       "'f_summary_rms'): residual vs RMS (left) and error by mode with the ratio to "
-                       "the linear reconstructor (right)."}
+            "caption": "Models trained on each f-value there is, tested on every f-value (paper Figs. "
+                       "'f_summary' and 'f_summary_rms'): residual vs RMS (left) and error by mode with "
+                       "the ratio to the linear reconstructor (right)."}
 
 
 def fig_ablation(R, M, out):

@@ -182,6 +182,11 @@ def test_checkpoint_ridge_compares(world, tmp_path):
     # Compared runs: the f-value robustness and ablation figures and numbers.
     assert "fvalue_robustness.png" in m["figures"] and "weighting_ablation.png" in m["figures"]
     assert m["fvalue_robustness"] and m["weighting_ablation"][0]["test"] == "test_m8_p2.0"
+    rob = {r["sample_weights"]: r for r in m["fvalue_robustness"]}
+    assert rob[True]["trained_fvalues"] == [2.0, 2.2] and rob[True]["tested_fvalues"] == [2.0, 2.2]
+    # A model trained on one f-value is still shown on the other (how it fares off its slope).
+    assert rob[False]["trained_fvalues"] == [2.0]
+    assert rob[False]["window_150_nm"]["model p2.0 on test p2.2"]["mean"] is not None
     assert set(m["crossover_nm"]) >= {"8", "9", "10"} and m["crossover_nm"]["9"] is None
     assert m["datasets"]["train"]["metadata_sha256"] == data.sha256_file(os.path.join(world["train"], "metadata.json"))
     assert "train:p2.2" in m["datasets"] and m["datasets"]["train:p2.2"]["fvalue"] == 2.2
