@@ -472,7 +472,8 @@ class Bench:
         calls = self.a.peer_calls if which == "slopes" else max(1, self.a.peer_calls // 10)
         run_json([self.a.openblas_bin, "--matrix", matrix, "--calls", calls, "--warmup", max(20, self.a.warmup // 5),
                   "--threads", 2, "--max-seconds", self.a.max_seconds, "--min-calls", min(self.a.min_calls, calls),
-                  "--lock", self.a.lock, "--raw-out", base + ".u64", "--json-out", base + ".json"], env=env)
+                  "--lock", self.a.lock, "--fifo", self.a.fifo, "--raw-out", base + ".u64", "--json-out", base + ".json"],
+                 env=env)
         meta = load_json(base + ".json")
         stats, hist = summarize(np.fromfile(base + ".u64", dtype="<u8"))
         e = {"peer": "openblas cblas_sgemv", "threads": meta["threads"], "dtype": "fp32", "matrix": f"{meta['m']}x{meta['n']}"}

@@ -1,17 +1,21 @@
 /* pwfs-bench-openblas: the OpenBLAS peer, cblas_sgemv on the same matrix as the slopes or full-frame MVM.
  *
  *   pwfs-bench-openblas --matrix R.npy --calls N [--warmup W] [--threads T] [--max-seconds S --min-calls M]
- *                       [--lock 0|1] [--raw-out F.u64] [--json-out F.json]
+ *                       [--lock 0|1] [--fifo PRIO] [--raw-out F.u64] [--json-out F.json]
  *
  * R.npy: float32 [n_modes, n_in] row-major (the calibration's reconstructor); y = R x with
  * cblas_sgemv(RowMajor, NoTrans), x cycling through a ring of 64 distinct vectors prepared before the
  * timing (so the peer's time excludes computing slopes / dI, which the kernels' time includes). The
- * JSON names the kernel OpenBLAS ran (openblas_get_corename) and the OPENBLAS_* variables in force. */
+ * JSON names the kernel OpenBLAS ran (openblas_get_corename) and the OPENBLAS_* variables in force.
+ * --fifo PRIO puts every thread of the process (ours and OpenBLAS's pool) in SCHED_FIFO, so that a
+ * tail comparison with pwfs-bench --fifo is like for like. */
 #define _GNU_SOURCE 1
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <dirent.h>
+#include <sched.h>
 #include <sys/mman.h>
 
 #include <cblas.h>
@@ -43,6 +47,25 @@ static void json_env(FILE *f, const char *name)
     else fprintf(f, "null");
 }
 
+/* SCHED_FIFO for every thread in /proc/self/task (OpenBLAS starts its pool before main, so the
+ * threads would not inherit it from us); the number of threads switched, or -1 if any refused. */
+static int fifo_all_threads(int prio)
+{
+    DIR *d = opendir("/proc/self/task");
+    if (!d) return -1;
+    struct sched_param sp;
+    memset(&sp, 0, sizeof sp);
+    sp.sched_priority = prio;
+    int n = 0, bad = 0;
+    for (struct dirent *e; (e = readdir(d)) != NULL;) {
+        if (e->d_name[0] == '.') continue;
+        if (sched_setscheduler((pid_t)atoi(e->d_name), SCHED_FIFO, &sp) == 0) n++;
+        else bad = 1;
+    }
+    closedir(d);
+    return bad ? -1 : n;
+}
+
 int main(int argc, char **argv)
 {
     const char *mat = opt_str(argc, argv, "--matrix", NULL);
@@ -52,6 +75,7 @@ int main(int argc, char **argv)
     const double max_s = opt_num(argc, argv, "--max-seconds", 0);
     const long min_calls = (long)opt_num(argc, argv, "--min-calls", 1000);
     const int lock = (int)opt_num(argc, argv, "--lock", 1);
+    const int fifo = (int)opt_num(argc, argv, "--fifo", 0);
     const char *raw_out = opt_str(argc, argv, "--raw-out", NULL);
     const char *json_out = opt_str(argc, argv, "--json-out", NULL);
     if (!mat || calls < 1 || warmup < 1) {
@@ -85,6 +109,7 @@ int main(int argc, char **argv)
     cblas_sgemv(CblasRowMajor, CblasNoTrans, m, n, 1.0f, A, n, x, 1, 0.0f, y, 1);
     bench_pin_self(0);
     const int locked = lock ? mlockall(MCL_CURRENT | MCL_FUTURE) == 0 : 0;
+    const int fifo_threads = fifo > 0 ? fifo_all_threads(fifo) : 0;
     long r = 0;
     for (long i = 0; i < warmup; i++) {
         const uint64_t t0 = bench_now_ns();
@@ -119,9 +144,10 @@ int main(int argc, char **argv)
     FILE *f = json_out ? fopen(json_out, "w") : stdout;
     if (!f) return 2;
     fprintf(f, "{\"corename\": \"%s\", \"config\": \"%s\", \"threads\": %d, \"m\": %d, \"n\": %d, \"calls\": %ld, "
-               "\"calls_requested\": %ld, \"warmup\": %ld, \"wall_s\": %.3f, \"memory_locked\": %s, \"env\": {",
+               "\"calls_requested\": %ld, \"warmup\": %ld, \"wall_s\": %.3f, \"memory_locked\": %s, "
+               "\"fifo_requested\": %d, \"sched_fifo_threads\": %d, \"env\": {",
             openblas_get_corename(), openblas_get_config(), openblas_get_num_threads(), m, n, calls, requested, warmup,
-            (double)(w1 - w0) * 1e-9, locked ? "true" : "false");
+            (double)(w1 - w0) * 1e-9, locked ? "true" : "false", fifo, fifo_threads);
     json_env(f, "OPENBLAS_CORETYPE");
     fprintf(f, ", ");
     json_env(f, "OPENBLAS_L2_SIZE");
