@@ -73,8 +73,8 @@ def _plan_cnn(model, arr, storage):
     vecs = [vec_base, vec_base + vec_cap]
     end = vec_base + 2 * vec_cap
 
-    first, masks = L.tile_masks(g)
-    mask_name = arr.add("tile_mask", masks, "16-pixel tile masks of the conv planes") if convs else None
+    supports = L.conv_supports(model["layers"], (h, w))
+    n_dense = L.n_dense_tiles(g)
     ref = arr.add("cnn_ref", _ref(model["reference_frame"], model["scale"]),
                   "ref_cnn[p] = RN32(1000 I0[p] / fsum(I0)), docs/arithmetic.md section 2")
     ops = [{"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_CNN", "name": "preprocess", "torch": None,
@@ -94,11 +94,17 @@ def _plan_cnn(model, arr, storage):
             wb = arr.add(f"{nm}_w_blocked", L.conv_blocked(lay["weight"]),
                          f"{lay['name']}: channel groups {L.channel_groups(lay['cout'])}, [cin][k][k][group]")
             b = arr.add(f"{nm}_bias", lay["bias"], lay["name"]) if lay["bias"] is not None else None
+            offs, masks = L.tile_list(g, supports[i])
+            n_sup = int(supports[i].sum())
+            sup = (f"support: {n_sup} of {h * w} pixels ({100.0 * n_sup / (h * w):.1f} %), "
+                   f"{offs.size} of {n_dense} 16-pixel tiles")
+            to = arr.add(f"{nm}_tile_offset", offs, f"{lay['name']} {sup}: plane offset of each tile")
+            tm = arr.add(f"{nm}_tile_mask", masks, f"{lay['name']} {sup}: bit l set = pixel offset + l is computed")
             ops.append({"tpl": "op_conv2d", "type": "PWFSREC_OP_CONV2D", "name": lay["name"],
                         "torch": lay["torch"], "in": bufs[cur], "out": bufs[out], "geom": dict(g, c=lay["cout"]),
                         "cin": lay["cin"], "cout": lay["cout"], "kernel": lay["kernel"], "pad": lay["pad"],
-                        "relu": int(fuse), "w_oihw": wo, "w_blocked": wb, "bias": b, "tile_mask": mask_name,
-                        "tile_first": first, "n_tiles": int(masks.size),
+                        "relu": int(fuse), "w_oihw": wo, "w_blocked": wb, "bias": b, "tile_offset": to,
+                        "tile_mask": tm, "n_tiles": int(offs.size), "support": sup,
                         "relu_name": layers[i + 1]["name"] if fuse else None})
             cur, cur_c = out, lay["cout"]
             i += 2 if fuse else 1

@@ -49,7 +49,8 @@ pwfsrec_status pwfsrec_slopes_u16_ref(const pwfsrec_op *op, const uint16_t *fram
 pwfsrec_status pwfsrec_slopes_f32_ref(const pwfsrec_op *op, const float *frame, float inv_n,
                                       float *out, int part, int n_parts);
 
-/* CONV2D, planar padded tensors (pwfsrec_model.h). ref: unit = output rows; avx512/avx2: 16-px tiles. */
+/* CONV2D, planar padded tensors (pwfsrec_model.h), computed on the op's support only (the pixels of
+ * its tile list; the others are not written). Unit = the support's 16-pixel tiles, in every variant. */
 pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts);
 pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, float *out, int part,
                                          int n_parts);

@@ -5,6 +5,8 @@
  * Workspace addressing: every op names its input and output by an offset in floats from the
  * 64-byte-aligned workspace base. Conv tensors are planar C x (H + 2 halo) x row_stride with zero
  * halos that nothing ever writes (init zeroes the workspace), so kernels need no boundary tests.
+ * A conv computes only its support (docs/arithmetic.md section 4): the pixels the model's output
+ * depends on, listed as 16-pixel tiles with masks; its other pixels keep whatever the buffer held.
  * The generator plans the offsets; pwfsrec_init checks every one against workspace_bytes. */
 #ifndef PWFSREC_MODEL_H
 #define PWFSREC_MODEL_H
@@ -12,7 +14,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 1u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 2u      /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
 
@@ -55,8 +57,13 @@ typedef struct {
     const float *w_oihw;      /* [cout][cin][k][k]: the reference kernel's plain layout */
     const float *w_blocked;   /* per channel group (8,4,2,1 greedy): [cin][k][k][group], optimised */
     const float *bias;        /* [cout] or NULL */
-    const uint16_t *tile_mask;/* per 16-pixel tile of the flattened plane: lanes that are real pixels */
-    int32_t tile_first;       /* flat offset of the first real pixel in a plane */
+    /* The support as n_tiles 16-pixel tiles of the flattened plane, in increasing offset order:
+     * tile t covers plane offsets tile_offset[t] + [0, 16), and bit l of tile_mask[t] is set when
+     * pixel tile_offset[t] + l is computed (a real pixel of the support; halo bits are 0). Kernels
+     * split the tiles between parts. Every tile starts between the plane's first and last real
+     * pixel, so all its taps stay inside the plane (pwfsrec_init checks this and every mask bit). */
+    const int32_t *tile_offset;
+    const uint16_t *tile_mask;
     int32_t n_tiles;
 
     /* RELU */

@@ -1,9 +1,10 @@
 /* AVX2 + FMA conv2d: the AVX-512 kernel's scheme at 256 bits, vectorised across output pixels and
  * output channels, never across a reduction.
  *
- * The unit of work is still the generator's 16-pixel tile of the flat row-major plane (tile_first,
- * tile_mask, n_tiles), each tile as two 8-lane halves: half h is lanes [8h, 8h + 8) of the tile and
- * is stored with the matching 8 bits of tile_mask (vmaskmovps), so the zero halo is never written.
+ * The unit of work is still the generator's 16-pixel tile of the flat row-major plane (tile_offset,
+ * tile_mask, n_tiles: the conv's support), each tile as two 8-lane halves: half h is lanes
+ * [8h, 8h + 8) of the tile and is stored with the matching 8 bits of tile_mask (vmaskmovps), so
+ * neither the zero halo nor any pixel outside the support is ever written.
  * Each pass keeps NC x 2NT = 8 ymm accumulators (4 channels x 1 tile, 2 x 2, 1 x 4) so 8
  * independent chains hide the FMA latency within the 16 ymm registers; the 8-channel group of the
  * [cin][k][k][group] weight layout runs as two 4-channel passes (weight stride WS = group size).
@@ -28,8 +29,10 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float 
     const int32_t cin = op->cin, k = op->kernel, pad = op->pad;                                      \
     const int32_t rs = op->geom.row_stride, ps = op->geom.plane_stride;                              \
     const __m256 zero = _mm256_setzero_ps();                                                         \
+    const int32_t tap0 = pad * rs + pad;            /* tap (0, 0) sits tap0 floats before the pixel */ \
     for (int32_t t = t0; t + NT <= t1; t += NT) {                                                    \
-        const int32_t q0 = op->tile_first + 16 * t;                                                  \
+        int32_t d[NT];                                                                               \
+        for (int j = 0; j < NT; j++) d[j] = op->tile_offset[t + j] - tap0;                           \
         __m256 acc[2 * NT][NC];                                                                      \
         for (int c = 0; c < NC; c++) {                                                               \
             const __m256 b = op->bias ? _mm256_set1_ps(op->bias[c0 + c]) : zero;                     \
@@ -37,13 +40,13 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float 
         }                                                                                            \
         const float *wp = wg;                                                                        \
         for (int32_t ci = 0; ci < cin; ci++) {                                                       \
-            const float *src = in + (size_t)ci * ps + q0 - pad * rs - pad;                           \
+            const float *src = in + (size_t)ci * ps;                                                 \
             for (int32_t ky = 0; ky < k; ky++, src += rs) {                                          \
                 for (int32_t kx = 0; kx < k; kx++, wp += ws) {                                       \
                     __m256 wv[NC];                                                                   \
                     for (int c = 0; c < NC; c++) wv[c] = _mm256_broadcast_ss(wp + c);                \
                     for (int j = 0; j < 2 * NT; j++) {                                               \
-                        const __m256 xv = _mm256_loadu_ps(src + kx + 8 * j);                         \
+                        const __m256 xv = _mm256_loadu_ps(src + d[j / 2] + 8 * (j % 2) + kx);        \
                         for (int c = 0; c < NC; c++) acc[j][c] = _mm256_fmadd_ps(wv[c], xv, acc[j][c]); \
                     }                                                                                \
                 }                                                                                    \
@@ -55,7 +58,7 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float 
                 __m256 v = acc[j][c];                                                                \
                 /* (v > 0 ? v : +0): compare-and-zero, not max, so -0 and NaN give +0 */             \
                 if (op->relu) v = _mm256_and_ps(v, _mm256_cmp_ps(v, zero, _CMP_GT_OQ));              \
-                _mm256_maskstore_ps(out + (size_t)(c0 + c) * ps + q0 + 8 * j, m, v);                 \
+                _mm256_maskstore_ps(out + (size_t)(c0 + c) * ps + d[j / 2] + 8 * (j % 2) + tap0, m, v); \
             }                                                                                        \
         }                                                                                            \
     }                                                                                                \
@@ -69,7 +72,8 @@ CONV_TILES(1, 1)
 
 pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts)
 {
-    if (op == NULL || in == NULL || out == NULL || op->w_blocked == NULL || op->tile_mask == NULL)
+    if (op == NULL || in == NULL || out == NULL || op->w_blocked == NULL || op->tile_offset == NULL ||
+        op->tile_mask == NULL)
         return PWFSREC_E_ARG;
     if (op->pad > op->geom.halo || op->kernel != 2 * op->pad + 1) return PWFSREC_E_ARG;
     int32_t t0, t1;

@@ -2,8 +2,10 @@
  *
  * The plane is treated as one flat row-major array of row_stride-wide rows, so every tap is a fixed
  * offset (ky - pad) * row_stride + (kx - pad) and a 16-pixel tile is one unaligned load; the tiles
- * cover the real pixels from tile_first on, and lanes that fall on the halo are masked off at the
- * store (tile_mask), so the zero halo is never written. Each output channel group keeps
+ * are the generator's list of the conv's support (tile_offset), and lanes outside the support (the
+ * halo among them) are masked off at the store (tile_mask), so they are never written: the halo
+ * stays zero, and the tiles' other lanes compute from whatever the input holds there and are
+ * dropped. A block of NT tiles loads each tile from its own offset. Each output channel group keeps
  * NC x NT accumulators (24 zmm for 8 channels x 3 tiles, 16 for 4x4 and 2x8, 8 for the 1-channel projection) so that enough
  * independent chains hide the 4-cycle FMA latency: per tap, NT loads and NC*NT FMAs with broadcast
  * weights ([cin][k][k][group] layout: the NC weights of a tap are contiguous).
@@ -20,8 +22,10 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float 
     const int32_t cin = op->cin, k = op->kernel, pad = op->pad;                                      \
     const int32_t rs = op->geom.row_stride, ps = op->geom.plane_stride;                              \
     const __m512 zero = _mm512_setzero_ps();                                                         \
+    const int32_t tap0 = pad * rs + pad;            /* tap (0, 0) sits tap0 floats before the pixel */ \
     for (int32_t t = t0; t + NT <= t1; t += NT) {                                                    \
-        const int32_t q0 = op->tile_first + 16 * t;                                                  \
+        int32_t d[NT];                                                                               \
+        for (int j = 0; j < NT; j++) d[j] = op->tile_offset[t + j] - tap0;                           \
         __m512 acc[NT][NC];                                                                          \
         for (int c = 0; c < NC; c++) {                                                               \
             const __m512 b = op->bias ? _mm512_set1_ps(op->bias[c0 + c]) : zero;                     \
@@ -29,11 +33,11 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float 
         }                                                                                            \
         const float *wp = wg;                                                                        \
         for (int32_t ci = 0; ci < cin; ci++) {                                                       \
-            const float *src = in + (size_t)ci * ps + q0 - pad * rs - pad;                           \
+            const float *src = in + (size_t)ci * ps;                                                 \
             for (int32_t ky = 0; ky < k; ky++, src += rs) {                                          \
                 for (int32_t kx = 0; kx < k; kx++, wp += NC) {                                       \
                     __m512 xv[NT];                                                                   \
-                    for (int j = 0; j < NT; j++) xv[j] = _mm512_loadu_ps(src + kx + 16 * j);         \
+                    for (int j = 0; j < NT; j++) xv[j] = _mm512_loadu_ps(src + d[j] + kx);           \
                     for (int c = 0; c < NC; c++) {                                                   \
                         const __m512 wv = _mm512_set1_ps(wp[c]);                                     \
                         for (int j = 0; j < NT; j++) acc[j][c] = _mm512_fmadd_ps(wv, xv[j], acc[j][c]); \
@@ -47,7 +51,7 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float 
                 __m512 v = acc[j][c];                                                                \
                 /* (v > 0 ? v : +0): compare-and-zero, not max, so -0 and NaN give +0 */             \
                 if (op->relu) v = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(v, zero, _CMP_GT_OQ), v);   \
-                _mm512_mask_storeu_ps(out + (size_t)(c0 + c) * ps + q0 + 16 * j, m, v);              \
+                _mm512_mask_storeu_ps(out + (size_t)(c0 + c) * ps + d[j] + tap0, m, v);              \
             }                                                                                        \
         }                                                                                            \
     }                                                                                                \
@@ -65,7 +69,8 @@ CONV_TILES(1, 1)
 pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, float *out, int part,
                                          int n_parts)
 {
-    if (op == NULL || in == NULL || out == NULL || op->w_blocked == NULL || op->tile_mask == NULL)
+    if (op == NULL || in == NULL || out == NULL || op->w_blocked == NULL || op->tile_offset == NULL ||
+        op->tile_mask == NULL)
         return PWFSREC_E_ARG;
     if (op->pad > op->geom.halo || op->kernel != 2 * op->pad + 1) return PWFSREC_E_ARG;
     int32_t t0, t1;

@@ -1,23 +1,33 @@
 /* Reference conv2d: the canonical chain written as plainly as possible (docs/arithmetic.md
  * section 4). in/out are planar padded tensors; the halo (>= pad) is zero, so out-of-image taps
- * read +0.0f and stay in the chain, exactly as the contract requires. Unit of work: output rows. */
+ * read +0.0f and stay in the chain, exactly as the contract requires.
+ *
+ * Only the conv's support is computed: the pixels whose bit is set in the generator's tile list
+ * (tile_offset, tile_mask), the very set the SIMD kernels store; every other pixel of `out` is left
+ * as it is. Unit of work: the tiles, split between parts as in the SIMD kernels. */
 #include <math.h>
 
 #include "pwfsrec_kernels.h"
 
 pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts)
 {
-    if (op == NULL || in == NULL || out == NULL || op->w_oihw == NULL) return PWFSREC_E_ARG;
+    if (op == NULL || in == NULL || out == NULL || op->w_oihw == NULL || op->tile_offset == NULL ||
+        op->tile_mask == NULL)
+        return PWFSREC_E_ARG;
     const int32_t cin = op->cin, cout = op->cout, k = op->kernel, pad = op->pad;
     const int32_t h = op->geom.h, w = op->geom.w, halo = op->geom.halo;
     const int32_t rs = op->geom.row_stride, ps = op->geom.plane_stride;
     if (pad > halo || k != 2 * pad + 1) return PWFSREC_E_ARG;
-    int32_t y0, y1;
-    pwfsrec_share(h, part, n_parts, &y0, &y1);
-    for (int32_t co = 0; co < cout; co++) {
-        const float *wc = op->w_oihw + (size_t)co * cin * k * k;
-        for (int32_t y = y0; y < y1; y++) {
-            for (int32_t x = 0; x < w; x++) {
+    int32_t t0, t1;
+    pwfsrec_share(op->n_tiles, part, n_parts, &t0, &t1);
+    for (int32_t t = t0; t < t1; t++) {
+        for (int32_t lane = 0; lane < PWFSREC_LANES; lane++) {
+            if (!((op->tile_mask[t] >> lane) & 1u)) continue;
+            const int32_t q = op->tile_offset[t] + lane;      /* flat plane offset of the pixel */
+            const int32_t y = q / rs - halo, x = q % rs - halo;
+            if (y < 0 || y >= h || x < 0 || x >= w) return PWFSREC_E_ARG;   /* a bit on the halo */
+            for (int32_t co = 0; co < cout; co++) {
+                const float *wc = op->w_oihw + (size_t)co * cin * k * k;
                 float acc = op->bias ? op->bias[co] : 0.0f;
                 for (int32_t ci = 0; ci < cin; ci++) {
                     const float *src = in + (size_t)ci * ps + (size_t)(y + halo - pad) * rs + (x + halo - pad);

@@ -31,6 +31,27 @@ size_t pwfsrec_ctx_bytes(const pwfsrec_model *model)
     return model ? sizeof(pwfsrec_ctx) + model->workspace_bytes + PWFSREC_ALIGN_BYTES : 0;
 }
 
+/* A conv's tiles: each starts between the first and the last real pixel of the plane (so its taps,
+ * at most pad rows and columns away, stay inside the plane) and after the previous one ends (no
+ * pixel is computed twice, so the parts never write the same float), and each mask bit names a real
+ * pixel (so no kernel ever writes the zero halo). */
+static int tiles_ok(const pwfsrec_op *op)
+{
+    const int64_t rs = op->geom.row_stride, halo = op->geom.halo;
+    const int64_t first = halo * rs + halo, last = (halo + op->geom.h - 1) * rs + halo + op->geom.w - 1;
+    int64_t next = first;
+    for (int32_t t = 0; t < op->n_tiles; t++) {
+        const int64_t q0 = op->tile_offset[t];
+        if (q0 < next || q0 > last || op->tile_mask[t] == 0) return 0;
+        for (int l = 0; l < PWFSREC_LANES; l++) {
+            const int64_t y = (q0 + l) / rs - halo, x = (q0 + l) % rs - halo;
+            if (((op->tile_mask[t] >> l) & 1u) && (y >= op->geom.h || x < 0 || x >= op->geom.w)) return 0;
+        }
+        next = q0 + PWFSREC_LANES;
+    }
+    return 1;
+}
+
 /* The last float an op touches, to check the generator's plan against workspace_bytes. */
 static int op_fits(const pwfsrec_op *op, size_t ws_floats)
 {
@@ -50,11 +71,11 @@ static int op_fits(const pwfsrec_op *op, size_t ws_floats)
         out_end = op->out + 2 * (int64_t)op->n_valid;
         break;
     case PWFSREC_OP_CONV2D:
-        if (op->w_oihw == NULL || op->w_blocked == NULL || op->tile_mask == NULL || op->cin <= 0 ||
-            op->cout <= 0 || op->kernel != 2 * op->pad + 1 || op->pad > op->geom.halo ||
-            op->geom.row_stride != op->geom.w + 2 * op->geom.halo ||
-            planes < (int64_t)(op->geom.h + 2 * op->geom.halo) * op->geom.row_stride + 16 ||
-            (int64_t)op->tile_first + 16 * (int64_t)op->n_tiles > planes)
+        if (op->w_oihw == NULL || op->w_blocked == NULL || op->tile_offset == NULL || op->tile_mask == NULL ||
+            op->cin <= 0 || op->cout <= 0 || op->kernel != 2 * op->pad + 1 || op->pad > op->geom.halo ||
+            op->geom.h <= 0 || op->geom.w <= 0 || op->geom.row_stride != op->geom.w + 2 * op->geom.halo ||
+            planes < (int64_t)(op->geom.h + 2 * op->geom.halo) * op->geom.row_stride + 16 || op->n_tiles < 0 ||
+            !tiles_ok(op))
             return 0;
         in_end = op->in + op->cin * planes;
         out_end = op->out + op->cout * planes;
