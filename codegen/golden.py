@@ -87,6 +87,20 @@ def conv2d_chain(x, w, bias, padding):
     return acc
 
 
+def dilate_chebyshev(mask, r):
+    """Pixels within Chebyshev distance r of a True pixel of `mask` (bool [H, W]), inside the image:
+    a box sum of width 2r + 1 along each axis in turn (prefix sums), positive where any is True."""
+    out = np.asarray(mask, bool)
+    for axis in (0, 1):
+        n = out.shape[axis]
+        c = np.cumsum(out.astype(np.int64), axis=axis)
+        c = np.concatenate([np.zeros_like(c.take([0], axis=axis)), c], axis=axis)   # c[i] = sum of [0, i)
+        i = np.arange(n)
+        hi, lo = np.minimum(i + r + 1, n), np.maximum(i - r, 0)
+        out = (c.take(hi, axis=axis) - c.take(lo, axis=axis)) > 0
+    return out
+
+
 def relu(v):
     v = np.asarray(v, np.float32)
     return np.where(v > 0, v, np.float32(0.0)).astype(np.float32)
@@ -123,6 +137,28 @@ class Golden:
 
     def _tensor(self, name):
         return np.load(os.path.join(self.model_dir, name))
+
+    def supports(self):
+        """{layer index: bool [H, W]} for every conv2d: the pixels of its output that the model's
+        output depends on (docs/arithmetic.md section 4), the same for all its channels. The tensor
+        layers run up to the first pupil_gather or linear; a gather needs the pixels it reads (of
+        any channel), a linear reading the tensor flattened needs every pixel, and going back
+        through a conv with padding P dilates the set by P (Chebyshev), clipped to the image."""
+        m = self.model
+        h, w = m["input"]["height"], m["input"]["width"]
+        layers = m["layers"]
+        end = next(i for i, L in enumerate(layers) if L["type"] in ("pupil_gather", "linear"))
+        need = np.ones((h, w), bool)
+        if layers[end]["type"] == "pupil_gather":
+            flat = self._tensor(layers[end]["indices"]).astype(np.int64) % (h * w)
+            need = np.zeros((h, w), bool)
+            need[flat // w, flat % w] = True
+        out = {}
+        for i in range(end - 1, -1, -1):
+            if layers[i]["type"] == "conv2d":
+                out[i] = need
+                need = dilate_chebyshev(need, int(layers[i]["padding"]))
+        return out
 
     # -- section 3 -------------------------------------------------------------------------------
     def _check_u16(self, frames):
@@ -168,7 +204,8 @@ class Golden:
         return y, status
 
     def cnn(self, frames, upto=None):
-        """modes [N, n_modes] float32, status [N]; `upto` stops after that many layers (debugging)."""
+        """modes [N, n_modes] float32, status [N]; `upto` stops after that many layers (debugging:
+        a conv's output is then zero outside its support, see supports())."""
         m = self.model
         x_all, status = self.preprocess(frames, self.cnn_scale, self.ref_cnn)
         keep = np.flatnonzero(status == OK)          # failed frames cost nothing
@@ -182,11 +219,15 @@ class Golden:
             t = x.reshape(n, 2, h, 2, w).transpose(0, 1, 3, 2, 4).reshape(n, 4, h, w)
             assert hh * ww == x.shape[1]
         layers = m["layers"] if upto is None else m["layers"][:upto]
-        for L in layers:
+        support = self.supports()
+        for li, L in enumerate(layers):
             kind = L["type"]
             if kind == "conv2d":
                 b = self._tensor(L["bias"]) if L.get("bias") else None
                 t = conv2d_chain(t, self._tensor(L["weight"]), b, L["padding"])
+                # computed densely, but only the support is defined: zero elsewhere, which changes no
+                # output since nothing the output depends on reads there (section 4)
+                t = np.where(support[li][None, None], t, np.float32(0)).astype(np.float32)
             elif kind == "relu":
                 t = relu(t)
             elif kind == "pupil_gather":
