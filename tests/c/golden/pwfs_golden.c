@@ -5,7 +5,8 @@
  * the outputs of the independent NumPy golden model (codegen/golden.py) stored in GOLDEN_DIR
  * (written by `python -m codegen.golden_vectors`), the same status for every frame, and leave the
  * output untouched on error. Then bad-argument checks, layer-by-layer equality of every variant with
- * ref (AVX2, AVX-512), and
+ * ref (AVX2, AVX-512), the support contract of every conv (docs/arithmetic.md section 4: only its
+ * support is written, and no support pixel reads an input pixel outside the previous support), and
  * latency percentiles (p50, p99, p99.9, max) over N frames (default 10,000) cycling through the
  * golden frames, for each SIMD variant the CPU runs. Exit status 0 only when every check passes. */
 #define _GNU_SOURCE 1
@@ -209,8 +210,20 @@ static void test_slopes_f32(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES,
 static void test_frame_u16(void **s) { (void)s; check_path(PWFSREC_PATH_FRAME, 0); }
 static void test_frame_f32(void **s) { (void)s; check_path(PWFSREC_PATH_FRAME, 1); }
 
+/* map[q] = 1 where the conv computes plane offset q (its support, from its tile list), else 0. */
+static void support_map(const pwfsrec_op *op, unsigned char *map)
+{
+    memset(map, 0, (size_t)op->geom.plane_stride);
+    for (int32_t t = 0; t < op->n_tiles; t++)
+        for (int l = 0; l < PWFSREC_LANES; l++)
+            if ((op->tile_mask[t] >> l) & 1u) map[op->tile_offset[t] + l] = 1;
+}
+
 /* Every op's whole output region, ref vs each SIMD variant this CPU runs (AVX2, AVX-512), after
- * the same prefix of ops (layer by layer): all variants give identical bits at every layer. */
+ * the same prefix of ops (layer by layer): all variants give identical bits at every layer. A conv
+ * defines only its support pixels, but every variant writes exactly those (and both contexts ran
+ * the same ops before), so the pixels outside it must be identical too: they still hold what the
+ * same earlier ops left there. A difference there means a variant wrote outside the support. */
 static void test_layers_all_variants(void **s)
 {
     (void)s;
@@ -248,8 +261,16 @@ static void test_layers_all_variants(void **s)
                 if (memcmp(oa, ob, n * sizeof(float)) != 0) {
                     size_t first = 0;
                     while (first < n && memcmp(&oa[first], &ob[first], sizeof(float)) == 0) first++;
-                    print_error("  %s op %d '%s': ref and %s differ at value %zu (%a vs %a)\n", PATH_NAMES[p], (int)k,
-                                op->name, vname, first, (double)oa[first], (double)ob[first]);
+                    const char *where = "";
+                    if (op->type == PWFSREC_OP_CONV2D) {
+                        unsigned char *map = malloc((size_t)op->geom.plane_stride);
+                        support_map(op, map);
+                        where = map[first % (size_t)op->geom.plane_stride] ? " (a support pixel)"
+                                                                            : " (outside the support: written by one of them)";
+                        free(map);
+                    }
+                    print_error("  %s op %d '%s': ref and %s differ at value %zu%s (%a vs %a)\n", PATH_NAMES[p],
+                                (int)k, op->name, vname, first, where, (double)oa[first], (double)ob[first]);
                     fail();
                 }
             }
@@ -260,6 +281,87 @@ static void test_layers_all_variants(void **s)
     }
     free(fr.data);
     if (n_compared == 0) skip();
+}
+
+static pwfsrec_status conv_variant(int kernels, const pwfsrec_op *op, const float *in, float *out, int part,
+                                   int n_parts)
+{
+    return kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_conv2d_f32_avx512(op, in, out, part, n_parts)
+         : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_conv2d_f32_avx2(op, in, out, part, n_parts)
+         : pwfsrec_conv2d_f32_ref(op, in, out, part, n_parts);
+}
+
+/* The support contract, kernel by kernel, for every conv of the CNN: the input holds seeded values
+ * on the support of the layer before (the whole image after the preprocessing), a fill value on its
+ * other real pixels and zero halos; the output starts as a sentinel. Every variant, with 1 or 2
+ * parts, must (a) leave every float outside the op's support at the sentinel (halo included), and
+ * (b) give the same bits on the support whatever the fill (0, NaN, 1e30): no support pixel reads a
+ * pixel outside the previous support. */
+static void test_conv_support(void **s)
+{
+    (void)s;
+    const pwfsrec_program *prog = &MODEL->cnn;
+    const pwfsrec_op *prev = NULL;          /* the conv whose output this conv reads; NULL: the input */
+    const uint32_t sentinel_bits = 0x7fc0beefu;
+    const float fills[3] = {0.0f, NAN, 1e30f};
+    int n_convs = 0;
+    for (int32_t k = 0; k < prog->n_ops; k++) {
+        const pwfsrec_op *op = &prog->ops[k];
+        if (op->type != PWFSREC_OP_CONV2D) continue;
+        const int32_t ps = op->geom.plane_stride, rs = op->geom.row_stride, halo = op->geom.halo;
+        const size_t n_in = (size_t)op->cin * ps, n_out = (size_t)op->cout * ps;
+        float *in = NULL, *out = NULL, *want = malloc(n_out * sizeof(float));
+        assert_int_equal(posix_memalign((void **)&in, 64, n_in * sizeof(float)), 0);
+        assert_int_equal(posix_memalign((void **)&out, 64, n_out * sizeof(float)), 0);
+        unsigned char *sup = malloc((size_t)ps), *prev_sup = malloc((size_t)ps);
+        support_map(op, sup);
+        if (prev) support_map(prev, prev_sup);
+        long n_sup = 0;
+        for (int32_t q = 0; q < ps; q++) n_sup += sup[q];
+        int have_want = 0;
+        for (int vi = 0; vi < N_VARIANTS; vi++) {
+            if (!supported(VARIANTS[vi])) continue;
+            for (int f = 0; f < 3; f++) {
+                const int n_parts = 1 + f % 2;
+                uint32_t seed = 12345u;
+                for (size_t i = 0; i < n_in; i++) {
+                    const int32_t q = (int32_t)(i % (size_t)ps), y = q / rs - halo, x = q % rs - halo;
+                    seed = seed * 1664525u + 1013904223u;
+                    const int real = y >= 0 && y < op->geom.h && x >= 0 && x < op->geom.w;
+                    in[i] = !real ? 0.0f : (prev && !prev_sup[q]) ? fills[f]
+                                         : (float)(seed >> 8) * (2.0f / 16777216.0f) - 1.0f;
+                }
+                for (size_t i = 0; i < n_out; i++) memcpy(&out[i], &sentinel_bits, sizeof(float));
+                for (int part = 0; part < n_parts; part++)
+                    assert_int_equal(conv_variant(VARIANTS[vi], op, in, out, part, n_parts), PWFSREC_OK);
+                if (!have_want) {
+                    memcpy(want, out, n_out * sizeof(float));
+                    have_want = 1;
+                }
+                long outside = 0, wrong = 0;
+                for (size_t i = 0; i < n_out; i++) {
+                    uint32_t bits, w;
+                    memcpy(&bits, &out[i], sizeof bits);
+                    memcpy(&w, &want[i], sizeof w);
+                    if (!sup[i % (size_t)ps]) outside += bits != sentinel_bits;
+                    else wrong += bits != w || bits == sentinel_bits;
+                }
+                if (outside || wrong) {
+                    print_error("  %s %s fill %g parts %d: %ld floats written outside the support, %ld support "
+                                "values differ from ref or unwritten\n", op->name, variant_name(VARIANTS[vi]),
+                                (double)fills[f], n_parts, outside, wrong);
+                    fail();
+                }
+            }
+        }
+        print_message("  %s: support %ld of %d pixels in %d tiles; nothing else written, same bits whatever lies "
+                      "outside the input's support, every variant, 1 and 2 parts\n", op->name, n_sup,
+                      (int)(op->geom.h * op->geom.w), (int)op->n_tiles);
+        n_convs++;
+        prev = op;
+        free(in); free(out); free(want); free(sup); free(prev_sup);
+    }
+    if (n_convs == 0) skip();
 }
 
 static void test_bad_arguments(void **s)
@@ -402,7 +504,8 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_cnn_u16), cmocka_unit_test(test_cnn_f32), cmocka_unit_test(test_slopes_u16),
         cmocka_unit_test(test_slopes_f32), cmocka_unit_test(test_frame_u16), cmocka_unit_test(test_frame_f32),
         cmocka_unit_test(test_mixed_paths),
-        cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_bad_arguments),
+        cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_conv_support),
+        cmocka_unit_test(test_bad_arguments),
         cmocka_unit_test(test_latency),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
