@@ -421,6 +421,7 @@ class Bench:
             "p50_over_bandwidth_floor": round(stats["p50_us"] / bw_floor, 3),
             "p50_over_compute_floor": round(stats["p50_us"] / comp_floor, 3),
             "bytes": int(cost["bytes"]), "bytes_stored": int(cost["bytes_stored"]), "flops": int(cost["flops"]),
+            "flops_dense": int(cost["flops_dense"]),
             "n_modes": cost["n_modes"], "model": meta["model_name"], "build_hash": meta["build_hash"][:16],
             "calls_requested": meta["calls_requested"], "warmup": meta["warmup"], "ring_frames": meta["ring_frames"],
             "failed_calls": meta["failed_calls"], "kernels_variant": meta["kernels"],
@@ -774,11 +775,13 @@ def render_md(doc, pngs):
           "preempted: involuntary context switches of the bench process in that time (getrusage).",
           "", "floor = max(bandwidth floor, compute floor) for the same number of cores: (b) the best pass of a "
           "plain read loop over a buffer of the kernel's weight bytes, (c) FLOPs / (best measured single-core FMA "
-          "peak x threads). Both for every kernel:", "",
-          "| kernel | dtype | thr | weight bytes | MFLOP | bandwidth floor us | x | compute floor us | x |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "peak x threads), the FLOPs counting each conv at its support pixels only (MFLOP dense: at every pixel, "
+          "for comparison; bench/README.md). Both for every kernel:", "",
+          "| kernel | dtype | thr | weight bytes | MFLOP | MFLOP dense | bandwidth floor us | x | compute floor us | x |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for n, k in doc["kernels"].items():
         L.append(f"| {k['kernel']} | {k['dtype']} | {k['threads']} | {k['bytes']:,} | {k['flops'] / 1e6:,.1f} | "
+                 f"{k['flops_dense'] / 1e6:,.1f} | "
                  f"{k['bandwidth_floor_us']:,.1f} | {k['p50_over_bandwidth_floor']:.2f} | {k['compute_floor_us']:,.1f} | "
                  f"{k['p50_over_compute_floor']:.2f} |")
     L += ["", "## Peers (same matrices, same model, same run)", "",

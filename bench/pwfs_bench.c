@@ -74,7 +74,17 @@ static FILE *open_out(int argc, char **argv)
 }
 
 /* ---- list: the linked models, with the weight bytes and FLOPs of each path ------------------- */
-typedef struct { double flops, bytes, bytes_stored; int wtype; int n_ops; } prog_cost;
+/* flops: what the contract computes, each conv on its support pixels (docs/arithmetic.md section 4);
+ * flops_dense: every conv on every pixel, as a model without the support would run. */
+typedef struct { double flops, flops_dense, bytes, bytes_stored; int wtype; int n_ops; } prog_cost;
+
+static double support_pixels(const pwfsrec_op *op)
+{
+    double n = 0.0;
+    for (int32_t t = 0; t < op->n_tiles; t++)
+        for (unsigned m = op->tile_mask[t]; m; m &= m - 1u) n += 1.0;
+    return n;
+}
 
 static prog_cost cost_of(const pwfsrec_program *g)
 {
@@ -82,6 +92,7 @@ static prog_cost cost_of(const pwfsrec_program *g)
     memset(&c, 0, sizeof c);
     c.wtype = -1;
     c.n_ops = g->n_ops;
+    double dense_extra = 0.0;     /* conv FLOPs on the pixels outside the supports */
     for (int32_t k = 0; k < g->n_ops; k++) {
         const pwfsrec_op *op = &g->ops[k];
         switch (op->type) {
@@ -94,7 +105,9 @@ static prog_cost cost_of(const pwfsrec_program *g)
             break;
         case PWFSREC_OP_CONV2D: {
             const double w = (double)op->cout * op->cin * op->kernel * op->kernel;
-            c.flops += 2.0 * w * op->geom.h * op->geom.w;
+            const double n_sup = support_pixels(op);
+            c.flops += 2.0 * w * n_sup;
+            dense_extra += 2.0 * w * ((double)op->geom.h * op->geom.w - n_sup);
             const double b = (w + (op->bias ? op->cout : 0)) * 4.0;
             c.bytes += b;
             c.bytes_stored += b;
@@ -112,6 +125,7 @@ static prog_cost cost_of(const pwfsrec_program *g)
             break;
         }
     }
+    c.flops_dense = c.flops + dense_extra;
     return c;
 }
 
@@ -140,10 +154,10 @@ static int cmd_list(int argc, char **argv)
             if (progs[p]->n_ops == 0) continue;
             const prog_cost c = cost_of(progs[p]);
             const pwfsrec_op *op0 = &progs[p]->ops[0];
-            fprintf(f, "%s\"%s\": {\"n_modes\": %d, \"n_ops\": %d, \"flops\": %.0f, \"bytes\": %.0f, \"bytes_stored\": %.0f, "
-                       "\"storage\": \"%s\", \"input\": \"%s\"}",
-                    first ? "" : ", ", PATH_NAMES[p], (int)progs[p]->n_out, c.n_ops, c.flops, c.bytes, c.bytes_stored,
-                    c.wtype >= 0 ? WT[c.wtype] : "none",
+            fprintf(f, "%s\"%s\": {\"n_modes\": %d, \"n_ops\": %d, \"flops\": %.0f, \"flops_dense\": %.0f, "
+                       "\"bytes\": %.0f, \"bytes_stored\": %.0f, \"storage\": \"%s\", \"input\": \"%s\"}",
+                    first ? "" : ", ", PATH_NAMES[p], (int)progs[p]->n_out, c.n_ops, c.flops, c.flops_dense,
+                    c.bytes, c.bytes_stored, c.wtype >= 0 ? WT[c.wtype] : "none",
                     op0->type == PWFSREC_OP_PRE_CNN ? (op0->layout == PWFSREC_LAYOUT_QUADRANTS ? "quadrants" : "full")
                     : op0->type == PWFSREC_OP_PRE_SLOPES ? "slopes" : "frame");
             first = 0;
