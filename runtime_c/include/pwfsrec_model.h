@@ -6,7 +6,8 @@
  * 64-byte-aligned workspace base. Conv tensors are planar C x (H + 2 halo) x row_stride with zero
  * halos that nothing ever writes (init zeroes the workspace), so kernels need no boundary tests.
  * A conv computes only its support (docs/arithmetic.md section 4): the pixels the model's output
- * depends on, listed as 16-pixel tiles with masks; its other pixels keep whatever the buffer held.
+ * depends on, listed as 16-pixel tiles with masks; its other pixels keep whatever the buffer held,
+ * which no computed output ever reads (the argument: codegen/layout.py, conv_supports).
  * The generator plans the offsets; pwfsrec_init checks every one against workspace_bytes. */
 #ifndef PWFSREC_MODEL_H
 #define PWFSREC_MODEL_H
