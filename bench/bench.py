@@ -356,6 +356,7 @@ def peer_main(a):
 class Bench:
     def __init__(self, a):
         self.a = a
+        self.layer_profiles = {}
         self.out = os.path.abspath(a.out)
         self.raw = os.path.join(self.out, "raw")
         os.makedirs(self.raw, exist_ok=True)
@@ -462,6 +463,19 @@ class Bench:
                 log(f"{n}: {'bit-exact' if ok else 'NOT bit-exact'} vs codegen/golden.py on {len(got)} frames")
         return res
 
+    def layers(self, fam, model_id, path):
+        """Where one call's time goes, op by op, on one thread (pwfs-bench layers)."""
+        out = os.path.join(self.raw, f"layers_{fam}.json")
+        run_json([self.a.bin, "layers", "--model", model_id, "--path", path, "--frames", self.ring_path,
+                  "--calls", 30 if self.a.smoke else 300, "--json-out", out])
+        d = load_json(out)
+        peak = self.peak_per_core()
+        for o in d["ops"]:
+            o["p50_us"] = round(o["p50_ns"] / 1e3, 2)
+            o["fma_peak_fraction"] = round(o["gflops"] / peak, 3) if peak and o["flops"] else None
+        self.layer_profiles[fam] = d
+        log(f"layers {fam}: " + ", ".join(f"{o['name']} {o['p50_us']:.0f} us" for o in d["ops"]))
+
     # peers
     def openblas(self, which, matrix, coretype):
         name = f"openblas_sgemv_{which}" + (f"_{coretype.lower()}" if coretype else "")
@@ -554,6 +568,8 @@ class Bench:
                 cost = dict(models[mid]["paths"][path])
                 for threads in (2, 1):
                     self.run_kernel(fam, mid, path, storage, threads, cost)
+                if storage == "fp32":
+                    self.layers(fam, mid, path)
             if fam.startswith("cnn"):
                 for engine in ("onnxruntime", "torch"):
                     try:
@@ -598,6 +614,7 @@ class Bench:
             "kernels": self.kernels,
             "peers": self.peers,
             "floors": self.floors,
+            "layers_1t": self.layer_profiles,
             "targets": targets,
             "bit_exact": checks,
             "run": {"ring": ring_info, "calls_2t": a.calls, "calls_1t": a.calls_1t, "warmup": a.warmup,
@@ -796,6 +813,20 @@ def render_md(doc, pngs):
     L += ["", "OpenBLAS and the two engines get their inputs ready-made (a ring of 64 vectors / preprocessed frames); "
           "the kernels' times include validation and preprocessing of the raw frame. ONNX Runtime and PyTorch are "
           "timed from Python (`time.perf_counter_ns` around one call).", ""]
+    if doc.get("layers_1t"):
+        L += ["## Where the time goes (fp32, 1 thread, op by op)", "",
+              "`pwfs-bench layers`: the median of running the first k ops minus that of the first k - 1 "
+              "(prefixes interleaved call by call; the first op includes the frame validation). FMA peak "
+              "fraction = the op's FLOPs per second over the single-core peak; GB/s = weight bytes per second.", "",
+              "| kernel | op | us | share | GFLOP/s | of FMA peak | weight GB/s |", "|---|---|---|---|---|---|---|"]
+        for fam, d in doc["layers_1t"].items():
+            tot = sum(o["p50_ns"] for o in d["ops"]) or 1
+            for o in d["ops"]:
+                fr = o.get("fma_peak_fraction")
+                L.append(f"| {fam} | {o['name']} | {o['p50_us']:,.1f} | {100 * o['p50_ns'] / tot:.0f} % | "
+                         f"{o['gflops']:.1f} | {'' if fr is None else f'{100 * fr:.0f} %'} | "
+                         f"{o['gbps']:.1f} |")
+        L.append("")
     L += ["## Floors (measured in this run)", ""]
     for i, r in enumerate(doc["floors"]["fma"]):
         L.append(f"- FMA peak ({'start' if i == 0 else 'end'} of the run; AVX-512, 16 independent accumulators): "

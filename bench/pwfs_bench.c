@@ -4,6 +4,7 @@
  *   pwfs-bench run --model ID --path cnn|slopes|frame --threads 1|2 --frames RING.npy --calls N
  *                  [--warmup W] [--max-seconds S --min-calls M] [--lock 0|1] [--fifo PRIO]
  *                  [--raw-out F.u64] [--check-out F.npy --check-frames K] [--json-out F.json]
+ *   pwfs-bench layers --model ID --path cnn|slopes|frame --frames RING.npy [--calls N] [--json-out F.json]
  *   pwfs-bench floor-bw --bytes B --threads 1|2 [--seconds S] [--json-out F.json]
  *   pwfs-bench floor-fma [--seconds S] [--json-out F.json]
  *
@@ -86,46 +87,57 @@ static double support_pixels(const pwfsrec_op *op)
     return n;
 }
 
+/* One op's FLOPs (convs at their support pixels; flops_dense as if every pixel were computed) and
+ * weight bytes (as used, and as stored with the padding rows of the 16-row blocks). */
+typedef struct { double flops, flops_dense, bytes, bytes_stored; } op_cost;
+
+static op_cost cost_of_op(const pwfsrec_op *op)
+{
+    op_cost c;
+    memset(&c, 0, sizeof c);
+    switch (op->type) {
+    case PWFSREC_OP_PRE_CNN:
+    case PWFSREC_OP_PRE_FRAME:
+        c.flops = 2.0 * op->geom.h * op->geom.w;                /* one fma per pixel */
+        break;
+    case PWFSREC_OP_PRE_SLOPES:
+        c.flops = 4.0 * op->n_valid;                            /* one fma per slope */
+        break;
+    case PWFSREC_OP_CONV2D: {
+        const double w = (double)op->cout * op->cin * op->kernel * op->kernel;
+        c.flops = 2.0 * w * support_pixels(op);
+        c.flops_dense = 2.0 * w * op->geom.h * op->geom.w;
+        c.bytes = c.bytes_stored = (w + (op->bias ? op->cout : 0)) * 4.0;
+        break;
+    }
+    case PWFSREC_OP_LINEAR: {
+        const double el = op->wtype == PWFSREC_W_F32 ? 4.0 : 2.0;
+        c.flops = 2.0 * (double)op->n_out * op->n_in;
+        c.bytes = (double)op->n_out * op->n_in * el + (op->lin_bias ? 4.0 * op->n_out : 0.0);
+        c.bytes_stored = (double)op->n_blocks * 16.0 * op->n_in * el + (op->lin_bias ? 4.0 * op->n_out : 0.0);
+        break;
+    }
+    default:
+        break;
+    }
+    if (op->type != PWFSREC_OP_CONV2D) c.flops_dense = c.flops;
+    return c;
+}
+
 static prog_cost cost_of(const pwfsrec_program *g)
 {
     prog_cost c;
     memset(&c, 0, sizeof c);
     c.wtype = -1;
     c.n_ops = g->n_ops;
-    double dense_extra = 0.0;     /* conv FLOPs on the pixels outside the supports */
     for (int32_t k = 0; k < g->n_ops; k++) {
-        const pwfsrec_op *op = &g->ops[k];
-        switch (op->type) {
-        case PWFSREC_OP_PRE_CNN:
-        case PWFSREC_OP_PRE_FRAME:
-            c.flops += 2.0 * op->geom.h * op->geom.w;          /* one fma per pixel */
-            break;
-        case PWFSREC_OP_PRE_SLOPES:
-            c.flops += 4.0 * op->n_valid;                       /* one fma per slope */
-            break;
-        case PWFSREC_OP_CONV2D: {
-            const double w = (double)op->cout * op->cin * op->kernel * op->kernel;
-            const double n_sup = support_pixels(op);
-            c.flops += 2.0 * w * n_sup;
-            dense_extra += 2.0 * w * ((double)op->geom.h * op->geom.w - n_sup);
-            const double b = (w + (op->bias ? op->cout : 0)) * 4.0;
-            c.bytes += b;
-            c.bytes_stored += b;
-            break;
-        }
-        case PWFSREC_OP_LINEAR: {
-            const double el = op->wtype == PWFSREC_W_F32 ? 4.0 : 2.0;
-            c.flops += 2.0 * (double)op->n_out * op->n_in;
-            c.bytes += (double)op->n_out * op->n_in * el + (op->lin_bias ? 4.0 * op->n_out : 0.0);
-            c.bytes_stored += (double)op->n_blocks * 16.0 * op->n_in * el + (op->lin_bias ? 4.0 * op->n_out : 0.0);
-            c.wtype = op->wtype;
-            break;
-        }
-        default:
-            break;
-        }
+        const op_cost o = cost_of_op(&g->ops[k]);
+        c.flops += o.flops;
+        c.flops_dense += o.flops_dense;
+        c.bytes += o.bytes;
+        c.bytes_stored += o.bytes_stored;
+        if (g->ops[k].type == PWFSREC_OP_LINEAR) c.wtype = g->ops[k].wtype;
     }
-    c.flops_dense = c.flops + dense_extra;
     return c;
 }
 
@@ -169,12 +181,33 @@ static int cmd_list(int argc, char **argv)
     return 0;
 }
 
-/* ---- run: one kernel, one thread count ----------------------------------------------------------- */
-static int cmd_run(int argc, char **argv)
+/* --model ID --path P --frames RING.npy: the linked model, the path index, the ring (uint16
+ * [n, frame_h, frame_w]); dies with one line on anything else. */
+static const pwfsrec_model *model_path_ring(int argc, char **argv, int *path, npy_array *ring)
 {
     const char *id = opt_str(argc, argv, "--model", NULL);
     const char *path_s = opt_str(argc, argv, "--path", "cnn");
     const char *frames_p = opt_str(argc, argv, "--frames", NULL);
+    if (!id || !frames_p) die("needs --model and --frames");
+    const pwfsrec_model *m = NULL;
+    for (size_t i = 0; i < N_MODELS; i++)
+        if (!strcmp(MODELS[i].id, id)) m = MODELS[i].model;
+    if (!m) die("--model: not linked into this binary (pwfs-bench list)");
+    *path = -1;
+    for (int p = 0; p < 3; p++)
+        if (!strcmp(path_s, PATH_NAMES[p])) *path = p;
+    if (*path < 0) die("--path: cnn, slopes or frame");
+    if (pwfsrec_n_modes(m, (pwfsrec_path)*path) <= 0) die("this model was generated without that path");
+    char err[512];
+    if (npy_read(frames_p, ring, err, sizeof err) != 0) die(err);
+    if (strcmp(ring->dtype, "<u2") || ring->ndim != 3 || ring->shape[1] != m->frame_h || ring->shape[2] != m->frame_w)
+        die("--frames: want uint16 [n, frame_h, frame_w] for this model");
+    return m;
+}
+
+/* ---- run: one kernel, one thread count ----------------------------------------------------------- */
+static int cmd_run(int argc, char **argv)
+{
     const int threads = (int)opt_num(argc, argv, "--threads", 2);
     long calls = (long)opt_num(argc, argv, "--calls", 100000);
     const long warmup = (long)opt_num(argc, argv, "--warmup", 1000);
@@ -185,24 +218,13 @@ static int cmd_run(int argc, char **argv)
     const char *raw_out = opt_str(argc, argv, "--raw-out", NULL);
     const char *check_out = opt_str(argc, argv, "--check-out", NULL);
     const long check_frames = (long)opt_num(argc, argv, "--check-frames", 4);
-    if (!id || !frames_p) die("run needs --model and --frames");
     if (calls < 1 || warmup < 1) die("--calls and --warmup must be >= 1");
-    const pwfsrec_model *m = NULL;
-    for (size_t i = 0; i < N_MODELS; i++)
-        if (!strcmp(MODELS[i].id, id)) m = MODELS[i].model;
-    if (!m) die("--model: not linked into this binary (pwfs-bench list)");
-    int path = -1;
-    for (int p = 0; p < 3; p++)
-        if (!strcmp(path_s, PATH_NAMES[p])) path = p;
-    if (path < 0) die("--path: cnn, slopes or frame");
-    const int n_modes = pwfsrec_n_modes(m, (pwfsrec_path)path);
-    if (n_modes <= 0) die("this model was generated without that path");
-
-    char err[512];
+    int path;
     npy_array ring;
-    if (npy_read(frames_p, &ring, err, sizeof err) != 0) die(err);
-    if (strcmp(ring.dtype, "<u2") || ring.ndim != 3 || ring.shape[1] != m->frame_h || ring.shape[2] != m->frame_w)
-        die("--frames: want uint16 [n, frame_h, frame_w] for this model");
+    const pwfsrec_model *m = model_path_ring(argc, argv, &path, &ring);
+    const char *id = opt_str(argc, argv, "--model", NULL);
+    const int n_modes = pwfsrec_n_modes(m, (pwfsrec_path)path);
+    char err[512];
     const size_t npx = (size_t)m->frame_h * m->frame_w;
     const long n_ring = (long)ring.shape[0];
     /* every buffer of the hot loop: allocated, written (so resident), then locked with the rest */
@@ -318,6 +340,68 @@ static int cmd_run(int argc, char **argv)
     return failed ? 1 : 0;
 }
 
+/* ---- layers: where the time goes (one thread) ---------------------------------------------------
+ * pwfsrec_debug_run runs the first k ops on one thread; each op's time is the difference of the
+ * medians of consecutive prefixes (the first includes the frame validation). The prefixes are
+ * interleaved call by call, so a change of machine load hits them all alike. */
+static int cmd_layers(int argc, char **argv)
+{
+    const long rounds = (long)opt_num(argc, argv, "--calls", 300);
+    if (rounds < 1) die("layers: --calls must be >= 1");
+    int path;
+    npy_array ring;
+    const pwfsrec_model *m = model_path_ring(argc, argv, &path, &ring);
+    const char *id = opt_str(argc, argv, "--model", NULL);
+    const pwfsrec_program *g = path == 0 ? &m->cnn : path == 1 ? &m->slopes : &m->frame;
+    const size_t npx = (size_t)m->frame_h * m->frame_w;
+    const long n_ring = (long)ring.shape[0];
+    const int n = g->n_ops;
+    uint64_t *lat = malloc((size_t)n * rounds * sizeof *lat);
+    const size_t ctx_bytes = pwfsrec_ctx_bytes(m);
+    pwfsrec_ctx *ctx = NULL;
+    if (!lat || posix_memalign((void **)&ctx, 64, ctx_bytes) != 0) die("out of memory");
+    pwfsrec_options o;
+    pwfsrec_options_default(&o);
+    o.threads = 1;
+    o.caller_cpu = 0;
+    pwfsrec_status st = pwfsrec_init(ctx, ctx_bytes, m, &o);
+    if (st != PWFSREC_OK) { fprintf(stderr, "pwfs-bench: init: %s\n", pwfsrec_status_string(st)); return 1; }
+    bench_pin_self(0);
+    long r = 0;
+    for (long i = -20; i < rounds; i++) {                 /* 20 warm-up rounds */
+        for (int k = 1; k <= n; k++) {
+            const uint16_t *fr = (const uint16_t *)ring.data + (size_t)r * npx;
+            const uint64_t t0 = bench_now_ns();
+            const float *res = pwfsrec_debug_run(ctx, m, (pwfsrec_path)path, fr, k, &st);
+            const uint64_t t1 = bench_now_ns();
+            if (!res) { fprintf(stderr, "pwfs-bench: layers: %s\n", pwfsrec_status_string(st)); return 1; }
+            if (i >= 0) lat[(size_t)(k - 1) * rounds + i] = t1 - t0;
+        }
+        if (++r == n_ring) r = 0;
+    }
+    pwfsrec_shutdown(ctx);
+    FILE *f = open_out(argc, argv);
+    fprintf(f, "{\"model\": \"%s\", \"path\": \"%s\", \"threads\": 1, \"rounds\": %ld, \"ops\": [", id, PATH_NAMES[path],
+            rounds);
+    double prev = 0.0;
+    for (int k = 0; k < n; k++) {
+        uint64_t *l = lat + (size_t)k * rounds;
+        bench_sort_u64(l, (size_t)rounds);
+        const double p50 = (double)bench_pct(l, (size_t)rounds, 0.5);
+        const op_cost c = cost_of_op(&g->ops[k]);
+        const double d = p50 - prev;
+        fprintf(f, "%s\n  {\"name\": \"%s\", \"prefix_p50_ns\": %.0f, \"p50_ns\": %.0f, \"flops\": %.0f, "
+                   "\"flops_dense\": %.0f, \"bytes\": %.0f, \"gflops\": %.2f, \"gbps\": %.2f}",
+                k ? "," : "", g->ops[k].name, p50, d, c.flops, c.flops_dense, c.bytes_stored,
+                d > 0 ? c.flops / d : 0.0, d > 0 ? c.bytes_stored / d : 0.0);
+        prev = p50;
+    }
+    fprintf(f, "\n]}\n");
+    if (f != stdout) fclose(f);
+    free(lat); free(ctx); free(ring.data);
+    return 0;
+}
+
 /* ---- floors -------------------------------------------------------------------------------------- */
 static void print_bw(FILE *f, const bench_bw_result *r)
 {
@@ -374,9 +458,10 @@ int main(int argc, char **argv)
 {
     if (argc >= 2 && !strcmp(argv[1], "list")) return cmd_list(argc, argv);
     if (argc >= 2 && !strcmp(argv[1], "run")) return cmd_run(argc, argv);
+    if (argc >= 2 && !strcmp(argv[1], "layers")) return cmd_layers(argc, argv);
     if (argc >= 2 && !strcmp(argv[1], "floor-bw")) return cmd_floor_bw(argc, argv);
     if (argc >= 2 && !strcmp(argv[1], "floor-fma")) return cmd_floor_fma(argc, argv);
     fprintf(stderr, "usage: pwfs-bench list | run --model ID --path P --threads T --frames RING.npy --calls N ... | "
-                    "floor-bw --bytes B --threads T | floor-fma\n");
+                    "layers --model ID --path P --frames RING.npy | floor-bw --bytes B --threads T | floor-fma\n");
     return 2;
 }
