@@ -71,6 +71,14 @@ install: $(RT_LIB) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden
 	sed -e 's|@PREFIX@|$(PREFIX)|' -e 's|@VERSION@|$(RT_VERSION)|' -e 's|@MODEL@|$(GEN_PREFIX)|' runtime_c/pwfsrec.pc.in > $(DESTDIR)$(PREFIX)/lib/pkgconfig/pwfsrec.pc
 
 
+# ---- Kernel unit tests (tests/c/runtime/test_*.c, CMocka, against the core library) ---------------
+RT_UNIT_SRC := $(wildcard tests/c/runtime/test_*.c)
+RT_UNIT_BIN := $(patsubst tests/c/runtime/%.c,$(BUILD)/tests/runtime_%,$(RT_UNIT_SRC))
+$(BUILD)/tests/runtime_%: tests/c/runtime/%.c $(RT_CORE_LIB) $(RT_HEADERS)
+	@mkdir -p $(@D)
+	$(CC) $(RT_CFLAGS) $< -o $@ $(RT_CORE_LIB) $(CMOCKA_LIBS) $(RT_LIBS)
+EXTRA_C_TESTS += $(RT_UNIT_BIN)
+
 # ---- Golden-vector test sets (part of `make test` through EXTRA_C_TESTS) --------------------------
 # Each set: a seeded random calibration and model, generated with its own prefix (g_<set>), its own
 # pwfs-golden linked against it, and golden vectors from the NumPy model. Small sets cover the

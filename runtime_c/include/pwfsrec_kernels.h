@@ -29,6 +29,10 @@ int pwfsrec_cpu_has_avx2(void);
 /* Frame validation and totals (section 3; whole frame, every part computes the same). */
 pwfsrec_status pwfsrec_frame_check_u16(const uint16_t *frame, int32_t n_pixels, uint32_t saturation_adu,
                                        uint64_t *total);
+pwfsrec_status pwfsrec_frame_check_u16_avx512(const uint16_t *frame, int32_t n_pixels, uint32_t saturation_adu,
+                                              uint64_t *total);
+pwfsrec_status pwfsrec_frame_check_u16_avx2(const uint16_t *frame, int32_t n_pixels, uint32_t saturation_adu,
+                                            uint64_t *total);
 pwfsrec_status pwfsrec_frame_check_f32(const float *frame, int32_t n_pixels, double *total);
 /* 8-lane float64 sum of section 3 over v[index[i]] (index NULL: v[i]), i < n. */
 double pwfsrec_lane_sum_f64(const float *v, const int32_t *index, int32_t n);

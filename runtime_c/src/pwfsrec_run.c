@@ -53,14 +53,17 @@ const pwfsrec_program *pwfsrec_program_of(const pwfsrec_model *m, pwfsrec_path p
 
 /* Section 3 / 5 validation of the frame: every part computes the same verdict and the same scale
  * independently (a few microseconds), so no communication is needed before the first op. */
-static pwfsrec_status frame_scale(const pwfsrec_model *m, const pwfsrec_op *pre, const void *frame,
+static pwfsrec_status frame_scale(const pwfsrec_model *m, int kernels, const pwfsrec_op *pre, const void *frame,
                                   int is_f32, float *scale)
 {
     const int32_t npx = m->frame_h * m->frame_w;
     pwfsrec_status st;
     if (!is_f32) {
         uint64_t total = 0;
-        st = pwfsrec_frame_check_u16((const uint16_t *)frame, npx, m->saturation_adu, &total);
+        const uint16_t *f = (const uint16_t *)frame;
+        st = kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_frame_check_u16_avx512(f, npx, m->saturation_adu, &total)
+           : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_frame_check_u16_avx2(f, npx, m->saturation_adu, &total)
+           : pwfsrec_frame_check_u16(f, npx, m->saturation_adu, &total);
         if (st != PWFSREC_OK) return st;
         if (pre->type == PWFSREC_OP_PRE_SLOPES) {
             st = pwfsrec_slopes_sum_u16(pre, (const uint16_t *)frame, &total);
@@ -128,7 +131,7 @@ pwfsrec_status pwfsrec_run_program(pwfsrec_ctx *ctx, pwfsrec_path path, const vo
 {
     const pwfsrec_program *prog = pwfsrec_program_of(ctx->model, path);
     float scale = 0.0f;
-    pwfsrec_status st = frame_scale(ctx->model, &prog->ops[0], frame, is_f32, &scale);
+    pwfsrec_status st = frame_scale(ctx->model, ctx->kernels, &prog->ops[0], frame, is_f32, &scale);
     if (st != PWFSREC_OK) return st;          /* every part returns here alike: nothing touched */
     const int32_t n_ops = (n_ops_limit > 0 && n_ops_limit < prog->n_ops) ? n_ops_limit : prog->n_ops;
     pwfsrec_status op_st = PWFSREC_OK;
