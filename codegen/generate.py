@@ -74,7 +74,6 @@ def _plan_cnn(model, arr, storage):
     end = vec_base + 2 * vec_cap
 
     supports = L.conv_supports(model["layers"], (h, w))
-    n_dense = L.n_dense_tiles(g)
     ref = arr.add("cnn_ref", _ref(model["reference_frame"], model["scale"]),
                   "ref_cnn[p] = RN32(1000 I0[p] / fsum(I0)), docs/arithmetic.md section 2")
     ops = [{"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_CNN", "name": "preprocess", "torch": None,
@@ -97,7 +96,7 @@ def _plan_cnn(model, arr, storage):
             offs, masks = L.tile_list(g, supports[i])
             n_sup = int(supports[i].sum())
             sup = (f"support: {n_sup} of {h * w} pixels ({100.0 * n_sup / (h * w):.1f} %), "
-                   f"{offs.size} of {n_dense} 16-pixel tiles")
+                   f"{offs.size} 16-pixel tiles ({L.LANES * offs.size / max(n_sup, 1):.3f} x its pixels in lanes)")
             to = arr.add(f"{nm}_tile_offset", offs, f"{lay['name']} {sup}: plane offset of each tile")
             tm = arr.add(f"{nm}_tile_mask", masks, f"{lay['name']} {sup}: bit l set = pixel offset + l is computed")
             ops.append({"tpl": "op_conv2d", "type": "PWFSREC_OP_CONV2D", "name": lay["name"],

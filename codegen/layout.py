@@ -6,11 +6,11 @@ Conventions shared with runtime_c/include/pwfsrec_model.h:
   read past the last row's halo without leaving the plane); halo = the largest conv padding;
 - conv weights: w_oihw as in the model (reference kernel) and w_blocked for the SIMD kernel:
   output channels in greedy groups of 8, 4, 2, 1, each group [cin][k][k][group];
-- 16-pixel tiles over the flattened plane, on the grid first + 16 t from the first real pixel; each
-  conv keeps only the tiles that hold a pixel of its support (conv_supports: the pixels the model's
-  output depends on) and stores, per kept tile, its plane offset (tile_offset) and a mask whose bit l
-  is set when pixel tile_offset + l is a support pixel, so stores skip the halo and every pixel
-  outside the support;
+- each conv's support (conv_supports: the pixels the model's output depends on) as 16-pixel tiles
+  of the flattened plane (tile_list: each tile starts at the first support pixel the tiles before it
+  leave uncovered), stored per tile as its plane offset (tile_offset) and a mask whose bit l is set
+  when pixel tile_offset + l is a support pixel, so stores skip the halo and every pixel outside
+  the support;
 - linear / MVM weights: rows in blocks of 16, [n_blocks][n_in][16], padding rows zero, stored as
   float32, or as float16 / bfloat16 bits (round to nearest even, docs/arithmetic.md section 2).
 """
@@ -53,31 +53,39 @@ def geometry(c, h, w, halo):
     return {"c": c, "h": h, "w": w, "halo": halo, "row_stride": rs, "plane_stride": plane}
 
 
-def _dense_tiles(g):
-    """(flat offsets, real-pixel mask [n][16]) of the tiles covering every real pixel of one plane."""
-    rs, halo, h, w = g["row_stride"], g["halo"], g["h"], g["w"]
-    first = halo * rs + halo
-    last = (halo + h - 1) * rs + halo + w - 1
-    n_tiles = (last - first + LANES) // LANES
-    q = first + np.arange(n_tiles * LANES)
-    row, col = q // rs - halo, q % rs - halo
-    real = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-    return q, row, col, real
-
-
 def tile_list(g, support):
-    """(int32 offsets, uint16 masks) of the tiles holding a pixel of `support` (bool [h, w])."""
-    q, row, col, real = _dense_tiles(g)
-    lane = real.copy()
-    lane[real] = support[row[real], col[real]]
-    lane = lane.reshape(-1, LANES)
-    bits = (lane * (1 << np.arange(LANES))).sum(axis=1)
-    keep = bits != 0
-    return q.reshape(-1, LANES)[keep, 0].astype(np.int32), bits[keep].astype(np.uint16)
+    """(int32 offsets, uint16 masks) of the 16-pixel tiles that compute `support` (bool [h, w]).
 
+    The rule: in flat plane order, each tile starts at the first support pixel not covered by the
+    tiles before it, and its mask holds the support pixels among its 16 lanes. So a row's run of
+    support pixels is covered by consecutive tiles from its first pixel on, its last tile partial,
+    except that a partial tile also takes the pixels of the next run (the other pupil of the row,
+    or the next row's run across the halo) that fall within its 16 lanes. This greedy cover has the
+    fewest tiles of any, hence the fewest lanes computed: on the paper CNN's convs 1.06 to 1.16 x
+    their support pixels (1.09 x weighted by FLOPs), against 1.12 to 1.33 x (1.21 x) for tiles on a
+    fixed grid from the first pixel; a strict per-run cover gives 1.12 x there, and more than the
+    grid on small images, where the runs are short.
 
-def n_dense_tiles(g):
-    return _dense_tiles(g)[0].size // LANES
+    Each tile starts past the previous one's 16 lanes, so tiles never overlap and no pixel is
+    written twice (pwfsrec_init checks it). Every tile starts on a real pixel, so its lanes and
+    their taps (pad <= halo rows and columns away) stay in the plane: a tile near a row's end reads
+    into the halo and the next row, and one starting at the last pixel reads at most 15 floats
+    past the bottom halo, within plane_stride's 16 floats of slack.
+    """
+    rs, halo = g["row_stride"], g["halo"]
+    ys, xs = np.nonzero(support)                    # row-major, so q is increasing
+    q = (ys + halo) * rs + xs + halo
+    starts, first = [], []
+    i = 0
+    while i < q.size:
+        starts.append(q[i])
+        first.append(i)
+        i = int(np.searchsorted(q, q[i] + LANES))   # the first pixel past this tile's lanes
+    offs = np.array(starts, np.int64)
+    tile = np.repeat(np.arange(offs.size), np.diff(np.append(np.array(first, np.int64), q.size)))
+    bits = np.zeros(offs.size, np.int64)
+    np.add.at(bits, tile, np.left_shift(1, q - offs[tile]))     # distinct lanes: the sum is the OR
+    return offs.astype(np.int32), bits.astype(np.uint16)
 
 
 def dilate(mask, pad):

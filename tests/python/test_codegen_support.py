@@ -4,7 +4,9 @@ emitted tile tables (decoded from the generated C), the golden model's own dilat
 model, the set of pixels whose perturbation changes the output (a dense forward with no support in
 it) or, on the paper geometry, an explicit loop over the gathered pixels. Then the computed share:
 below the whole image, at least the pupil, and the whole image when a linear reads the tensor
-flattened. The C build of the tiny models runs through pwfs-golden (every kernel variant, 1 and 2
+flattened. The tiles: each starts at the first support pixel the earlier ones leave uncovered,
+their masks are disjoint, never more of them than on the earlier fixed grid, and on the paper
+CNN their lanes are at most 1.10 x the support's pixels. The C build of the tiny models runs through pwfs-golden (every kernel variant, 1 and 2
 threads, the support contract per conv kernel)."""
 import json
 import os
@@ -86,11 +88,13 @@ def _dense_forward(model_dir, t, start=0, taps=None):
 
 def _tables(gen_dir, prefix):
     """{conv name: (support bool [h, w] decoded from the emitted tile tables, n_tiles, offsets,
-    geometry)} from the generated C source."""
+    geometry)} from the generated C source. Checks on the way what the runtime relies on: every
+    tile starts on a real pixel (so its lanes and taps stay in the plane) and past the previous
+    tile's 16 lanes (so no pixel is written twice), and mask bits name real pixels only."""
     c = open(os.path.join(gen_dir, f"{prefix}.c")).read()
     out = {}
     for m in re.finditer(r'\.name = "(\w+)", [^\n]*\n\s*\.geom = \{ (\d+), (\d+), (\d+), (\d+), (\d+), (\d+) \}', c):
-        name, (_, h, w, halo, rs, _ps) = m.group(1), map(int, m.groups()[1:])
+        name, (_, h, w, halo, rs, ps) = m.group(1), map(int, m.groups()[1:])
         arrays = {}
         for kind, ctype in (("offset", "int32_t"), ("mask", "uint16_t")):
             a = re.search(rf"static const {ctype} {prefix}_{name}_tile_{kind}\[(\d+)\][^=]*= \{{(.*?)\}};", c, re.S)
@@ -102,6 +106,9 @@ def _tables(gen_dir, prefix):
             continue                                # not a conv
         offs, masks = arrays["offset"], arrays["mask"]
         assert offs.size == masks.size and np.all(masks != 0) and np.all(np.diff(offs) >= 16)
+        first, last = halo * rs + halo, (halo + h - 1) * rs + halo + w - 1
+        assert np.all((offs >= first) & (offs <= last)), f"{name}: a tile starting off the image"
+        assert offs.max() + 16 + (halo * rs + halo) <= ps, f"{name}: a tile's taps past the plane"
         q = (offs[:, None] + np.arange(16)[None, :])[((masks[:, None] >> np.arange(16)) & 1) == 1]
         y, x = q // rs - halo, q % rs - halo
         assert np.all((y >= 0) & (y < h) & (x >= 0) & (x < w)), f"{name}: a mask bit on the halo"
@@ -110,6 +117,27 @@ def _tables(gen_dir, prefix):
         assert sup.sum() == q.size                  # no pixel listed twice
         out[name] = (sup, int(offs.size), offs, {"h": h, "w": w, "halo": halo, "rs": rs})
     return out
+
+
+def _greedy_offsets(sup, geo):
+    """The tile rule by a plain loop over the flat plane: a tile starts at each support pixel that
+    no earlier tile's 16 lanes cover."""
+    offs, end = [], -1
+    for y in range(geo["h"]):
+        for x in range(geo["w"]):
+            q = (y + geo["halo"]) * geo["rs"] + x + geo["halo"]
+            if sup[y, x] and q >= end:
+                offs.append(q)
+                end = q + 16
+    return np.array(offs)
+
+
+def _grid_tiles(sup, geo):
+    """How many tiles of the fixed grid (first real pixel + 16 t) hold a support pixel: the
+    earlier tiling, which the minimum cover must never exceed."""
+    first = geo["halo"] * geo["rs"] + geo["halo"]
+    ys, xs = np.nonzero(sup)
+    return np.unique(((ys + geo["halo"]) * geo["rs"] + xs + geo["halo"] - first) // 16).size
 
 
 def _generated(model_dir, out, prefix):
@@ -192,22 +220,27 @@ def test_paper_cnn_computes_less_than_the_image_and_at_least_the_pupil(tmp_path,
     idx = np.load(d / "mask_indices.npy")
     n_pupil = np.unique(idx % (h * w)).size
     loops = _loop_supports(idx, h, w, [L["padding"] for _, L in convs])
-    counts = []
+    counts, lanes = [], []
     for k, (li, L) in enumerate(convs):
         sup, n_tiles, offs, geo = tables[L["name"]]
         assert np.array_equal(sup, loops[k]), f"{L['name']}: emitted tiles != the loop over the gathered pixels"
         assert np.array_equal(golden[li], loops[k]), f"{L['name']}: golden support != the loop"
-        # the kept tiles are exactly the grid tiles (first + 16 t) that hold a support pixel
-        first = geo["halo"] * geo["rs"] + geo["halo"]
-        ys, xs = np.nonzero(loops[k])
-        t = np.unique(((ys + geo["halo"]) * geo["rs"] + xs + geo["halo"] - first) // 16)
-        assert np.array_equal(offs, first + 16 * t)
+        # each tile starts at the first support pixel the tiles before it leave uncovered (so each
+        # row's run of support pixels from its first pixel on), and never more tiles than the grid
+        assert np.array_equal(offs, _greedy_offsets(loops[k], geo)), f"{L['name']}: not the greedy cover"
+        n_grid = _grid_tiles(loops[k], geo)
+        assert n_tiles <= n_grid, (L["name"], n_tiles, n_grid)
         counts.append(int(sup.sum()))
+        lanes.append(16 * n_tiles)
         print(f"{layout} {L['name']}: support {sup.sum()} of {h * w} pixels ({100 * sup.mean():.1f} %), "
-              f"{n_tiles} tiles; pupil {100 * n_pupil / (h * w):.1f} %")
+              f"{n_tiles} tiles = {16 * n_tiles / sup.sum():.3f} x its pixels in lanes (grid: {n_grid} tiles, "
+              f"{16 * n_grid / sup.sum():.3f} x); pupil {100 * n_pupil / (h * w):.1f} %")
     assert counts[-1] == n_pupil                               # the last conv: the pupil itself
     assert all(n_pupil <= c < h * w for c in counts), counts
     assert all(a > b for a, b in zip(counts, counts[1:])), counts    # growing towards the input
+    # lanes computed over support pixels, all convs together (the grid gave 1.21 to 1.22) and each
+    assert sum(lanes) <= 1.10 * sum(counts), (lanes, counts)
+    assert all(a <= 1.20 * c for a, c in zip(lanes, counts)), (lanes, counts)
 
 
 def test_linear_on_the_flattened_tensor_keeps_the_whole_image(tmp_path):
@@ -218,8 +251,8 @@ def test_linear_on_the_flattened_tensor_keeps_the_whole_image(tmp_path):
         sup, n_tiles, offs, geo = tables[L["name"]]
         assert sup.all() and golden[li].all(), L["name"]
         rs, halo = geo["rs"], geo["halo"]
-        first, last = halo * rs + halo, (halo + H - 1) * rs + halo + W - 1
-        assert np.array_equal(offs, np.arange(first, last + 1, 16))      # every tile of the plane's grid
+        # W = 13 < 16 < row_stride: one tile per row from its first pixel (the grid took 12)
+        assert np.array_equal(offs, (halo + np.arange(H)) * rs + halo), L["name"]
 
 
 @pytest.mark.parametrize("head", ["gather", "flatten"])
