@@ -364,6 +364,72 @@ static void test_conv_support(void **s)
     if (n_convs == 0) skip();
 }
 
+/* pwfsrec_init's tile checks on a copy of the model whose first conv with 2 tiles or more gets
+ * edited tables: the tables as generated pass, and each of these is refused (PWFSREC_E_MODEL):
+ * a tile repeated (its pixels written twice), a mask bit on a halo lane, a tile starting on the
+ * halo before the first real pixel (its taps would read before the plane). */
+static int init_with_tiles(const pwfsrec_model *m, const int32_t *offs, const uint16_t *masks, int32_t k)
+{
+    pwfsrec_op *ops = malloc((size_t)m->cnn.n_ops * sizeof *ops);
+    memcpy(ops, m->cnn.ops, (size_t)m->cnn.n_ops * sizeof *ops);
+    ops[k].tile_offset = offs;
+    ops[k].tile_mask = masks;
+    pwfsrec_model edited = *m;
+    edited.cnn.ops = ops;
+    void *mem = NULL;
+    assert_int_equal(posix_memalign(&mem, 64, pwfsrec_ctx_bytes(&edited)), 0);
+    pwfsrec_options o;
+    pwfsrec_options_default(&o);
+    o.threads = 1;
+    const pwfsrec_status st = pwfsrec_init(mem, pwfsrec_ctx_bytes(&edited), &edited, &o);
+    if (st == PWFSREC_OK) pwfsrec_shutdown(mem);
+    free(mem);
+    free(ops);
+    return (int)st;
+}
+
+static void test_tile_checks(void **s)
+{
+    (void)s;
+    const pwfsrec_program *prog = &MODEL->cnn;
+    int32_t k = 0;
+    while (k < prog->n_ops && !(prog->ops[k].type == PWFSREC_OP_CONV2D && prog->ops[k].n_tiles >= 2)) k++;
+    if (k == prog->n_ops) skip();
+    const pwfsrec_op *op = &prog->ops[k];
+    const int32_t n = op->n_tiles, rs = op->geom.row_stride, halo = op->geom.halo;
+    int32_t *offs = malloc((size_t)n * sizeof *offs);
+    uint16_t *masks = malloc((size_t)n * sizeof *masks);
+    memcpy(offs, op->tile_offset, (size_t)n * sizeof *offs);
+    memcpy(masks, op->tile_mask, (size_t)n * sizeof *masks);
+    assert_int_equal(init_with_tiles(MODEL, offs, masks, k), PWFSREC_OK);
+
+    offs[1] = offs[0];
+    masks[1] = masks[0];
+    assert_int_equal(init_with_tiles(MODEL, offs, masks, k), PWFSREC_E_MODEL);
+    offs[1] = op->tile_offset[1];
+    masks[1] = op->tile_mask[1];
+
+    int32_t ht = -1, lane = -1;     /* a tile lane on the halo: none only when the halo is 0 */
+    for (int32_t t = 0; t < n && ht < 0; t++)
+        for (int l = 0; l < PWFSREC_LANES && ht < 0; l++) {
+            const int32_t x = (offs[t] + l) % rs - halo;
+            if (x < 0 || x >= op->geom.w) { ht = t; lane = l; }
+        }
+    if (ht >= 0) {
+        masks[ht] = (uint16_t)(masks[ht] | (1u << lane));
+        assert_int_equal(init_with_tiles(MODEL, offs, masks, k), PWFSREC_E_MODEL);
+        masks[ht] = op->tile_mask[ht];
+    }
+
+    offs[0] = halo * rs + halo - 1;  /* one before the first pixel, which is its lane 1 */
+    masks[0] = 2u;
+    assert_int_equal(init_with_tiles(MODEL, offs, masks, k), PWFSREC_E_MODEL);
+    print_message("  %s: the generated tiles pass init; a repeated tile, a halo bit%s and a tile starting before "
+                  "the first pixel are refused\n", op->name, ht >= 0 ? "" : " (no halo lane to set)");
+    free(offs);
+    free(masks);
+}
+
 static void test_bad_arguments(void **s)
 {
     (void)s;
@@ -505,7 +571,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_slopes_f32), cmocka_unit_test(test_frame_u16), cmocka_unit_test(test_frame_f32),
         cmocka_unit_test(test_mixed_paths),
         cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_conv_support),
-        cmocka_unit_test(test_bad_arguments),
+        cmocka_unit_test(test_tile_checks), cmocka_unit_test(test_bad_arguments),
         cmocka_unit_test(test_latency),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
