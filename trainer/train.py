@@ -74,16 +74,18 @@ class TrainConfig:
 RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "cache_inputs"}
 
 # "paper" is the dataclass defaults (fp32, as the paper; add --bf16=true --channels_last=true for ~4x
-# on this CPU). "demo" must train within ~6 minutes on 2 cores (make demo has 20 in all): quadrant
+# on this CPU). "demo" must train within ~7 minutes on 2 cores (make demo has 20 in all): quadrant
 # layout, bf16 + channels-last (the fastest pair measured), and batches of 64 at a higher learning
-# rate, since a few thousand frames at batch 256 give too few steps for lr 8e-5. A first check on a
-# reduced real-simulator grid (2,000 frames, batch 64, lr 1e-3) beat the linear reconstructor above
-# ~78 nm. At the full grid 15 epochs were too few (still improving; crossover 127 nm); the 8-minute
-# limit now ends the run (epoch ~49: crossover 109 nm).
+# rate, since a few thousand frames at batch 256 give too few steps for lr 8e-5. Measured on the
+# paper grid (crossover = RMS above which the CNN beats the slopes reconstructor at magnitude 8):
+# 3,000 frames, ~50 epochs: 109 nm; the same with the lr cut on plateaus and 84 epochs: 108 nm (data,
+# not optimisation, limits it); 17,100 frames (make reproduce's size, preset cpu): 82 nm. So the demo
+# trains on 6,000 frames. The epoch bound, not the time limit (a safety net), ends a normal run, so
+# the result does not depend on the machine's speed.
 PRESETS = {
     "paper": {"ckpt_every_steps": 20},
-    "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "max_epochs": 60, "patience": 8,
-             "bf16": True, "channels_last": True, "time_limit_min": 8.0},
+    "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
+             "max_epochs": 40, "patience": 8, "bf16": True, "channels_last": True, "time_limit_min": 9.0},
     # Paper-scale data on 2 CPU cores (make reproduce REPRO_CONFIG=cpu): the demo's fast settings,
     # with the lr cut on plateaus since the epochs are few and long; bound the run by time_limit_min.
     "cpu": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
