@@ -253,7 +253,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         model = init_seeded(mcfg, mask, cfg.seed)
         st = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val_mse": float("inf"),
               "best_val_rss_nm": float("inf"), "best_epoch": -1, "bad_epochs": 0, "curves": [],
-              "epoch_loss_sum": 0.0, "status": "running", "lr": cfg.lr, "lr_bad_epochs": 0}
+              "epoch_loss_sum": 0.0, "status": "running"}
         provenance["code_version_at_start"] = provenance["code_version"]
 
     if main:
@@ -276,7 +276,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if ck is not None:
         opt.load_state_dict(ck["optimizer"])       # carries the current (possibly decayed) lr
-    st.setdefault("lr", cfg.lr)
+    st.setdefault("lr", cfg.lr)              # new runs, and checkpoints from before the lr cut
     st.setdefault("lr_bad_epochs", 0)
     net = model
     if world > 1:
