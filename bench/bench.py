@@ -815,9 +815,10 @@ def render_md(doc, pngs):
           "timed from Python (`time.perf_counter_ns` around one call).", ""]
     if doc.get("layers_1t"):
         L += ["## Where the time goes (fp32, 1 thread, op by op)", "",
-              "`pwfs-bench layers`: the median of running the first k ops minus that of the first k - 1 "
-              "(prefixes interleaved call by call; the first op includes the frame validation). FMA peak "
-              "fraction = the op's FLOPs per second over the single-core peak; GB/s = weight bytes per second.", "",
+              "`pwfs-bench layers`: the ops of one call run in sequence on one thread, each timed on its own "
+              "(`pwfsrec_debug_run_ops`), so each meets the caches the ops before it left; the median per op over "
+              "the rounds (the first op includes the frame validation). FMA peak fraction = the op's FLOPs per "
+              "second over the single-core peak; GB/s = weight bytes per second.", "",
               "| kernel | op | us | share | GFLOP/s | of FMA peak | weight GB/s |", "|---|---|---|---|---|---|---|"]
         for fam, d in doc["layers_1t"].items():
             tot = sum(o["p50_ns"] for o in d["ops"]) or 1

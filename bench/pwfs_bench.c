@@ -341,9 +341,10 @@ static int cmd_run(int argc, char **argv)
 }
 
 /* ---- layers: where the time goes (one thread) ---------------------------------------------------
- * pwfsrec_debug_run runs the first k ops on one thread; each op's time is the difference of the
- * medians of consecutive prefixes (the first includes the frame validation). The prefixes are
- * interleaved call by call, so a change of machine load hits them all alike. */
+ * One call's ops run in sequence on one thread, one pwfsrec_debug_run_ops call each, timed one by
+ * one (the first includes the frame validation), so each op meets the caches the ops before it
+ * left, as in a real call. (Differences of prefix medians misattributed: the paper CNN's fc came out
+ * at 965 us against 620 us timed in sequence.) Each op's figure is its median over the rounds. */
 static int cmd_layers(int argc, char **argv)
 {
     const long rounds = (long)opt_num(argc, argv, "--calls", 300);
@@ -367,38 +368,42 @@ static int cmd_layers(int argc, char **argv)
     pwfsrec_status st = pwfsrec_init(ctx, ctx_bytes, m, &o);
     if (st != PWFSREC_OK) { fprintf(stderr, "pwfs-bench: init: %s\n", pwfsrec_status_string(st)); return 1; }
     bench_pin_self(0);
+    uint64_t *tot = malloc((size_t)rounds * sizeof *tot);
+    if (!tot) die("out of memory");
     long r = 0;
     for (long i = -20; i < rounds; i++) {                 /* 20 warm-up rounds */
-        for (int k = 1; k <= n; k++) {
-            const uint16_t *fr = (const uint16_t *)ring.data + (size_t)r * npx;
-            const uint64_t t0 = bench_now_ns();
-            const float *res = pwfsrec_debug_run(ctx, m, (pwfsrec_path)path, fr, k, &st);
+        const uint16_t *fr = (const uint16_t *)ring.data + (size_t)r * npx;
+        uint64_t t0 = bench_now_ns(), sum = 0;
+        for (int k = 0; k < n; k++) {
+            const float *res = pwfsrec_debug_run_ops(ctx, m, (pwfsrec_path)path, fr, k, k + 1, &st);
             const uint64_t t1 = bench_now_ns();
             if (!res) { fprintf(stderr, "pwfs-bench: layers: %s\n", pwfsrec_status_string(st)); return 1; }
-            if (i >= 0) lat[(size_t)(k - 1) * rounds + i] = t1 - t0;
+            if (i >= 0) lat[(size_t)k * rounds + i] = t1 - t0;
+            sum += t1 - t0;
+            t0 = t1;
         }
+        if (i >= 0) tot[i] = sum;
         if (++r == n_ring) r = 0;
     }
     pwfsrec_shutdown(ctx);
     FILE *f = open_out(argc, argv);
-    fprintf(f, "{\"model\": \"%s\", \"path\": \"%s\", \"threads\": 1, \"rounds\": %ld, \"ops\": [", id, PATH_NAMES[path],
-            rounds);
-    double prev = 0.0;
+    bench_sort_u64(tot, (size_t)rounds);
+    fprintf(f, "{\"model\": \"%s\", \"path\": \"%s\", \"threads\": 1, \"rounds\": %ld, "
+               "\"method\": \"in sequence\", \"total_p50_ns\": %.0f, \"ops\": [",
+            id, PATH_NAMES[path], rounds, (double)bench_pct(tot, (size_t)rounds, 0.5));
     for (int k = 0; k < n; k++) {
         uint64_t *l = lat + (size_t)k * rounds;
         bench_sort_u64(l, (size_t)rounds);
-        const double p50 = (double)bench_pct(l, (size_t)rounds, 0.5);
+        const double d = (double)bench_pct(l, (size_t)rounds, 0.5);
         const op_cost c = cost_of_op(&g->ops[k]);
-        const double d = p50 - prev;
-        fprintf(f, "%s\n  {\"name\": \"%s\", \"prefix_p50_ns\": %.0f, \"p50_ns\": %.0f, \"flops\": %.0f, "
+        fprintf(f, "%s\n  {\"name\": \"%s\", \"p50_ns\": %.0f, \"flops\": %.0f, "
                    "\"flops_dense\": %.0f, \"bytes\": %.0f, \"gflops\": %.2f, \"gbps\": %.2f}",
-                k ? "," : "", g->ops[k].name, p50, d, c.flops, c.flops_dense, c.bytes_stored,
+                k ? "," : "", g->ops[k].name, d, c.flops, c.flops_dense, c.bytes_stored,
                 d > 0 ? c.flops / d : 0.0, d > 0 ? c.bytes_stored / d : 0.0);
-        prev = p50;
     }
     fprintf(f, "\n]}\n");
     if (f != stdout) fclose(f);
-    free(lat); free(ctx); free(ring.data);
+    free(lat); free(tot); free(ctx); free(ring.data);
     return 0;
 }
 

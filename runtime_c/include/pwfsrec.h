@@ -130,6 +130,12 @@ pwfsrec_status pwfsrec_run_part(pwfsrec_ctx *ctx, const pwfsrec_model *model, pw
  * and returns a pointer to the last op's output in the workspace (NULL on error). */
 const float *pwfsrec_debug_run(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwfsrec_path path,
                                const uint16_t *frame, int n_ops, pwfsrec_status *st);
+/* The same, for ops [op_begin, op_end) only: op_begin = 0 validates and preprocesses the frame;
+ * op_begin > 0 continues from the workspace as the previous call left it (after ops 0 .. op_begin-1
+ * of the same path and frame; the frame is then not read). Lets a profiler time op by op in
+ * sequence. Single thread, not real-time; returns the last op's output or NULL on error. */
+const float *pwfsrec_debug_run_ops(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwfsrec_path path,
+                                   const uint16_t *frame, int op_begin, int op_end, pwfsrec_status *st);
 
 /* Stops and joins the worker; the context must be initialised again before use. */
 pwfsrec_status pwfsrec_shutdown(pwfsrec_ctx *ctx);

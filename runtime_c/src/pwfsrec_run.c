@@ -224,3 +224,21 @@ const float *pwfsrec_debug_run(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwf
     if (st) *st = s;
     return (s == PWFSREC_OK) ? ctx->ws + prog->ops[n_ops - 1].out : NULL;
 }
+
+const float *pwfsrec_debug_run_ops(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwfsrec_path path,
+                                   const uint16_t *frame, int op_begin, int op_end, pwfsrec_status *st)
+{
+    if (op_begin == 0) return pwfsrec_debug_run(ctx, model, path, frame, op_end, st);
+    float dummy = 0.0f;
+    pwfsrec_status s = check_call(ctx, model, path, frame, &dummy);
+    const pwfsrec_program *prog = (s == PWFSREC_OK) ? pwfsrec_program_of(model, path) : NULL;
+    if (s == PWFSREC_OK && (op_begin < 0 || op_end <= op_begin || op_end > prog->n_ops || ctx->have_worker))
+        s = PWFSREC_E_ARG;
+    /* only op 0 reads the frame and the scale (the preprocessing): nothing after it does */
+    for (int k = op_begin; s == PWFSREC_OK && k < op_end; k++)
+        if (prog->ops[k].type <= PWFSREC_OP_PRE_SLOPES) s = PWFSREC_E_ARG;
+    for (int k = op_begin; s == PWFSREC_OK && k < op_end; k++)
+        s = run_op(ctx, &prog->ops[k], frame, 0, 0.0f, 0, 1);
+    if (st) *st = s;
+    return (s == PWFSREC_OK) ? ctx->ws + prog->ops[op_end - 1].out : NULL;
+}

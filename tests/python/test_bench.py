@@ -68,7 +68,7 @@ def test_report_and_plots_exist(smoke):
 
 def test_layer_profiles_add_up(smoke):
     """The op-by-op profile covers every op of each fp32 kernel: its FLOPs and weight bytes add up to
-    the kernel's (same counting rules), its deltas to the full prefix's median."""
+    the kernel's (same counting rules), its ops' medians to that of the whole sequence."""
     prof = smoke["layers_1t"]
     assert set(prof) == {"cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame"}
     for fam, d in prof.items():
@@ -77,7 +77,9 @@ def test_layer_profiles_add_up(smoke):
         assert d["threads"] == 1 and len(ops) >= 2
         assert sum(o["flops"] for o in ops) == pytest.approx(k["flops"], rel=1e-9)
         assert sum(o["flops_dense"] for o in ops) == pytest.approx(k["flops_dense"], rel=1e-9)
-        assert sum(o["p50_ns"] for o in ops) == pytest.approx(ops[-1]["prefix_p50_ns"], abs=1.0)
+        # timed in sequence: the ops' medians add up to about the median of a whole sequence
+        assert d["method"] == "in sequence" and all(o["p50_ns"] > 0 for o in ops)
+        assert sum(o["p50_ns"] for o in ops) == pytest.approx(d["total_p50_ns"], rel=0.2)
         assert ops[-1]["bytes"] == pytest.approx(k["bytes_stored"] if "bytes_stored" in k else k["bytes"], rel=0.05)
     names = [o["name"] for o in prof["cnn_paper"]["ops"]]
     assert names[0] == "preprocess" and sum(n.startswith("conv") for n in names) == 4

@@ -219,6 +219,18 @@ static void support_map(const pwfsrec_op *op, unsigned char *map)
             if ((op->tile_mask[t] >> l) & 1u) map[op->tile_offset[t] + l] = 1;
 }
 
+/* The full extent an op writes, floats: planes for tensors, blocks for linear, n otherwise. */
+static size_t op_extent(const pwfsrec_op *op)
+{
+    return op->type == PWFSREC_OP_CONV2D ? (size_t)op->cout * op->geom.plane_stride
+         : op->type == PWFSREC_OP_LINEAR ? (size_t)op->n_blocks * 16
+         : op->type == PWFSREC_OP_GATHER ? (size_t)op->n
+         : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->n_valid
+         : op->type == PWFSREC_OP_RELU ? (size_t)op->count
+         : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->geom.h * op->geom.w
+         : (size_t)(op->layout ? 4 : 1) * op->geom.plane_stride;
+}
+
 /* Every op's whole output region, ref vs each SIMD variant this CPU runs (AVX2, AVX-512), after
  * the same prefix of ops (layer by layer): all variants give identical bits at every layer. A conv
  * defines only its support pixels, but every variant writes exactly those (and both contexts ran
@@ -250,14 +262,7 @@ static void test_layers_all_variants(void **s)
                 assert_int_equal(sa, PWFSREC_OK);
                 assert_int_equal(sb, PWFSREC_OK);
                 const pwfsrec_op *op = &prog->ops[k - 1];
-                /* the full extent the op writes: planes for tensors, blocks for linear, n otherwise */
-                size_t n = op->type == PWFSREC_OP_CONV2D ? (size_t)op->cout * op->geom.plane_stride
-                         : op->type == PWFSREC_OP_LINEAR ? (size_t)op->n_blocks * 16
-                         : op->type == PWFSREC_OP_GATHER ? (size_t)op->n
-                         : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->n_valid
-                         : op->type == PWFSREC_OP_RELU ? (size_t)op->count
-                         : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->geom.h * op->geom.w
-                         : (size_t)(op->layout ? 4 : 1) * op->geom.plane_stride;
+                const size_t n = op_extent(op);
                 if (memcmp(oa, ob, n * sizeof(float)) != 0) {
                     size_t first = 0;
                     while (first < n && memcmp(&oa[first], &ob[first], sizeof(float)) == 0) first++;
@@ -281,6 +286,46 @@ static void test_layers_all_variants(void **s)
     }
     free(fr.data);
     if (n_compared == 0) skip();
+}
+
+/* pwfsrec_debug_run_ops, one op per call in sequence (how `pwfs-bench layers` times a call), leaves
+ * each op's output region bit for bit as pwfsrec_debug_run of the same prefix does, and the last
+ * op's values are the modes pwfsrec_reconstruct returns; bad ranges are refused. */
+static void test_debug_run_ops_in_steps(void **s)
+{
+    (void)s;
+    npy_array fr;
+    assert_int_equal(load("frames_u16.npy", &fr), 0);
+    pwfsrec_status st;
+    pwfsrec_ctx *a = new_ctx(1, PWFSREC_KERNELS_AUTO, &st), *b = new_ctx(1, PWFSREC_KERNELS_AUTO, &st);
+    assert_non_null(a);
+    assert_non_null(b);
+    for (int p = 0; p < 3; p++) {
+        const pwfsrec_program *prog = p == 0 ? &MODEL->cnn : p == 1 ? &MODEL->slopes : &MODEL->frame;
+        if (prog->n_ops == 0) continue;
+        const float *oa = NULL;
+        for (int32_t k = 0; k < prog->n_ops; k++) {
+            pwfsrec_status sa, sb;
+            oa = pwfsrec_debug_run_ops(a, MODEL, (pwfsrec_path)p, fr.data, k, k + 1, &sa);
+            const float *ob = pwfsrec_debug_run(b, MODEL, (pwfsrec_path)p, fr.data, k + 1, &sb);
+            assert_int_equal(sa, PWFSREC_OK);
+            assert_int_equal(sb, PWFSREC_OK);
+            assert_memory_equal(oa, ob, op_extent(&prog->ops[k]) * sizeof(float));
+        }
+        float *modes = malloc((size_t)prog->n_out * sizeof *modes);
+        assert_non_null(modes);
+        assert_int_equal(pwfsrec_reconstruct(b, MODEL, (pwfsrec_path)p, fr.data, modes), PWFSREC_OK);
+        assert_memory_equal(oa, modes, (size_t)prog->n_out * sizeof *modes);
+        free(modes);
+        const int n = prog->n_ops;
+        const int bad[][2] = {{0, 0}, {1, 1}, {2, 1}, {-1, 1}, {1, n + 1}, {0, n + 1}};
+        for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
+            assert_null(pwfsrec_debug_run_ops(a, MODEL, (pwfsrec_path)p, fr.data, bad[i][0], bad[i][1], &st));
+            assert_int_equal(st, PWFSREC_E_ARG);
+        }
+    }
+    free_ctx(a); free_ctx(b);
+    free(fr.data);
 }
 
 static pwfsrec_status conv_variant(int kernels, const pwfsrec_op *op, const float *in, float *out, int part,
@@ -570,7 +615,8 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_cnn_u16), cmocka_unit_test(test_cnn_f32), cmocka_unit_test(test_slopes_u16),
         cmocka_unit_test(test_slopes_f32), cmocka_unit_test(test_frame_u16), cmocka_unit_test(test_frame_f32),
         cmocka_unit_test(test_mixed_paths),
-        cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_conv_support),
+        cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_debug_run_ops_in_steps),
+        cmocka_unit_test(test_conv_support),
         cmocka_unit_test(test_tile_checks), cmocka_unit_test(test_bad_arguments),
         cmocka_unit_test(test_latency),
     };
