@@ -59,6 +59,22 @@ def summarize(lat_ns):
     return out, hist
 
 
+def unpreempted(lat, flags_path):
+    """Statistics of the calls no involuntary context switch touched (pwfs-bench and
+    pwfs-bench-openblas read getrusage before and after each call, outside the timed window)."""
+    if not os.path.isfile(flags_path):
+        return None
+    flags = np.fromfile(flags_path, dtype="u1")
+    if len(flags) != len(lat):
+        return None
+    kept = lat[flags == 0]
+    out = {"calls_preempted": int(flags.sum())}
+    if len(kept):
+        st, _ = summarize(kept)
+        out.update({k: st[k] for k in ("calls", "p50_us", "p99_us", "p999_us", "p9999_us", "max_us")})
+    return out
+
+
 def read_stat():
     """{"cpu": (total, steal), "cpu0": ..., ...} from /proc/stat."""
     out = {}
@@ -402,7 +418,8 @@ class Bench:
         args = [self.a.bin, "run", "--model", model_id, "--path", path, "--threads", threads,
                 "--frames", self.ring_path, "--calls", calls, "--warmup", self.a.warmup,
                 "--max-seconds", self.a.max_seconds, "--min-calls", min(self.a.min_calls, calls),
-                "--lock", self.a.lock, "--fifo", self.a.fifo, "--raw-out", base + ".u64", "--json-out", base + ".json"]
+                "--lock", self.a.lock, "--fifo", self.a.fifo, "--raw-out", base + ".u64", "--json-out", base + ".json",
+                "--preempt-out", base + ".preempt.u8"]
         if path in ("slopes", "frame", "cnn"):
             args += ["--check-out", base + ".check.npy", "--check-frames", 4]
         run_json(args)
@@ -430,6 +447,7 @@ class Bench:
             "worker_sched_fifo": meta["worker_sched_fifo"], "caller_sched_fifo": meta["caller_sched_fifo"],
             "steal_pct": meta["steal"].get("all", {}).get("steal_pct"), "steal": meta["steal"],
             "rusage": meta["rusage"], "wall_s": meta["wall_s"], "loadavg": [round(x, 2) for x in os.getloadavg()],
+            "unpreempted": unpreempted(lat, base + ".preempt.u8"),
         })
         if threads == 1:
             e["worker_pinned"] = None
@@ -487,17 +505,19 @@ class Bench:
         calls = self.a.peer_calls if which == "slopes" else max(1, self.a.peer_calls // 10)
         run_json([self.a.openblas_bin, "--matrix", matrix, "--calls", calls, "--warmup", max(20, self.a.warmup // 5),
                   "--threads", 2, "--max-seconds", self.a.max_seconds, "--min-calls", min(self.a.min_calls, calls),
-                  "--lock", self.a.lock, "--fifo", self.a.fifo, "--raw-out", base + ".u64", "--json-out", base + ".json"],
-                 env=env)
+                  "--lock", self.a.lock, "--fifo", self.a.fifo, "--raw-out", base + ".u64", "--json-out", base + ".json",
+                  "--preempt-out", base + ".preempt.u8"], env=env)
         meta = load_json(base + ".json")
-        stats, hist = summarize(np.fromfile(base + ".u64", dtype="<u8"))
+        lat = np.fromfile(base + ".u64", dtype="<u8")
+        stats, hist = summarize(lat)
         e = {"peer": "openblas cblas_sgemv", "threads": meta["threads"], "dtype": "fp32", "matrix": f"{meta['m']}x{meta['n']}"}
         e.update(stats)
         e.update({"corename": meta["corename"], "config": meta["config"], "env": meta["env"],
                   "coretype_requested": coretype, "calls_requested": meta["calls_requested"],
                   "input": "ring of 64 precomputed vectors (slopes / dI not timed)",
                   "steal_pct": meta["steal"].get("all", {}).get("steal_pct"), "wall_s": meta["wall_s"],
-                  "loadavg": [round(x, 2) for x in os.getloadavg()]})
+                  "loadavg": [round(x, 2) for x in os.getloadavg()],
+                  "unpreempted": unpreempted(lat, base + ".preempt.u8")})
         self.peers[name] = e
         self.hist[name] = hist
         log(f"{name}: {meta['corename']}, {stats['calls']} calls, p50 {stats['p50_us']:.1f} us, "
@@ -637,7 +657,7 @@ class Bench:
             f"in {time.time() - t_start:.0f} s")
         return 0
 
-    # targets of issue 5 section 2, judged on this run's 2-thread numbers
+    # targets of issue 5 section 2, judged on this run's 2-thread numbers (every call counted)
     def targets(self):
         K, P, T = self.kernels, self.peers, []
 
@@ -659,7 +679,7 @@ class Bench:
                     f"{s32['p50_us']:.1f} us vs OpenBLAS {ob['corename']} {ob['p50_us']:.1f} us")
                 add("slopes MVM fp32: p99.9 <= 1/3 of OpenBLAS's p99.9", s32["p999_us"] <= ob["p999_us"] / 3,
                     f"{s32['p999_us']:.1f} us vs OpenBLAS {ob['corename']} {ob['p999_us']:.1f} us / 3 = "
-                    f"{ob['p999_us'] / 3:.1f} us")
+                    f"{ob['p999_us'] / 3:.1f} us" + unpreempted_detail(s32, ob))
             for st in ("fp16", "bf16"):
                 r = K.get(f"mvm_slopes_{st}_2t")
                 if r:
@@ -755,6 +775,14 @@ class Bench:
         return out
 
 
+def unpreempted_detail(ours, peer):
+    a, b = ours.get("unpreempted"), peer.get("unpreempted")
+    if not a or not b or "p999_us" not in a or "p999_us" not in b:
+        return ""
+    return (f"; over the calls no context switch touched ({a['calls_preempted']:,} and {b['calls_preempted']:,} "
+            f"preempted calls left out): {a['p999_us']:.1f} vs {b['p999_us']:.1f} us")
+
+
 def _fmt(v, nd=1):
     return "-" if v is None else (f"{v:,.{nd}f}" if isinstance(v, float) else str(v))
 
@@ -813,6 +841,21 @@ def render_md(doc, pngs):
     L += ["", "OpenBLAS and the two engines get their inputs ready-made (a ring of 64 vectors / preprocessed frames); "
           "the kernels' times include validation and preprocessing of the raw frame. ONNX Runtime and PyTorch are "
           "timed from Python (`time.perf_counter_ns` around one call).", ""]
+    rows = [(n, e) for n, e in list(doc["kernels"].items()) + list(doc["peers"].items())
+            if e.get("unpreempted") and "p999_us" in e["unpreempted"] and e.get("threads") == 2]
+    if rows:
+        L += ["## Tails with and without preemption (2 threads)", "",
+              "A call is preempted when the process's involuntary context switches (getrusage, every thread; read "
+              "before and after each call, outside its timed window) moved during it. The targets count every call; "
+              "this table separates the tail the guest OS's preemptions explain from the rest (the hypervisor, the "
+              "memory system, the kernel itself).", "",
+              "| kernel / peer | calls | preempted | p99.9 all | p99.9 unpreempted | p99.99 unpreempted | max unpreempted |",
+              "|---|---|---|---|---|---|---|"]
+        for n, e in rows:
+            u = e["unpreempted"]
+            L.append(f"| {n} | {e['calls']:,} | {u['calls_preempted']:,} | {e['p999_us']:,.1f} | {u['p999_us']:,.1f} | "
+                     f"{u['p9999_us']:,.1f} | {u['max_us']:,.1f} |")
+        L.append("")
     if doc.get("layers_1t"):
         L += ["## Where the time goes (fp32, 1 thread, op by op)", "",
               "`pwfs-bench layers`: the ops of one call run in sequence on one thread, each timed on its own "

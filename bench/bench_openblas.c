@@ -1,7 +1,7 @@
 /* pwfs-bench-openblas: the OpenBLAS peer, cblas_sgemv on the same matrix as the slopes or full-frame MVM.
  *
  *   pwfs-bench-openblas --matrix R.npy --calls N [--warmup W] [--threads T] [--max-seconds S --min-calls M]
- *                       [--lock 0|1] [--fifo PRIO] [--raw-out F.u64] [--json-out F.json]
+ *                       [--lock 0|1] [--fifo PRIO] [--raw-out F.u64] [--preempt-out F.u8] [--json-out F.json]
  *
  * R.npy: float32 [n_modes, n_in] row-major (the calibration's reconstructor); y = R x with
  * cblas_sgemv(RowMajor, NoTrans), x cycling through a ring of 64 distinct vectors prepared before the
@@ -77,6 +77,7 @@ int main(int argc, char **argv)
     const int lock = (int)opt_num(argc, argv, "--lock", 1);
     const int fifo = (int)opt_num(argc, argv, "--fifo", 0);
     const char *raw_out = opt_str(argc, argv, "--raw-out", NULL);
+    const char *preempt_out = opt_str(argc, argv, "--preempt-out", NULL);
     const char *json_out = opt_str(argc, argv, "--json-out", NULL);
     if (!mat || calls < 1 || warmup < 1) {
         fprintf(stderr, "usage: pwfs-bench-openblas --matrix R.npy --calls N [--warmup W] [--threads T] ...\n");
@@ -129,17 +130,25 @@ int main(int argc, char **argv)
     bench_rusage u0, u1;
     bench_read_stat(&s0);
     bench_get_rusage(&u0);
+    unsigned char *preempted = malloc((size_t)calls);
+    if (!preempted) { fprintf(stderr, "out of memory\n"); return 2; }
     const uint64_t w0 = bench_now_ns();
+    long cs0 = bench_nivcsw();
     for (long i = 0; i < calls; i++) {
         const uint64_t t0 = bench_now_ns();
         cblas_sgemv(CblasRowMajor, CblasNoTrans, m, n, 1.0f, A, n, x + (size_t)r * n, 1, 0.0f, y, 1);
         lat[i] = bench_now_ns() - t0;
+        const long cs1 = bench_nivcsw();                  /* outside the timed window, as pwfs-bench */
+        preempted[i] = cs1 != cs0;
+        cs0 = cs1;
         if (++r == n_ring) r = 0;
     }
     const uint64_t w1 = bench_now_ns();
     bench_get_rusage(&u1);
     bench_read_stat(&s1);
     if (raw_out && bench_write_u64(raw_out, lat, (size_t)calls) != 0) { fprintf(stderr, "cannot write %s\n", raw_out); return 2; }
+    if (preempt_out && bench_write_u8(preempt_out, preempted, (size_t)calls) != 0) { fprintf(stderr, "cannot write %s\n", preempt_out); return 2; }
+    free(preempted);
     bench_sort_u64(lat, (size_t)calls);
     FILE *f = json_out ? fopen(json_out, "w") : stdout;
     if (!f) return 2;

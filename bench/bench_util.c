@@ -83,6 +83,14 @@ void bench_get_rusage(bench_rusage *r)
     r->nivcsw = u.ru_nivcsw;
 }
 
+long bench_nivcsw(void)
+{
+    struct rusage u;
+    memset(&u, 0, sizeof u);
+    getrusage(RUSAGE_SELF, &u);
+    return u.ru_nivcsw;
+}
+
 void bench_print_rusage(FILE *f, const bench_rusage *a, const bench_rusage *b)
 {
     fprintf(f, "{\"minor_faults\": %ld, \"major_faults\": %ld, \"voluntary_ctxsw\": %ld, \"involuntary_ctxsw\": %ld}",
@@ -113,6 +121,14 @@ int bench_write_u64(const char *path, const uint64_t *v, size_t n)
     FILE *f = fopen(path, "wb");
     if (!f) return -1;
     const int ok = fwrite(v, sizeof *v, n, f) == n;
+    return (fclose(f) == 0 && ok) ? 0 : -1;
+}
+
+int bench_write_u8(const char *path, const unsigned char *v, size_t n)
+{
+    FILE *f = fopen(path, "wb");
+    if (!f) return -1;
+    const int ok = fwrite(v, 1, n, f) == n;
     return (fclose(f) == 0 && ok) ? 0 : -1;
 }
 

@@ -29,6 +29,9 @@ void bench_print_steal(FILE *f, const bench_stat *a, const bench_stat *b);
 /* Process resource usage deltas (faults, context switches) as a JSON object body. */
 typedef struct { long minflt, majflt, nvcsw, nivcsw; } bench_rusage;
 void bench_get_rusage(bench_rusage *r);
+/* The process's involuntary context switches so far (getrusage(RUSAGE_SELF): every thread). Read
+ * before and after each call, outside its timed window, it says which calls were preempted. */
+long bench_nivcsw(void);
 void bench_print_rusage(FILE *f, const bench_rusage *a, const bench_rusage *b);
 
 /* Nearest-rank percentile of a sorted array: v[ceil(q n) - 1]. */
@@ -36,6 +39,8 @@ uint64_t bench_pct(const uint64_t *sorted, size_t n, double q);
 void bench_sort_u64(uint64_t *v, size_t n);
 /* Writes n little-endian uint64 (the x86-64 native order); 0 on success. */
 int bench_write_u64(const char *path, const uint64_t *v, size_t n);
+/* Writes n bytes (one 0/1 flag per call); 0 on success. */
+int bench_write_u8(const char *path, const unsigned char *v, size_t n);
 
 /* Reads every page of [p, p + bytes) once (prefault). */
 void bench_touch(const void *p, size_t bytes);

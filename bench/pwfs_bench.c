@@ -3,7 +3,7 @@
  *   pwfs-bench list
  *   pwfs-bench run --model ID --path cnn|slopes|frame --threads 1|2 --frames RING.npy --calls N
  *                  [--warmup W] [--max-seconds S --min-calls M] [--lock 0|1] [--fifo PRIO]
- *                  [--raw-out F.u64] [--check-out F.npy --check-frames K] [--json-out F.json]
+ *                  [--raw-out F.u64] [--preempt-out F.u8] [--check-out F.npy --check-frames K] [--json-out F.json]
  *   pwfs-bench layers --model ID --path cnn|slopes|frame --frames RING.npy [--calls N] [--json-out F.json]
  *   pwfs-bench floor-bw --bytes B --threads 1|2 [--seconds S] [--json-out F.json]
  *   pwfs-bench floor-fma [--seconds S] [--json-out F.json]
@@ -216,6 +216,7 @@ static int cmd_run(int argc, char **argv)
     const int lock = (int)opt_num(argc, argv, "--lock", 1);
     const int fifo = (int)opt_num(argc, argv, "--fifo", 0);
     const char *raw_out = opt_str(argc, argv, "--raw-out", NULL);
+    const char *preempt_out = opt_str(argc, argv, "--preempt-out", NULL);
     const char *check_out = opt_str(argc, argv, "--check-out", NULL);
     const long check_frames = (long)opt_num(argc, argv, "--check-frames", 4);
     if (calls < 1 || warmup < 1) die("--calls and --warmup must be >= 1");
@@ -278,14 +279,19 @@ static int cmd_run(int argc, char **argv)
     bench_rusage u0, u1;
     bench_read_stat(&s0);
     bench_get_rusage(&u0);
+    unsigned char *preempted = malloc((size_t)calls);
+    if (!preempted) die("out of memory");
     const uint64_t w0 = bench_now_ns();
-    long failed = 0;
+    long failed = 0, cs0 = bench_nivcsw();
     pwfsrec_status first_bad = PWFSREC_OK;
     for (long i = 0; i < calls; i++) {
         const uint64_t t0 = bench_now_ns();
         st = pwfsrec_reconstruct(ctx, m, (pwfsrec_path)path, frames + (size_t)r * frame_stride, out);
         const uint64_t t1 = bench_now_ns();
         lat[i] = t1 - t0;
+        const long cs1 = bench_nivcsw();                  /* outside the timed window */
+        preempted[i] = cs1 != cs0;
+        cs0 = cs1;
         if (st != PWFSREC_OK && failed++ == 0) first_bad = st;
         if (++r == n_ring) r = 0;
     }
@@ -293,6 +299,8 @@ static int cmd_run(int argc, char **argv)
     bench_get_rusage(&u1);
     bench_read_stat(&s1);
     if (raw_out && bench_write_u64(raw_out, lat, (size_t)calls) != 0) die("cannot write --raw-out");
+    if (preempt_out && bench_write_u8(preempt_out, preempted, (size_t)calls) != 0) die("cannot write --preempt-out");
+    free(preempted);
 
     /* outputs of the first ring frames, for the bit-exactness check against the golden model */
     if (check_out) {

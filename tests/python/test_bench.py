@@ -83,3 +83,18 @@ def test_layer_profiles_add_up(smoke):
         assert ops[-1]["bytes"] == pytest.approx(k["bytes_stored"] if "bytes_stored" in k else k["bytes"], rel=0.05)
     names = [o["name"] for o in prof["cnn_paper"]["ops"]]
     assert names[0] == "preprocess" and sum(n.startswith("conv") for n in names) == 4
+
+
+def test_unpreempted_tails_partition_the_calls(smoke):
+    """Every C kernel and OpenBLAS run flags each call preempted or not: the two groups add up to the
+    calls, and the unpreempted statistics are those of a subset (never beyond the whole run's max)."""
+    entries = list(smoke["kernels"].items()) + [(n, p) for n, p in smoke["peers"].items() if n.startswith("openblas")]
+    assert entries
+    for name, e in entries:
+        u = e["unpreempted"]
+        assert u is not None, name
+        assert 0 <= u["calls_preempted"] <= e["calls"]
+        if u["calls_preempted"] < e["calls"]:
+            assert u["calls"] + u["calls_preempted"] == e["calls"]
+            assert u["max_us"] <= e["max_us"] and u["p50_us"] <= u["p999_us"] <= u["max_us"]
+    assert "## Tails with and without preemption" in open(os.path.join(OUT, "latency.md")).read()
