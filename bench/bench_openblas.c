@@ -138,9 +138,7 @@ int main(int argc, char **argv)
         const uint64_t t0 = bench_now_ns();
         cblas_sgemv(CblasRowMajor, CblasNoTrans, m, n, 1.0f, A, n, x + (size_t)r * n, 1, 0.0f, y, 1);
         lat[i] = bench_now_ns() - t0;
-        const long cs1 = bench_nivcsw();                  /* outside the timed window, as pwfs-bench */
-        preempted[i] = cs1 != cs0;
-        cs0 = cs1;
+        preempted[i] = (unsigned char)bench_preempted_since(&cs0);   /* outside the timed window */
         if (++r == n_ring) r = 0;
     }
     const uint64_t w1 = bench_now_ns();

@@ -91,6 +91,14 @@ long bench_nivcsw(void)
     return u.ru_nivcsw;
 }
 
+int bench_preempted_since(long *cs)
+{
+    const long now = bench_nivcsw();
+    const int moved = now != *cs;
+    *cs = now;
+    return moved;
+}
+
 void bench_print_rusage(FILE *f, const bench_rusage *a, const bench_rusage *b)
 {
     fprintf(f, "{\"minor_faults\": %ld, \"major_faults\": %ld, \"voluntary_ctxsw\": %ld, \"involuntary_ctxsw\": %ld}",

@@ -32,6 +32,8 @@ void bench_get_rusage(bench_rusage *r);
 /* The process's involuntary context switches so far (getrusage(RUSAGE_SELF): every thread). Read
  * before and after each call, outside its timed window, it says which calls were preempted. */
 long bench_nivcsw(void);
+/* 1 when the count moved since *cs (which it then updates), else 0: one call's preemption flag. */
+int bench_preempted_since(long *cs);
 void bench_print_rusage(FILE *f, const bench_rusage *a, const bench_rusage *b);
 
 /* Nearest-rank percentile of a sorted array: v[ceil(q n) - 1]. */

@@ -289,9 +289,7 @@ static int cmd_run(int argc, char **argv)
         st = pwfsrec_reconstruct(ctx, m, (pwfsrec_path)path, frames + (size_t)r * frame_stride, out);
         const uint64_t t1 = bench_now_ns();
         lat[i] = t1 - t0;
-        const long cs1 = bench_nivcsw();                  /* outside the timed window */
-        preempted[i] = cs1 != cs0;
-        cs0 = cs1;
+        preempted[i] = (unsigned char)bench_preempted_since(&cs0);   /* outside the timed window */
         if (st != PWFSREC_OK && failed++ == 0) first_bad = st;
         if (++r == n_ring) r = 0;
     }
