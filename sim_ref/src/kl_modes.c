@@ -29,10 +29,6 @@
 #define GEOM_RCOND 1e-10
 /* Von Karman phase PSD coefficient, rad^2 m^(-5/3) at the wavelength where r0 is given. */
 #define VK_COEF 0.0229
-/* Tip and tilt are an exactly degenerate pair for the square, centred geometry; they are only
- * rotated to x/y when the two variances agree to this relative tolerance (otherwise rotating
- * would mix modes of different variance). */
-#define TT_DEGENERATE_RTOL 1e-6
 /* Samples within this relative distance of the largest |value| count as tied for the sign rule,
  * so symmetric modes get the same sign whatever the rounding of the linear algebra. */
 #define SIGN_TIE_RTOL 1e-6
@@ -324,40 +320,116 @@ static int turbulence_covariance(const pwfs_params *p, const uint8_t *mask, cons
     return 0;
 }
 
-/* Rotates the degenerate tip/tilt pair so mode 0 is the x-tilt direction: an eigensolver returns an
- * arbitrary rotation within a degenerate pair, so without this the basis would depend on the
- * LAPACK build. */
-static void align_tip_tilt(const pwfs_params *p, const uint8_t *mask, int n_pup, double *modes,
-                           double *variances)
+/* Canonical basis of each degenerate eigenspace.
+ *
+ * Why: the pupil, the actuator grid and the sampling are all symmetric under the square's group
+ * (x and y mirrors, the x<->y swap), so every KL mode of odd azimuthal order comes in an exactly
+ * degenerate pair (the 2-D representation of that group), tip/tilt being only the first. An
+ * eigensolver returns an arbitrary order and rotation inside such a pair, and which one can change
+ * with the BLAS/LAPACK build or its CPU kernels: a network trained on one machine's basis would
+ * read the wrong modes on another's.
+ *
+ * Rule: eigenvalues within DEGEN_RTOL of their neighbour form a cluster. Inside a cluster the
+ * modes are replaced by the eigenvectors of Q = Rx + Ry / 2 + (r^2 / r_max^2) / 10 restricted to
+ * the cluster (Rx, Ry: the x and y mirrors of the pupil grid; r^2: the squared radius, which
+ * commutes with both), in increasing order of Q. Each mode of a pair is then a mirror eigenvector:
+ * Q ~ -1/2 for the mode odd in x and even in y (x-tilt, coma along x, ...), +1/2 for the mode even
+ * in x and odd in y, so the x member comes first. The mirror eigenvalues (+-1, +-1/2) are a unit
+ * apart, so the result is fixed by the geometry to rounding; the r^2 term only splits modes of the
+ * same mirror parities (an accidental degeneracy, not seen at the defaults). Signs are fixed
+ * afterwards by finish_mode. The cluster's variances keep their sorted order, so the
+ * non-increasing contract holds (they differ by rounding). */
+#define DEGEN_RTOL 1e-9
+#define DEGEN_MAX 8
+
+/* (1/n_pup) sum_k a[k] (Op b)[k] for the mirror maps and the radius weight. */
+static double mirror_dot(const double *a, const double *b, const int *perm, int n_pup)
 {
-    if (fabs(variances[0] - variances[1]) > TT_DEGENERATE_RTOL * fabs(variances[0])) return;
+    double s = 0;
+    for (int k = 0; k < n_pup; k++) s += a[k] * b[perm[k]];
+    return s / n_pup;
+}
+
+static int canonicalise_degenerate(const pwfs_params *p, const uint8_t *mask, int n_pup,
+                                   int n_modes, double *modes, const double *variances)
+{
     const int P = p->pupil_px;
-    double *m0 = modes, *m1 = modes + n_pup;
-    double p0 = 0, p1 = 0;
+    int *idx = malloc((size_t)P * P * sizeof *idx);
+    int *px = malloc((size_t)n_pup * sizeof *px), *py = malloc((size_t)n_pup * sizeof *py);
+    double *r2 = malloc((size_t)n_pup * sizeof *r2);
+    double *tmp = malloc((size_t)DEGEN_MAX * n_pup * sizeof *tmp);
+    if (!idx || !px || !py || !r2 || !tmp) {
+        free(idx);
+        free(px);
+        free(py);
+        free(r2);
+        free(tmp);
+        return -1;
+    }
     int k = 0;
+    double r2max = 0;
+    for (int r = 0; r < P; r++)
+        for (int c = 0; c < P; c++) {
+            idx[(size_t)r * P + c] = mask[(size_t)r * P + c] ? k++ : -1;
+        }
+    k = 0;
     for (int r = 0; r < P; r++)
         for (int c = 0; c < P; c++) {
             if (!mask[(size_t)r * P + c]) continue;
-            /* The modes are piston-free, so the ramp needs no piston removal. */
-            const double x = c + 0.5 - 0.5 * P;
-            p0 += m0[k] * x;
-            p1 += m1[k] * x;
+            /* The pupil is mirror-symmetric on this grid (pupil.c), so both partners exist. */
+            px[k] = idx[(size_t)r * P + (P - 1 - c)];
+            py[k] = idx[(size_t)(P - 1 - r) * P + c];
+            const double x = c + 0.5 - 0.5 * P, y = r + 0.5 - 0.5 * P;
+            r2[k] = x * x + y * y;
+            if (r2[k] > r2max) r2max = r2[k];
             k++;
         }
-    const double norm = hypot(p0, p1);
-    if (norm == 0) return;
-    const double co = p0 / norm, si = p1 / norm;
-    for (int i = 0; i < n_pup; i++) {
-        const double a = m0[i], b = m1[i];
-        m0[i] = co * a + si * b;
-        m1[i] = -si * a + co * b;
+    int rc = 0;
+    for (k = 0; k < n_pup; k++)
+        if (px[k] < 0 || py[k] < 0) rc = -2; /* asymmetric pupil: nothing to canonicalise */
+    for (int i0 = 0; rc == 0 && i0 < n_modes;) {
+        int i1 = i0 + 1;
+        while (i1 < n_modes && i1 - i0 < DEGEN_MAX &&
+               fabs(variances[i1 - 1] - variances[i1]) <= DEGEN_RTOL * fabs(variances[i1 - 1]))
+            i1++;
+        const int n = i1 - i0;
+        if (n >= 2) {
+            double q[DEGEN_MAX * DEGEN_MAX], w[DEGEN_MAX];
+            double *m = modes + (size_t)i0 * n_pup;
+            for (int a = 0; a < n; a++)
+                for (int b = a; b < n; b++) {
+                    const double *ma = m + (size_t)a * n_pup, *mb = m + (size_t)b * n_pup;
+                    double rr = 0;
+                    for (int t = 0; t < n_pup; t++) rr += ma[t] * r2[t] * mb[t];
+                    /* The mirrors are orthogonal involutions: symmetric operators, so the
+                     * average of the two orders is exact up to rounding. */
+                    const double qab = 0.5 * (mirror_dot(ma, mb, px, n_pup) + mirror_dot(mb, ma, px, n_pup)) +
+                                       0.25 * (mirror_dot(ma, mb, py, n_pup) + mirror_dot(mb, ma, py, n_pup)) +
+                                       0.1 * rr / (n_pup * r2max);
+                    q[a * n + b] = qab;
+                    q[b * n + a] = qab;
+                }
+            /* dsyev: ascending eigenvalues; the eigenvectors (columns) mix the cluster's modes. */
+            if (LAPACKE_dsyev(LAPACK_ROW_MAJOR, 'V', 'U', n, q, n, w) != 0) {
+                rc = -1;
+                break;
+            }
+            for (int j = 0; j < n; j++)
+                for (int t = 0; t < n_pup; t++) {
+                    double s = 0;
+                    for (int a = 0; a < n; a++) s += q[a * n + j] * m[(size_t)a * n_pup + t];
+                    tmp[(size_t)j * n_pup + t] = s;
+                }
+            memcpy(m, tmp, (size_t)n * n_pup * sizeof *m);
+        }
+        i0 = i1;
     }
-    /* The rotated variances are the diagonal of diag(v0, v1) in the new basis; they differ only
-     * by rounding here, and the order is kept so the non-increasing contract holds. */
-    const double v0 = co * co * variances[0] + si * si * variances[1];
-    const double v1 = si * si * variances[0] + co * co * variances[1];
-    variances[0] = v0 > v1 ? v0 : v1;
-    variances[1] = v0 > v1 ? v1 : v0;
+    free(idx);
+    free(px);
+    free(py);
+    free(r2);
+    free(tmp);
+    return rc == -2 ? 0 : rc;
 }
 
 /* Zero mean, unit RMS, sign rule of the header. The modes are already orthonormal to rounding;
@@ -522,7 +594,10 @@ int pwfs_kl_modes(const pwfs_params *p, const uint8_t *mask, double *modes, doub
         double *m = modes + (size_t)i * n_pup;
         for (int k = 0; k < n_pup; k++) m[k] = img[pix[k]];
     }
-    if (n_modes >= 2) align_tip_tilt(p, mask, n_pup, modes, variances);
+    if (canonicalise_degenerate(p, mask, n_pup, n_modes, modes, variances) != 0) {
+        set_err(err, errlen, "kl_modes: canonicalising the degenerate eigenspaces failed");
+        goto done;
+    }
     for (int i = 0; i < n_modes; i++) finish_mode(modes + (size_t)i * n_pup, n_pup);
     rc = 0;
     goto done;

@@ -13,8 +13,10 @@
  *              orthonormal: (1/n_pup) sum_k modes[i][k] modes[j][k] = delta_ij; piston-free
  *   variances  out, [n_modes]: turbulence variance of each mode (rad^2 at 500 nm for r0 = 1 m),
  *              non-increasing
- * Modes 0 and 1 are tip and tilt. Each mode's sign is fixed (its largest-|value| sample positive) so
- * the basis is reproducible. Returns 0, or -1 with one line in err. */
+ * Modes 0 and 1 are tip and tilt. Inside each degenerate eigenspace (the pairs of odd azimuthal
+ * order) the modes are the x/y-mirror eigenvectors, the x-odd one first, and each mode's sign is
+ * fixed (its first largest-|value| sample positive), so the basis is the same whatever LAPACK
+ * kernels compute it. Returns 0, or -1 with one line in err. */
 int pwfs_kl_modes(const pwfs_params *p, const uint8_t *mask, double *modes, double *variances,
                   char *err, size_t errlen);
 

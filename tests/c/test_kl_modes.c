@@ -225,6 +225,57 @@ static void test_deterministic(void **state)
     assert_true(dv < 1e-9);
 }
 
+/* Mirror parity of m under x -> -x (axis 0) or y -> -y (axis 1): +1 even, -1 odd, 0 neither
+ * (to 1e-6 of the unit RMS). */
+static int mirror_parity(const kl_fixture *f, const double *m, int axis)
+{
+    const int P = f->p.pupil_px;
+    int *idx = malloc((size_t)P * P * sizeof *idx);
+    assert_non_null(idx);
+    int k = 0;
+    for (int q = 0; q < P * P; q++) idx[q] = f->mask[q] ? k++ : -1;
+    double de = 0, dodd = 0;
+    k = 0;
+    for (int r = 0; r < P; r++)
+        for (int c = 0; c < P; c++) {
+            if (!f->mask[(size_t)r * P + c]) continue;
+            const int q = axis == 0 ? r * P + (P - 1 - c) : (P - 1 - r) * P + c;
+            assert_true(idx[q] >= 0);
+            de = fmax(de, fabs(m[k] - m[idx[q]]));
+            dodd = fmax(dodd, fabs(m[k] + m[idx[q]]));
+            k++;
+        }
+    free(idx);
+    return de < 1e-6 ? 1 : dodd < 1e-6 ? -1 : 0;
+}
+
+/* Every exactly degenerate pair (the square grid's 2-D representation: odd azimuthal order) is
+ * split into the mode odd in x / even in y, then the one even in x / odd in y, so the basis does not
+ * depend on the eigensolver's arbitrary rotation. The non-degenerate modes are mirror eigenvectors
+ * by symmetry alone, which checks that the parity test itself is meaningful. */
+static void test_degenerate_pairs_canonical(void **state)
+{
+    kl_fixture *f = *state;
+    const int n = f->n_pup, nm = f->p.n_modes;
+    int pairs = 0;
+    for (int i = 0; i < nm; i++) {
+        const double *m = f->modes + (size_t)i * n;
+        const int sx = mirror_parity(f, m, 0), sy = mirror_parity(f, m, 1);
+        assert_true(sx != 0 && sy != 0);
+        if (i + 1 < nm && fabs(f->var[i] - f->var[i + 1]) <= 1e-9 * f->var[i]) {
+            const double *m1 = m + n;
+            assert_int_equal(sx, -1);
+            assert_int_equal(sy, 1);
+            assert_int_equal(mirror_parity(f, m1, 0), 1);
+            assert_int_equal(mirror_parity(f, m1, 1), -1);
+            pairs++;
+            i++;
+        }
+    }
+    print_message("degenerate pairs among %d modes: %d\n", nm, pairs);
+    assert_true(pairs >= 10); /* tip/tilt, coma, trefoil... all come in pairs */
+}
+
 static void test_too_many_modes(void **state)
 {
     (void)state;
@@ -257,7 +308,8 @@ int main(void)
         cmocka_unit_test(test_orthonormal),   cmocka_unit_test(test_variances),
         cmocka_unit_test(test_piston_free),   cmocka_unit_test(test_tip_tilt),
         cmocka_unit_test(test_focus),         cmocka_unit_test(test_sign_rule),
-        cmocka_unit_test(test_deterministic), cmocka_unit_test(test_too_many_modes),
+        cmocka_unit_test(test_deterministic), cmocka_unit_test(test_degenerate_pairs_canonical),
+        cmocka_unit_test(test_too_many_modes),
     };
     return cmocka_run_group_tests(tests, setup, teardown);
 }

@@ -96,9 +96,9 @@ class Sim:
     def __init__(self, exe: Path):
         self.exe = exe
 
-    def raw(self, *args, timeout=TIMEOUT):
+    def raw(self, *args, timeout=TIMEOUT, env=None):
         return subprocess.run([str(self.exe), *map(str, args)], capture_output=True, text=True,
-                              timeout=timeout)
+                              timeout=timeout, env=env)
 
     def run(self, *args, timeout=TIMEOUT):
         r = self.raw(*args, timeout=timeout)
