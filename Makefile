@@ -37,6 +37,7 @@ include mk/data.mk
 -include trainer/trainer.mk
 include mk/reproduce.mk
 -include bench/bench.mk
+-include loop/loop.mk
 include tests/tests.mk
 
 venv: $(VENV_STAMP)
