@@ -2,7 +2,8 @@
 # Each part adds its rules from its own fragment (<part>/<part>.mk); this file holds what they share.
 #   make            build the simulator and (once generated) the runtime library
 #   make demo       the main job, end to end on the small default configuration
-#   make test       every test tier that runs in a few minutes on 2 cores
+#   make test       what CI runs: every test that fits ~10 minutes on 2 cores (tests/README.md)
+#   make test-long  the slow tests on top of it: the paper's full grid, DDP training, a long fuzz run
 SHELL := /bin/bash
 .DEFAULT_GOAL := all
 BUILD ?= build
@@ -23,7 +24,17 @@ CMOCKA_LIBS := -lcmocka
 VENV_STAMP := $(BUILD)/venv-path
 PY = "$$(cat $(VENV_STAMP))/bin/python"
 
-.PHONY: all deps venv test test-c test-py demo clean
+.PHONY: all deps venv test test-long test-c test-py demo clean
+
+# The default configuration: the model and calibration that `make`, `make test` and `make generate`
+# build the library from when no MODEL (CALIB) is given. The source tree fixes it, never what an
+# earlier run left in $(BUILD): the released model once RELEASED_MODEL holds one (its calibration in
+# $(RELEASED_MODEL)/calib when it ships one, else CALIB: `make calibrate`), otherwise codegen's seeded
+# random paper-size CNN and calibration. Nothing changes while the directory is absent.
+RELEASED_MODEL ?= models/pwfsnet
+RELEASED := $(if $(wildcard $(RELEASED_MODEL)/manifest.json),$(RELEASED_MODEL))
+DEFAULT_MODEL := $(if $(RELEASED),$(RELEASED),$(BUILD)/models/random_paper_cnn)
+DEFAULT_CALIB = $(if $(RELEASED),$(if $(wildcard $(RELEASED)/calib/metadata.json),$(RELEASED)/calib,$(CALIB)),$(BUILD)/calib/random_paper)
 all: deps
 
 # The main job. Parts append their steps (the trainer adds training, export, generation, evaluation).
@@ -36,14 +47,20 @@ include mk/data.mk
 -include runtime_c/runtime.mk
 -include trainer/trainer.mk
 include mk/reproduce.mk
+include mk/ship.mk
 -include bench/bench.mk
 -include loop/loop.mk
 include tests/tests.mk
+
+# The calibration the library is generated with: CALIB when given; with an explicit MODEL, CALIB's
+# default (`make calibrate`) once it exists, as a trained model needs; without MODEL, DEFAULT_CALIB.
+GEN_CALIB = $(if $(filter command% environment%,$(origin CALIB)),$(CALIB),$(if $(MODEL),$(if $(wildcard $(CALIB)/metadata.json),$(CALIB),$(DEFAULT_CALIB)),$(DEFAULT_CALIB)))
 
 venv: $(VENV_STAMP)
 $(VENV_STAMP): requirements.txt tools/venv.sh
 	@mkdir -p $(BUILD)
 	@tools/venv.sh > $@.tmp && mv $@.tmp $@
 
+clean: .EXTRA_PREREQS :=
 clean:
 	rm -rf $(BUILD)

@@ -28,6 +28,19 @@ BENCH_PAPER_MODEL ?= $(if $(filter full,$(BENCH_DEMO_LAYOUT)),$(BENCH_DEMO_MODEL
 BENCH_QUAD_MODEL ?= $(if $(filter quadrants,$(BENCH_DEMO_LAYOUT)),$(BENCH_DEMO_MODEL),$(BUILD)/models/random_quadrant_cnn)
 BENCH_CALIB := $(if $(wildcard $(BUILD)/calib/default/metadata.json),$(BUILD)/calib/default,$(BUILD)/calib/random_paper)
 BENCH_FRAMES_FROM ?= $(BUILD)/demo/test_m8_p2.0/frames.npy
+# The smoke run (`make test`, through tests/python/test_bench.py) always measures codegen's seeded
+# random models on the random calibration and synthetic frames (no dataset: `none`), in its own tree,
+# whatever this BUILD holds.
+ifneq ($(filter bench-smoke,$(MAKECMDGOALS)),)
+BENCH_GEN := $(BUILD)/bench-smoke-build/gen
+BENCH_OBJ := $(BUILD)/bench-smoke-build/obj
+BENCH_BIN := $(BUILD)/bench-smoke-build/bin/pwfs-bench
+BENCH_OPENBLAS_BIN := $(BUILD)/bench-smoke-build/bin/pwfs-bench-openblas
+BENCH_PAPER_MODEL := $(BUILD)/models/random_paper_cnn
+BENCH_QUAD_MODEL := $(BUILD)/models/random_quadrant_cnn
+BENCH_CALIB := $(BUILD)/calib/random_paper
+BENCH_FRAMES_FROM := none
+endif
 BENCH_SRC := bench/pwfs_bench.c bench/bench_util.c bench/bench_util.h bench/bench_floor.h
 
 .PHONY: bench bench-smoke bench-build bench-force

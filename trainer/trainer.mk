@@ -18,17 +18,16 @@ TRAIN_RUN ?= $(BUILD)/runs/$(TRAIN_CONFIG)
 MODEL_DIR ?= $(BUILD)/model/$(TRAIN_CONFIG)
 TRAIN_ARGS ?=
 
-# The code generator's default model: the demo export once it exists (`make demo` or
-# `make export-model`), else codegen's seeded random model. Not built on demand: a plain `make` or
-# `make test` must not start a 20-minute simulate-and-train chain on a fresh checkout.
+# The code generator's default model is the top Makefile's DEFAULT_MODEL (the released model, else
+# codegen's seeded random one), whatever this BUILD holds. Until a released model is in the tree, an
+# explicit `make generate` without MODEL asks for the trained demo model, and builds it (calibrate,
+# simulate, train, export: ~15-20 min on 2 cores) when it is absent; `make` and `make test` never
+# start that chain.
 TRAINER_DEFAULT_MODEL := $(BUILD)/model/demo
-DEFAULT_MODEL := $(if $(wildcard $(TRAINER_DEFAULT_MODEL)/manifest.json),$(TRAINER_DEFAULT_MODEL),$(DEFAULT_MODEL))
-# An explicit `make generate` without MODEL asks for the trained default model, and builds it
-# (calibrate, simulate, train, export: ~15-20 min on 2 cores) when it is absent; `make` and
-# `make test` alone never start that chain.
 ifneq ($(filter generate,$(MAKECMDGOALS)),)
-ifeq ($(MODEL),)
+ifeq ($(MODEL)$(RELEASED),)
 DEFAULT_MODEL := $(TRAINER_DEFAULT_MODEL)
+DEFAULT_CALIB = $(CALIB)
 $(TRAINER_DEFAULT_MODEL)/manifest.json:
 	$(MAKE) --no-print-directory export-model TRAIN_CONFIG=demo MODEL_DIR=$(TRAINER_DEFAULT_MODEL)
 endif

@@ -1,0 +1,35 @@
+# The data behind the shipped reconstructor (models/, trainer/README.md): noiseless frames of
+# wavefronts at f-values 1.8, 2.0 and 2.2 (the trainer draws the detector noise anew each epoch),
+# validation sets, and test sets whose seeds no training or model selection ever sees.
+# Resumable: pwfs-sim skips every dataset that is complete, so rerun `make ship-data` after a stop.
+SHIP ?= $(BUILD)/ship
+SHIP_FVALUES ?= 2.0 1.8 2.2
+# Training frames per f-value, simulated in chunks of SHIP_CHUNK frames (one dataset each, so an
+# interrupted run loses at most one chunk and the set can grow later by adding chunks).
+SHIP_CHUNKS ?= 2
+SHIP_CHUNK ?= 5000
+SHIP_VAL_FRAMES ?= 300
+SHIP_TEST_FRAMES ?= 2000
+SHIP_FTEST_FRAMES ?= 1000
+
+.PHONY: ship-data
+# Seeds: validation 401-403, test 501 (m9 509, m10 510 by re-drawing its noise), f-value tests
+# 502-503, training 600 + 10 i + chunk. Every noiseless frame is kept (--save-noiseless).
+ship-data: calibrate
+	@mkdir -p $(SHIP)/data $(SHIP)/test
+	@set -e; i=0; for p in $(SHIP_FVALUES); do i=$$((i + 1)); \
+	  $(SIM) dataset --calib $(CALIB) --out $(SHIP)/data/val_m8_p$$p --frames $(SHIP_VAL_FRAMES) \
+	    --magnitude 8 --fvalue $$p --seed $$((400 + i)) --save-noiseless --threads $(SIM_THREADS); \
+	done
+	$(SIM) dataset --calib $(CALIB) --out $(SHIP)/test/test_m8_p2.0 --frames $(SHIP_TEST_FRAMES) \
+	  --magnitude 8 --fvalue 2.0 --seed 501 --save-noiseless --threads $(SIM_THREADS)
+	$(SIM) noise --from $(SHIP)/test/test_m8_p2.0 --out $(SHIP)/test/test_m9_p2.0 --magnitude 9 --seed 509
+	$(SIM) noise --from $(SHIP)/test/test_m8_p2.0 --out $(SHIP)/test/test_m10_p2.0 --magnitude 10 --seed 510
+	@set -e; for c in $$(seq 0 $$(($(SHIP_CHUNKS) - 1))); do i=0; for p in $(SHIP_FVALUES); do i=$$((i + 1)); \
+	  $(SIM) dataset --calib $(CALIB) --out $(SHIP)/data/train_m8_p$${p}_c$$c --frames $(SHIP_CHUNK) \
+	    --magnitude 8 --fvalue $$p --seed $$((600 + 10 * i + c)) --save-noiseless --threads $(SIM_THREADS); \
+	done; done
+	@set -e; i=1; for p in 1.8 2.2; do i=$$((i + 1)); \
+	  $(SIM) dataset --calib $(CALIB) --out $(SHIP)/test/test_m8_p$$p --frames $(SHIP_FTEST_FRAMES) \
+	    --magnitude 8 --fvalue $$p --seed $$((500 + i)) --save-noiseless --threads $(SIM_THREADS); \
+	done
