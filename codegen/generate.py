@@ -16,8 +16,10 @@ import numpy as np
 from . import GENERATOR_VERSION
 from . import layout as L
 from .emit import array_body, c_name, c_string, check_prefix, float_literal
+from .linear_base import load_linear_base, plan_hybrid, plan_slopes_gc
 from .manifest import InputError, load_calibration, load_model
 
+PATHS = ("cnn", "slopes", "frame", "slopes_gc", "hybrid")    # pwfsrec_path order
 BLOB_MIN_ELEMENTS = 65536      # larger arrays go into the binary blob instead of C source
 TEMPLATES = os.path.join(os.path.dirname(__file__), "templates")
 
@@ -168,7 +170,8 @@ def _plan_linear(kind, calib, arr, storage, base):
     lin = {"tpl": "op_linear", "type": "PWFSREC_OP_LINEAR", "name": f"reconstructor_{kind}", "torch": None,
            "in": x_off, "out": out_off, "n_in": n_in, "n_out": n_modes, "n_blocks": nb,
            "wtype": _wtype(storage), "w_rows16": wn, "lin_bias": None}
-    return {"ops": [pre, lin], "out": out_off, "n_out": n_modes, "end": out_off + nb * 16}
+    tables = {"R": wn, "wtype": _wtype(storage), "ref": pre["ref"], "valid": pre.get("valid")}
+    return {"ops": [pre, lin], "out": out_off, "n_out": n_modes, "end": out_off + nb * 16, "tables": tables}
 
 
 def options_line(prefix, storage, saturation_adu):
@@ -196,6 +199,12 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
                 programs[kind] = _plan_linear(kind, calib, arr, storage, programs["cnn"]["end"])
             except ValueError as e:           # fp16 range
                 raise InputError(f"{calib_dir}: reconstructor_{kind}: {e}") from None
+    base = load_linear_base(model_dir, model["n_modes"])       # linear_base, cnn_output (validated)
+    if base is not None and calib is not None:
+        programs["slopes_gc"] = plan_slopes_gc(base, calib, programs["slopes"]["tables"], arr, storage,
+                                               programs["cnn"]["end"], model_dir, calib_dir)
+        if base["cnn_output"] == "residual":
+            programs["hybrid"] = plan_hybrid(programs["slopes_gc"], programs["cnn"])
     ws_floats = max(p["end"] for p in programs.values())
     options = options_line(prefix, storage, saturation_adu)
     build_hash = make_build_hash(model["sha256"], calib["sha256"] if calib else None, options)
@@ -204,7 +213,7 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
         "model": model, "calib": calib, "programs": programs, "arrays": arr, "storage": storage,
         "workspace_bytes": 4 * ws_floats, "saturation_adu": int(saturation_adu), "build_hash": build_hash,
         "name_literal": c_string(model["name"]), "c_string": c_string,
-        "n_modes": {k: programs[k]["n_out"] if k in programs else 0 for k in ("cnn", "slopes", "frame")},
+        "n_modes": {k: programs[k]["n_out"] if k in programs else 0 for k in PATHS}, "paths": PATHS,
     }
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), undefined=jinja2.StrictUndefined,
                              trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)

@@ -8,6 +8,7 @@ all frames at once, so a paper-size CNN frame takes seconds.
 import json
 import math
 import os
+from fractions import Fraction
 
 import numpy as np
 
@@ -101,6 +102,44 @@ def dilate_chebyshev(mask, r):
     return out
 
 
+def rn32_exact(q):
+    """float32 nearest to the exact rational q >= 0 (ties to even), by integer arithmetic: a
+    significand of 24 bits (fewer below 2^-126, subnormals), rounded once. Inf past the range."""
+    q = Fraction(q)
+    if q == 0:
+        return np.float32(0.0)
+    e = q.numerator.bit_length() - q.denominator.bit_length()     # 2^(e-1) < q < 2^(e+1)
+    if q >= Fraction(2) ** e:
+        e += 1
+    e = max(e, -125)                     # q < 2^e; the unit of the 24-bit significand is 2^(e-24)
+    scaled = q / Fraction(2) ** (e - 24)
+    m = scaled.numerator // scaled.denominator
+    rem = scaled - m
+    if rem > Fraction(1, 2) or (rem == Fraction(1, 2) and m % 2 == 1):
+        m += 1
+    with np.errstate(over="ignore"):
+        return np.float32(math.ldexp(m, e - 24)) if e - 24 <= 104 else np.float32(np.inf)
+
+
+def edge_squares(edges_nm):
+    """edge2[k] = RN32(e_k^2), the exact square of the double e_k rounded once (section 6)."""
+    return np.array([rn32_exact(Fraction(float(e)) ** 2) for e in edges_nm], np.float32)
+
+
+def gain_schedule(v, edge2, gains):
+    """GAIN (section 6) over the rows of v [N, n]: rss2 = fma chain of v[i]^2 from +0 in increasing
+    i, bin = #{k : rss2 >= edge2[k]}, out = RN32(gains[bin] * v). -> (out [N, n], bin [N])."""
+    v = np.asarray(v, np.float32)
+    rss2 = np.zeros(v.shape[0], np.float32)
+    for i in range(v.shape[1]):
+        rss2 = fmaf(v[:, i], v[:, i], rss2)
+    e2 = np.asarray(edge2, np.float32).reshape(-1)
+    b = (rss2[:, None] >= e2[None, :]).sum(axis=1) if e2.size else np.zeros(v.shape[0], np.int64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.multiply(np.asarray(gains, np.float32)[b], v, dtype=np.float32)
+    return out, b
+
+
 def relu(v):
     v = np.asarray(v, np.float32)
     return np.where(v > 0, v, np.float32(0.0)).astype(np.float32)
@@ -113,6 +152,7 @@ class Golden:
         self.storage = storage
         self.saturation_adu = int(saturation_adu)
         self.model = None
+        self.linear_base, self.cnn_output = None, "modes"
         if model_dir is not None:
             with open(os.path.join(model_dir, "manifest.json")) as f:
                 self.model = json.load(f)
@@ -122,6 +162,11 @@ class Golden:
             scale = float(self.model["preprocess"]["scale"])
             self.cnn_scale = np.float32(scale)
             self.ref_cnn = ((scale * i0.astype(np.float64)) / s0).astype(np.float32)
+            self.cnn_output = self.model.get("cnn_output", "modes")
+            lb = self.model.get("linear_base")
+            self.linear_base = None if lb is None else {
+                "n": int(lb["n_modes"]), "edge2": edge_squares(lb["rss_edges_nm"]),
+                "gains": np.load(os.path.join(model_dir, lb["gains"])).astype(np.float32)}
         self.calib = None
         if calib_dir is not None:
             ld = lambda n: np.load(os.path.join(calib_dir, n + ".npy"))  # noqa: E731
@@ -203,9 +248,14 @@ class Golden:
         status[bad] = E_NONFINITE_OUTPUT
         return y, status
 
-    def cnn(self, frames, upto=None):
-        """modes [N, n_modes] float32, status [N]; `upto` stops after that many layers (debugging:
-        a conv's output is then zero outside its support, see supports())."""
+    def has_path(self, path):
+        """Whether the generator makes this path for the model and calibration given."""
+        lb = self.model is not None and self.linear_base is not None and self.calib is not None
+        return {"cnn": self.model is not None, "slopes": self.calib is not None, "frame": self.calib is not None,
+                "slopes_gc": lb, "hybrid": lb and self.cnn_output == "residual"}[path]
+
+    def cnn_raw(self, frames, upto=None):
+        """The network's output [N, n_modes] and status [N] before the output check (section 7)."""
         m = self.model
         x_all, status = self.preprocess(frames, self.cnn_scale, self.ref_cnn)
         keep = np.flatnonzero(status == OK)          # failed frames cost nothing
@@ -242,7 +292,14 @@ class Golden:
             return t, status[keep]
         y = np.zeros((x_all.shape[0], m["n_modes"]), np.float32)
         y[keep] = t
-        return self._finish(y, status)
+        return y, status
+
+    def cnn(self, frames, upto=None):
+        """modes [N, n_modes] float32, status [N]; `upto` stops after that many layers (debugging:
+        a conv's output is then zero outside its support, see supports())."""
+        if upto is not None:
+            return self.cnn_raw(frames, upto)
+        return self._finish(*self.cnn_raw(frames))
 
     def frame(self, frames):
         c = self.calib
@@ -287,3 +344,26 @@ class Golden:
     def slopes(self, frames):
         s, status = self.slopes_vector(frames)
         return self._finish(linear_chain(self.calib["R_slopes"], s), status)
+
+    def slopes_gc_raw(self, frames):
+        """Section 6 before the output check: the first n rows of R_slopes, then GAIN. -> (y, status)."""
+        lb = self.linear_base
+        s, status = self.slopes_vector(frames)
+        lin = linear_chain(self.calib["R_slopes"][: lb["n"]], s)
+        y, _ = gain_schedule(lin, lb["edge2"], lb["gains"])
+        return y, status
+
+    def slopes_gc(self, frames):
+        y, status = self.slopes_gc_raw(frames)
+        return self._finish(y, status)
+
+    def hybrid(self, frames):
+        """slopes_gc + cnn (one f32 add per mode); the status is the first failure in program order
+        (the slopes' checks, then the CNN's), and only the sum is checked for non-finite values."""
+        base, st_lin = self.slopes_gc_raw(frames)
+        cnn, st_cnn = self.cnn_raw(frames)
+        status = np.where(st_lin != OK, st_lin, st_cnn).astype(object)
+        with np.errstate(over="ignore", invalid="ignore"):
+            y = np.add(base, cnn, dtype=np.float32)
+        y = np.where((status == OK)[:, None], y, np.float32(0)).astype(np.float32)
+        return self._finish(y, status)

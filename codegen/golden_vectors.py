@@ -89,7 +89,7 @@ def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", s
     os.makedirs(out, exist_ok=True)
     np.save(os.path.join(out, "frames_u16.npy"), u16)
     np.save(os.path.join(out, "frames_f32.npy"), f32)
-    paths = ["cnn"] + (["slopes", "frame"] if calib_dir else [])
+    paths = [p for p in ("cnn", "slopes", "frame", "slopes_gc", "hybrid") if g.has_path(p)]
     summary = {}
     for path in paths:
         for kind, frames in (("u16", u16), ("f32", f32)):

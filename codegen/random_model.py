@@ -1,12 +1,18 @@
 """python -m codegen.random_model --out DIR [--layout full|quadrants] [--seed S] [--channels 16]
 [--blocks 3] [--kernel 5] [--n-modes 400] [--calib DIR | --detector-px 140 --pupil-px 60 --offset-px 35]
-[--bias-linear] [--proj-relu]
+[--bias-linear] [--proj-relu] [--linear-base B [--residual]]
 
 A seeded random model in the exported model format (docs/model-format.md), shaped like the paper's
 CNN: `blocks` x (conv k x k -> `channels`, bias, ReLU), a projection conv to 1 channel, the pupil-mask
 gather, a bias-free linear to `n_modes`. The reference frame and the pupil mask come from the
 calibration in --calib, or from a synthetic one of the given geometry (codegen/synthetic.py).
 Weights are He-scaled so activations stay O(1) through the layers (all values are exercised).
+
+--linear-base B (needs --calib) adds a gain-scheduled linear base (docs/model-format.md): n_modes
+rows of the slopes reconstructor, B gain tables uniform in [0.5, 1.5], and B - 1 RSS edges at the
+quantiles of the base estimate's RSS over the golden frames (`codegen.golden_vectors`' synthetic
+frames, seed 0), one of them exactly at a frame's rss2, so the golden sets fill every bin and test
+the `>=` of an edge. --residual marks the network's output as a correction to that base.
 """
 import argparse
 import json
@@ -31,7 +37,8 @@ def _mask_indices(layout, det_px, pupil_px, valid):
 
 
 def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_modes=400, calib=None,
-                det_px=140, pupil_px=60, offset_px=35, bias_linear=False, proj_relu=False, name=None):
+                det_px=140, pupil_px=60, offset_px=35, bias_linear=False, proj_relu=False, name=None,
+                linear_base=0, residual=False, edge_frames=6):
     rng = np.random.default_rng(seed)
     if calib is not None:
         i0 = np.load(os.path.join(calib, "reference_frame.npy"))
@@ -75,6 +82,15 @@ def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_mod
         fc["bias"] = "fc.bias.npy"
     layers.append(fc)
     files["reference_frame.npy"] = i0.astype(np.float32)
+    base = None
+    if linear_base:
+        if calib is None:
+            raise ValueError("--linear-base needs --calib (the slopes reconstructor it scales)")
+        edges = _rss_edges(calib, n_modes, linear_base, edge_frames)
+        files["linear_gains.npy"] = rng.uniform(0.5, 1.5, (linear_base, n_modes)).astype(np.float32)
+        base = {"reconstructor": "slopes", "n_modes": n_modes, "rss_edges_nm": edges, "gains": "linear_gains.npy"}
+    elif residual:
+        raise ValueError("--residual needs --linear-base")
     manifest = {
         "format": "pwfs-model", "version": 1,
         "name": name or f"random_{layout}_s{seed}",
@@ -82,6 +98,8 @@ def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_mod
         "preprocess": {"scale": 1000.0, "reference_frame": "reference_frame.npy"},
         "layers": layers,
         "n_modes": n_modes,
+        **({"linear_base": base} if base else {}),
+        **({"cnn_output": "residual"} if residual else {}),
         "provenance": {"random_model": {"seed": seed, "channels": channels, "blocks": blocks,
                                         "kernel": kernel, "calib": calib},
                        "code_version": "codegen.random_model " + GENERATOR_VERSION},
@@ -92,6 +110,35 @@ def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_mod
         json.dump(manifest, f, indent=2)
         f.write("\n")
     return manifest
+
+
+def _rss_edges(calib, n_modes, n_bins, n_frames):
+    """n_bins - 1 ascending edges (nm) splitting the golden frames' base-estimate RSS into bins."""
+    from .golden import Golden, linear_chain
+    from .golden_vectors import synthetic_frames
+    g = Golden(calib_dir=calib)
+    i0 = np.load(os.path.join(calib, "reference_frame.npy"))
+    s, st = g.slopes_vector(synthetic_frames(i0, n_frames, 0, 65535, g.calib["valid"]))
+    if g.calib["R_slopes"].shape[0] < n_modes:
+        raise ValueError(f"--n-modes {n_modes} exceeds the calibration's {g.calib['R_slopes'].shape[0]} modes")
+    lin = linear_chain(g.calib["R_slopes"][:n_modes], s[st == "OK"])
+    rss2 = np.zeros(lin.shape[0], np.float32)
+    from .fma import fmaf
+    for i in range(n_modes):
+        rss2 = fmaf(lin[:, i], lin[:, i], rss2)
+    r = np.unique(rss2.astype(np.float64))
+    if r.size < n_bins:
+        raise ValueError(f"{r.size} distinct frame RSS values cannot place {n_bins - 1} edges")
+    # edges between sorted frame values; the middle one exactly at a frame's rss2: RN32(e^2) is that
+    # float32 (e^2 is within an f64 ulp of it)
+    picks = [int(round(k * r.size / n_bins)) for k in range(1, n_bins)]
+    edges = [float(np.sqrt(0.5 * (r[p - 1] + r[p]))) for p in picks]
+    mid = (n_bins - 1) // 2
+    edges[mid] = float(np.sqrt(r[picks[mid]]))
+    for k in range(1, len(edges)):
+        if not edges[k] > edges[k - 1]:
+            raise ValueError("frame RSS values too close to place ascending edges")
+    return edges
 
 
 def main(argv=None):
@@ -111,10 +158,14 @@ def main(argv=None):
     ap.add_argument("--bias-linear", action="store_true")
     ap.add_argument("--proj-relu", action="store_true")
     ap.add_argument("--name")
+    ap.add_argument("--linear-base", type=int, default=0, metavar="B",
+                    help="add a gain-scheduled linear base with B gain tables (needs --calib)")
+    ap.add_argument("--residual", action="store_true", help="cnn_output \"residual\" (needs --linear-base)")
     a = ap.parse_args(argv)
     try:
         m = write_model(a.out, a.seed, a.layout, a.channels, a.blocks, a.kernel, a.n_modes, a.calib,
-                        a.detector_px, a.pupil_px, a.offset_px, a.bias_linear, a.proj_relu, a.name)
+                        a.detector_px, a.pupil_px, a.offset_px, a.bias_linear, a.proj_relu, a.name,
+                        a.linear_base, a.residual)
     except (ValueError, OSError, AssertionError) as e:
         print(f"random_model: {e}", file=sys.stderr)
         return 2

@@ -33,7 +33,8 @@ typedef enum {
     PWFSREC_E_MODEL = 3,             /* context initialised for another model, or a bad descriptor */
     PWFSREC_E_CTX_SIZE = 4,          /* context storage smaller than the model needs */
     PWFSREC_E_ARG = 5,               /* an option or argument is out of range */
-    PWFSREC_E_PATH = 6,              /* this model was generated without that path */
+    PWFSREC_E_PATH = 6,              /* this model was generated without that path (no calibration;
+                                      * slopes_gc: no linear_base; hybrid: no residual network) */
     PWFSREC_E_CPU = 7,               /* the requested kernel variant needs an ISA this CPU lacks */
     PWFSREC_E_THREAD = 8,            /* the worker thread could not be started */
     PWFSREC_E_FPENV = 9,             /* rounding mode not nearest, or FTZ/DAZ set on this thread */
@@ -47,7 +48,14 @@ typedef enum {
 /* One line, no newline, static storage; "unknown status" for values outside the enum. */
 const char *pwfsrec_status_string(pwfsrec_status st);
 
-typedef enum { PWFSREC_PATH_CNN = 0, PWFSREC_PATH_SLOPES = 1, PWFSREC_PATH_FRAME = 2 } pwfsrec_path;
+/* CNN: the network's output. SLOPES, FRAME: the linear reconstructors. SLOPES_GC: the slopes
+ * reconstructor's first n modes with the gain-scheduled modal gains (GAIN op). HYBRID: SLOPES_GC
+ * plus the network's output, for a network trained to predict the residual of that estimate. */
+typedef enum {
+    PWFSREC_PATH_CNN = 0, PWFSREC_PATH_SLOPES = 1, PWFSREC_PATH_FRAME = 2, PWFSREC_PATH_SLOPES_GC = 3,
+    PWFSREC_PATH_HYBRID = 4
+} pwfsrec_path;
+#define PWFSREC_N_PATHS 5
 /* AUTO: AVX-512 where the CPU has it, else AVX2 (+FMA, F16C), else the portable reference. A forced
  * variant the CPU lacks makes init return PWFSREC_E_CPU. Every variant gives the same bits. */
 typedef enum {
@@ -127,13 +135,15 @@ pwfsrec_status pwfsrec_run_part(pwfsrec_ctx *ctx, const pwfsrec_model *model, pw
                                 const void *frame, int frame_is_f32, float *modes, int part);
 
 /* Layer-by-layer debugging (single thread, not real-time): runs the first n_ops ops of the path
- * and returns a pointer to the last op's output in the workspace (NULL on error). */
+ * and returns a pointer to the last op's output in the workspace (NULL on error). The frame is
+ * validated (every preprocessing op of the path) before any op runs, as in a real call. */
 const float *pwfsrec_debug_run(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwfsrec_path path,
                                const uint16_t *frame, int n_ops, pwfsrec_status *st);
 /* The same, for ops [op_begin, op_end) only: op_begin = 0 validates and preprocesses the frame;
  * op_begin > 0 continues from the workspace as the previous call left it (after ops 0 .. op_begin-1
- * of the same path and frame; the frame is then not read). Lets a profiler time op by op in
- * sequence. Single thread, not real-time; returns the last op's output or NULL on error. */
+ * of the same path and frame; the frame is then read only by a preprocessing op inside the range,
+ * the hybrid's PRE_CNN, which validates it again). Lets a profiler time op by op in sequence.
+ * Single thread, not real-time; returns the last op's output or NULL on error. */
 const float *pwfsrec_debug_run_ops(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwfsrec_path path,
                                    const uint16_t *frame, int op_begin, int op_end, pwfsrec_status *st);
 

@@ -75,6 +75,16 @@ pwfsrec_status pwfsrec_mvm_f32_avx2(const pwfsrec_op *op, const float *x, float 
 pwfsrec_status pwfsrec_mvm_f16_avx2(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
 pwfsrec_status pwfsrec_mvm_bf16_avx2(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
 
+/* GAIN (gain-scheduled modal gains, pwfsrec_model.h): every part computes rss2 over all
+ * op->n_values inputs and the bin, then writes its share of out = gains[bin] * in (unit = values).
+ * `bin_out` (may be NULL) receives the bin, 0 .. n_bins-1. Portable C99 only: one 400-step chain
+ * and 400 multiplies, nothing to vectorise differently. out must not overlap in. */
+pwfsrec_status pwfsrec_gain_f32(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts,
+                                int32_t *bin_out);
+/* ADD: out[i] = a[i] + b[i] for this part's share of op->n_values (unit = values). */
+pwfsrec_status pwfsrec_add_f32(const pwfsrec_op *op, const float *a, const float *b, float *out, int part,
+                               int n_parts);
+
 /* Exact widening of stored 16-bit weights (portable; used by the _ref kernels). */
 float pwfsrec_f16_to_f32(uint16_t h);
 static inline float pwfsrec_bf16_to_f32(uint16_t b)

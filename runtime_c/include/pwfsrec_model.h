@@ -1,6 +1,7 @@
 /* pwfsrec_model.h: the constant model descriptor that generated code (build/generated/) fills in
  * and the runtime (libpwfsrec) executes. Everything here is const data: a model is a list of
- * programs (CNN, slopes, frame), each a fixed sequence of ops over one workspace.
+ * programs (CNN, slopes, frame, gain-scheduled slopes, hybrid), each a fixed sequence of ops over
+ * one workspace.
  *
  * Workspace addressing: every op names its input and output by an offset in floats from the
  * 64-byte-aligned workspace base. Conv tensors are planar C x (H + 2 halo) x row_stride with zero
@@ -15,9 +16,10 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 2u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 3u      /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
+#define PWFSREC_MAX_PRE_OPS 2     /* preprocessing ops per program: the hybrid has PRE_SLOPES and PRE_CNN */
 
 typedef enum {
     PWFSREC_OP_PRE_CNN = 1,     /* frame -> padded input tensor (docs/arithmetic.md section 3) */
@@ -26,7 +28,9 @@ typedef enum {
     PWFSREC_OP_CONV2D = 4,      /* stride 1, 'same' padding, optional fused ReLU */
     PWFSREC_OP_RELU = 5,        /* standalone, in place over `count` floats */
     PWFSREC_OP_GATHER = 6,      /* out[j] = in[index[j]] */
-    PWFSREC_OP_LINEAR = 7       /* out = W in (+ bias), W in 16-row blocks */
+    PWFSREC_OP_LINEAR = 7,      /* out = W in (+ bias), W in 16-row blocks */
+    PWFSREC_OP_GAIN = 8,        /* gain-scheduled modal gains: out = gains[bin(rss2(in))] * in */
+    PWFSREC_OP_ADD = 9          /* out = in + in2, elementwise */
 } pwfsrec_op_type;
 
 typedef enum { PWFSREC_LAYOUT_FULL = 0, PWFSREC_LAYOUT_QUADRANTS = 1 } pwfsrec_layout;
@@ -75,10 +79,33 @@ typedef struct {
     int32_t n;
 
     /* LINEAR: y[o] = fma chain over i < n_in of W[o][i] x[i], from bias[o] or +0 */
-    int32_t n_in, n_out, n_blocks;   /* n_blocks = ceil(n_out / 16); padding rows are zero */
+    int32_t n_in, n_out, n_blocks;   /* n_blocks = ceil(n_out / 16); rows n_out .. 16 n_blocks - 1
+                                      * are padding: zero, or (slopes_gc, which reads the first rows
+                                      * of the slopes path's table) that table's next rows. Either
+                                      * way they are computed into y's padding and never read. */
     int32_t wtype;            /* pwfsrec_wtype */
     const void *w_rows16;     /* [n_blocks][n_in][16] of float or uint16 (fp16 / bf16 bits) */
     const float *lin_bias;    /* [n_out] or NULL */
+
+    /* GAIN (docs/arithmetic.md section 6): the modal optical-gain compensation of a linear
+     * estimate, scheduled on its size. Why: a PWFS's optical gain falls as the wavefront grows, so
+     * a linear reconstructor under-estimates large aberrations by a mode-dependent factor; one gain
+     * table per band of the estimate's RSS undoes most of it. v = in[0 .. n_values-1], modes in nm.
+     *   rss2 = fma chain from +0 over i = 0 .. n_values-1 of v[i] * v[i]    (nm^2; one chain, never
+     *          split: with two parts each computes the whole chain, same bits)
+     *   bin  = number of k in 0 .. n_bins-2 with rss2 >= edge2[k]           (0 .. n_bins-1)
+     *   out[i] = gains[bin * n_values + i] * v[i]                           (one f32 multiply)
+     * edge2[k] = RN32(rss_edges_nm[k]^2) of the manifest, nm^2, strictly ascending, finite, > 0;
+     * NULL when n_bins == 1 (a plain per-mode gain). gains: [n_bins][n_values], finite. `out` must
+     * not overlap `in` (the other part still reads all of `in` for rss2). Unit = values. */
+    int32_t n_values;         /* GAIN, ADD: values in and out, >= 1 */
+    int32_t n_bins;           /* GAIN: gain tables, >= 1 */
+    const float *edge2;       /* GAIN: [n_bins - 1] squared RSS bin edges, nm^2, or NULL */
+    const float *gains;       /* GAIN: [n_bins][n_values], dimensionless */
+
+    /* ADD: out[i] = in[i] + in2[i] (one f32 add), i < n_values; the hybrid's linear estimate plus
+     * the network's correction, nm. Unit = values. */
+    int32_t in2;              /* workspace offset of the second operand, floats */
 } pwfsrec_op;
 
 typedef struct {
@@ -96,6 +123,8 @@ typedef struct pwfsrec_model {
     uint32_t saturation_adu;  /* any uint16 pixel >= this: PWFSREC_E_SATURATED */
     size_t workspace_bytes;
     pwfsrec_program cnn, slopes, frame;   /* n_ops == 0: path not generated */
+    pwfsrec_program slopes_gc;   /* PRE_SLOPES, LINEAR (first rows of reconstructor_slopes), GAIN */
+    pwfsrec_program hybrid;      /* the slopes_gc ops, the cnn ops, ADD of the two outputs */
 } pwfsrec_model;
 
 #endif

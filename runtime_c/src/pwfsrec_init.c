@@ -2,6 +2,7 @@
  * kernel selection, optional memory locking, the pinned worker thread. */
 #define _GNU_SOURCE 1       /* pthread_setaffinity_np, CPU_SET: Linux-specific real-time set-up */
 #include <errno.h>
+#include <math.h>
 #include <sched.h>
 #include <string.h>
 #include <sys/mman.h>
@@ -94,6 +95,23 @@ static int op_fits(const pwfsrec_op *op, size_t ws_floats)
         in_end = op->in + (int64_t)op->n_in;
         out_end = op->out + 16 * (int64_t)op->n_blocks;
         break;
+    case PWFSREC_OP_GAIN:
+        if (op->gains == NULL || op->n_values <= 0 || op->n_bins < 1 || (op->n_bins > 1 && op->edge2 == NULL))
+            return 0;
+        for (int32_t k = 0; k + 1 < op->n_bins; k++)     /* finite, > 0, strictly ascending */
+            if (!(op->edge2[k] > 0.0f) || !isfinite(op->edge2[k]) ||
+                (k > 0 && !(op->edge2[k] > op->edge2[k - 1])))
+                return 0;
+        in_end = op->in + (int64_t)op->n_values;
+        out_end = op->out + (int64_t)op->n_values;
+        /* out must not overlap in: the other part reads all of in for rss2 while this one writes */
+        if (op->out < in_end && op->in < out_end) return 0;
+        break;
+    case PWFSREC_OP_ADD:
+        if (op->n_values <= 0 || op->in2 < 0 || op->in2 + (int64_t)op->n_values > (int64_t)ws_floats) return 0;
+        in_end = op->in + (int64_t)op->n_values;
+        out_end = op->out + (int64_t)op->n_values;
+        break;
     default:
         return 0;
     }
@@ -104,15 +122,17 @@ static int model_ok(const pwfsrec_model *m)
 {
     if (m->abi != PWFSREC_MODEL_ABI || m->frame_h <= 0 || m->frame_w <= 0 || m->cnn.n_ops <= 0) return 0;
     const size_t ws_floats = m->workspace_bytes / sizeof(float);
-    const pwfsrec_program *progs[3] = {&m->cnn, &m->slopes, &m->frame};
-    for (int p = 0; p < 3; p++) {
-        const pwfsrec_program *g = progs[p];
+    for (int p = 0; p < PWFSREC_N_PATHS; p++) {
+        const pwfsrec_program *g = pwfsrec_program_of(m, (pwfsrec_path)p);
         if (g->n_ops == 0) continue;
         if (g->ops == NULL || g->n_out <= 0 || g->out < 0 || (size_t)g->out + (size_t)g->n_out > ws_floats) return 0;
         const int32_t t0 = g->ops[0].type;
         if (t0 != PWFSREC_OP_PRE_CNN && t0 != PWFSREC_OP_PRE_FRAME && t0 != PWFSREC_OP_PRE_SLOPES) return 0;
-        for (int32_t k = 0; k < g->n_ops; k++)
-            if (!op_fits(&g->ops[k], ws_floats) || (k > 0 && g->ops[k].type <= PWFSREC_OP_PRE_SLOPES)) return 0;
+        int n_pre = 0;      /* the first op preprocesses; the hybrid has a second one (its CNN's) */
+        for (int32_t k = 0; k < g->n_ops; k++) {
+            if (!op_fits(&g->ops[k], ws_floats)) return 0;
+            if (g->ops[k].type <= PWFSREC_OP_PRE_SLOPES && ++n_pre > PWFSREC_MAX_PRE_OPS) return 0;
+        }
     }
     return 1;
 }
@@ -130,10 +150,10 @@ static void prefault(const void *p, size_t bytes)
 
 static void prefault_model(const pwfsrec_model *m)
 {
-    const pwfsrec_program *progs[3] = {&m->cnn, &m->slopes, &m->frame};
-    for (int p = 0; p < 3; p++) {
-        for (int32_t k = 0; k < progs[p]->n_ops; k++) {
-            const pwfsrec_op *op = &progs[p]->ops[k];
+    for (int p = 0; p < PWFSREC_N_PATHS; p++) {
+        const pwfsrec_program *g = pwfsrec_program_of(m, (pwfsrec_path)p);
+        for (int32_t k = 0; k < g->n_ops; k++) {
+            const pwfsrec_op *op = &g->ops[k];
             if (op->type == PWFSREC_OP_LINEAR) {
                 const size_t el = op->wtype == PWFSREC_W_F32 ? 4 : 2;
                 prefault(op->w_rows16, (size_t)op->n_blocks * 16 * (size_t)op->n_in * el);
@@ -143,6 +163,8 @@ static void prefault_model(const pwfsrec_model *m)
                 const size_t nw = (size_t)op->cout * op->cin * op->kernel * op->kernel * sizeof(float);
                 prefault(op->w_oihw, nw);
                 prefault(op->w_blocked, nw);
+            } else if (op->type == PWFSREC_OP_GAIN) {
+                prefault(op->gains, (size_t)op->n_bins * (size_t)op->n_values * sizeof(float));
             }
         }
     }

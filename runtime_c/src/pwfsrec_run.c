@@ -47,37 +47,48 @@ const pwfsrec_program *pwfsrec_program_of(const pwfsrec_model *m, pwfsrec_path p
     case PWFSREC_PATH_CNN: return &m->cnn;
     case PWFSREC_PATH_SLOPES: return &m->slopes;
     case PWFSREC_PATH_FRAME: return &m->frame;
+    case PWFSREC_PATH_SLOPES_GC: return &m->slopes_gc;
+    case PWFSREC_PATH_HYBRID: return &m->hybrid;
     }
     return NULL;
 }
 
-/* Section 3 / 5 validation of the frame: every part computes the same verdict and the same scale
- * independently (a few microseconds), so no communication is needed before the first op. */
-static pwfsrec_status frame_scale(const pwfsrec_model *m, int kernels, const pwfsrec_op *pre, const void *frame,
-                                  int is_f32, float *scale)
+/* Section 3 validation of the whole frame (saturation or non-finite pixels, the frame's total). */
+typedef struct {
+    uint64_t total_u16;       /* raw frames: exact sum of all pixels */
+    double total_f32;         /* float frames: the 8-lane f64 sum */
+} frame_totals;
+
+static pwfsrec_status frame_check(const pwfsrec_model *m, int kernels, const void *frame, int is_f32,
+                                  frame_totals *t)
 {
     const int32_t npx = m->frame_h * m->frame_w;
-    pwfsrec_status st;
     if (!is_f32) {
-        uint64_t total = 0;
         const uint16_t *f = (const uint16_t *)frame;
-        st = kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_frame_check_u16_avx512(f, npx, m->saturation_adu, &total)
-           : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_frame_check_u16_avx2(f, npx, m->saturation_adu, &total)
-           : pwfsrec_frame_check_u16(f, npx, m->saturation_adu, &total);
-        if (st != PWFSREC_OK) return st;
+        return kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_frame_check_u16_avx512(f, npx, m->saturation_adu, &t->total_u16)
+             : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_frame_check_u16_avx2(f, npx, m->saturation_adu, &t->total_u16)
+             : pwfsrec_frame_check_u16(f, npx, m->saturation_adu, &t->total_u16);
+    }
+    return pwfsrec_frame_check_f32((const float *)frame, npx, &t->total_f32);
+}
+
+/* Sections 3 and 5: the flux check and the scale of one preprocessing op, after frame_check. */
+static pwfsrec_status pre_scale(const pwfsrec_op *pre, const void *frame, int is_f32, const frame_totals *t,
+                                float *scale)
+{
+    if (!is_f32) {
         if (pre->type == PWFSREC_OP_PRE_SLOPES) {
-            st = pwfsrec_slopes_sum_u16(pre, (const uint16_t *)frame, &total);
+            uint64_t total = 0;
+            const pwfsrec_status st = pwfsrec_slopes_sum_u16(pre, (const uint16_t *)frame, &total);
             if (st != PWFSREC_OK) return st;
             if (total == 0) return PWFSREC_E_NO_FLUX;
             *scale = (float)pre->n_valid / (float)total;
         } else {
-            *scale = pre->scale / (float)total;
+            *scale = pre->scale / (float)t->total_u16;
         }
         return PWFSREC_OK;
     }
-    double total = 0.0;
-    st = pwfsrec_frame_check_f32((const float *)frame, npx, &total);
-    if (st != PWFSREC_OK) return st;
+    double total = t->total_f32;
     if (pre->type == PWFSREC_OP_PRE_SLOPES) total = pwfsrec_lane_sum_f64((const float *)frame, pre->valid,
                                                                           4 * pre->n_valid);
     const float ftotal = (float)total;
@@ -86,6 +97,22 @@ static pwfsrec_status frame_scale(const pwfsrec_model *m, int kernels, const pwf
     if (!isfinite(s)) return PWFSREC_E_NO_FLUX;
     *scale = s;
     return PWFSREC_OK;
+}
+
+/* Validation of the frame for the ops [k0, k1) of a program: the frame checks, then the flux
+ * check of every preprocessing op in the range in program order; the first failure is the status.
+ * Every part computes the same verdict and the same scales independently (a few microseconds), so
+ * no communication is needed before the first op. scales[j]: the j-th preprocessing op's. */
+static pwfsrec_status frame_scales(const pwfsrec_ctx *ctx, const pwfsrec_program *prog, int32_t k0, int32_t k1,
+                                   const void *frame, int is_f32, float scales[PWFSREC_MAX_PRE_OPS])
+{
+    frame_totals t = {0, 0.0};
+    pwfsrec_status st = frame_check(ctx->model, ctx->kernels, frame, is_f32, &t);
+    int j = 0;
+    for (int32_t k = k0; st == PWFSREC_OK && k < k1; k++)
+        if (prog->ops[k].type <= PWFSREC_OP_PRE_SLOPES && j < PWFSREC_MAX_PRE_OPS)
+            st = pre_scale(&prog->ops[k], frame, is_f32, &t, &scales[j++]);
+    return st;
 }
 
 /* The dispatcher: ctx->kernels (fixed at init) picks the variant of each vectorised kernel. */
@@ -112,6 +139,10 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
         return pwfsrec_relu_f32(op, ws + op->in, part, n_parts);
     case PWFSREC_OP_GATHER:
         return pwfsrec_gather_f32(op, ws + op->in, ws + op->out, part, n_parts);
+    case PWFSREC_OP_GAIN:
+        return pwfsrec_gain_f32(op, ws + op->in, ws + op->out, part, n_parts, NULL);
+    case PWFSREC_OP_ADD:
+        return pwfsrec_add_f32(op, ws + op->in, ws + op->in2, ws + op->out, part, n_parts);
     case PWFSREC_OP_LINEAR:
         switch (op->wtype) {
         case PWFSREC_W_F32:
@@ -130,13 +161,17 @@ pwfsrec_status pwfsrec_run_program(pwfsrec_ctx *ctx, pwfsrec_path path, const vo
                                    float *modes, int part, int n_parts, int n_ops_limit)
 {
     const pwfsrec_program *prog = pwfsrec_program_of(ctx->model, path);
-    float scale = 0.0f;
-    pwfsrec_status st = frame_scale(ctx->model, ctx->kernels, &prog->ops[0], frame, is_f32, &scale);
+    float scales[PWFSREC_MAX_PRE_OPS] = {0.0f, 0.0f};
+    /* the whole program's preprocessing ops, also for a debug prefix: the same verdict as a call */
+    pwfsrec_status st = frame_scales(ctx, prog, 0, prog->n_ops, frame, is_f32, scales);
     if (st != PWFSREC_OK) return st;          /* every part returns here alike: nothing touched */
     const int32_t n_ops = (n_ops_limit > 0 && n_ops_limit < prog->n_ops) ? n_ops_limit : prog->n_ops;
     pwfsrec_status op_st = PWFSREC_OK;
+    int j = 0;
     for (int32_t k = 0; k < n_ops; k++) {
-        const pwfsrec_status s = run_op(ctx, &prog->ops[k], frame, is_f32, scale, part, n_parts);
+        const pwfsrec_op *op = &prog->ops[k];
+        const float scale = (op->type <= PWFSREC_OP_PRE_SLOPES && j < PWFSREC_MAX_PRE_OPS) ? scales[j++] : 0.0f;
+        const pwfsrec_status s = run_op(ctx, op, frame, is_f32, scale, part, n_parts);
         if (s != PWFSREC_OK && op_st == PWFSREC_OK) op_st = s;   /* keep the barrier count equal */
         pwfsrec_barrier(ctx, part, n_parts);
     }
@@ -234,11 +269,17 @@ const float *pwfsrec_debug_run_ops(pwfsrec_ctx *ctx, const pwfsrec_model *model,
     const pwfsrec_program *prog = (s == PWFSREC_OK) ? pwfsrec_program_of(model, path) : NULL;
     if (s == PWFSREC_OK && (op_begin < 0 || op_end <= op_begin || op_end > prog->n_ops || ctx->have_worker))
         s = PWFSREC_E_ARG;
-    /* only op 0 reads the frame and the scale (the preprocessing): nothing after it does */
-    for (int k = op_begin; s == PWFSREC_OK && k < op_end; k++)
-        if (prog->ops[k].type <= PWFSREC_OP_PRE_SLOPES) s = PWFSREC_E_ARG;
-    for (int k = op_begin; s == PWFSREC_OK && k < op_end; k++)
-        s = run_op(ctx, &prog->ops[k], frame, 0, 0.0f, 0, 1);
+    /* only preprocessing ops read the frame and a scale: a range holding one (the hybrid's
+     * PRE_CNN) validates the frame for it first, as a call does */
+    float scales[PWFSREC_MAX_PRE_OPS] = {0.0f, 0.0f};
+    int n_pre = 0;
+    for (int k = op_begin; s == PWFSREC_OK && k < op_end; k++) n_pre += prog->ops[k].type <= PWFSREC_OP_PRE_SLOPES;
+    if (s == PWFSREC_OK && n_pre) s = frame_scales(ctx, prog, op_begin, op_end, frame, 0, scales);
+    for (int k = op_begin, j = 0; s == PWFSREC_OK && k < op_end; k++) {
+        const pwfsrec_op *op = &prog->ops[k];
+        const float scale = (op->type <= PWFSREC_OP_PRE_SLOPES && j < PWFSREC_MAX_PRE_OPS) ? scales[j++] : 0.0f;
+        s = run_op(ctx, op, frame, 0, scale, 0, 1);
+    }
     if (st) *st = s;
     return (s == PWFSREC_OK) ? ctx->ws + prog->ops[op_end - 1].out : NULL;
 }

@@ -1,4 +1,4 @@
-/* pwfs-reconstruct --frames FRAMES.npy --out MODES.npy [--path cnn|slopes|frame] [--threads 1|2]
+/* pwfs-reconstruct --frames FRAMES.npy --out MODES.npy [--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2]
  *                  [--kernels auto|ref|avx2|avx512] [--status-out STATUS.npy]
  * Runs the built library (the model linked into libpwfsrec) over a stack of frames, uint16
  * [N, H, W] (or float32, through the float entry) and writes float32 [N, n_modes]. This is how
@@ -14,13 +14,17 @@
 #include "pwfsrec.h"
 
 extern const pwfsrec_model PWFS_MODEL;
+static const char *const PATH_NAME[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
 
-static int usage(const char *msg)
+static int usage(const char *msg, const char *arg)
 {
-    fprintf(stderr, "pwfs-reconstruct: %s\nusage: pwfs-reconstruct --frames F.npy --out M.npy [--path cnn|slopes|frame] "
-                    "[--threads 1|2] [--kernels auto|ref|avx2|avx512] [--status-out S.npy]\n", msg);
+    fprintf(stderr, "pwfs-reconstruct: %s%s\nusage: pwfs-reconstruct --frames F.npy --out M.npy "
+                    "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels auto|ref|avx2|avx512] "
+                    "[--status-out S.npy]\n", msg, arg ? arg : "");
     return 2;
 }
+
+static const char *const OPTIONS[] = {"--frames", "--out", "--status-out", "--path", "--threads", "--kernels"};
 
 int main(int argc, char **argv)
 {
@@ -31,8 +35,11 @@ int main(int argc, char **argv)
     opt.idle = PWFSREC_IDLE_YIELD;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i], *v = (i + 1 < argc) ? argv[i + 1] : NULL;
-        if (!strcmp(a, "--help") || !strcmp(a, "-h")) { usage("reconstruct modes from frames"); return 0; }
-        if (v == NULL) return usage("missing value after an option");
+        if (!strcmp(a, "--help") || !strcmp(a, "-h")) { usage("reconstruct modes from frames", NULL); return 0; }
+        int known = 0;
+        for (size_t k = 0; k < sizeof OPTIONS / sizeof OPTIONS[0]; k++) known |= !strcmp(a, OPTIONS[k]);
+        if (!known) return usage("unknown option ", a);
+        if (v == NULL) return usage("missing value after ", a);
         if (!strcmp(a, "--frames")) frames_path = v;
         else if (!strcmp(a, "--out")) out_path = v;
         else if (!strcmp(a, "--status-out")) status_path = v;
@@ -40,25 +47,28 @@ int main(int argc, char **argv)
             if (!strcmp(v, "cnn")) path = PWFSREC_PATH_CNN;
             else if (!strcmp(v, "slopes")) path = PWFSREC_PATH_SLOPES;
             else if (!strcmp(v, "frame")) path = PWFSREC_PATH_FRAME;
-            else return usage("--path must be cnn, slopes or frame");
+            else if (!strcmp(v, "slopes_gc")) path = PWFSREC_PATH_SLOPES_GC;
+            else if (!strcmp(v, "hybrid")) path = PWFSREC_PATH_HYBRID;
+            else return usage("--path must be cnn, slopes, frame, slopes_gc or hybrid", NULL);
         } else if (!strcmp(a, "--threads")) {
-            if (strcmp(v, "1") && strcmp(v, "2")) return usage("--threads must be 1 or 2");
+            if (strcmp(v, "1") && strcmp(v, "2")) return usage("--threads must be 1 or 2", NULL);
             opt.threads = atoi(v);
         } else if (!strcmp(a, "--kernels")) {
             if (!strcmp(v, "auto")) opt.kernels = PWFSREC_KERNELS_AUTO;
             else if (!strcmp(v, "ref")) opt.kernels = PWFSREC_KERNELS_REF;
             else if (!strcmp(v, "avx512")) opt.kernels = PWFSREC_KERNELS_AVX512;
             else if (!strcmp(v, "avx2")) opt.kernels = PWFSREC_KERNELS_AVX2;
-            else return usage("--kernels must be auto, ref, avx2 or avx512");
-        } else {
-            return usage("unknown option");
+            else return usage("--kernels must be auto, ref, avx2 or avx512", NULL);
         }
         i++;
     }
-    if (!frames_path || !out_path) return usage("--frames and --out are required");
+    if (!frames_path || !out_path) return usage("--frames and --out are required", NULL);
     const pwfsrec_model *m = &PWFS_MODEL;
     const int n_modes = pwfsrec_n_modes(m, path);
-    if (n_modes == 0) { fprintf(stderr, "pwfs-reconstruct: %s\n", pwfsrec_status_string(PWFSREC_E_PATH)); return 2; }
+    if (n_modes == 0) {
+        fprintf(stderr, "pwfs-reconstruct: --path %s: %s\n", PATH_NAME[path], pwfsrec_status_string(PWFSREC_E_PATH));
+        return 2;
+    }
     char err[512];
     npy_array fr;
     if (npy_read(frames_path, &fr, err, sizeof err) != 0) { fprintf(stderr, "pwfs-reconstruct: %s\n", err); return 2; }

@@ -1,6 +1,6 @@
 /* pwfs-golden --dir GOLDEN_DIR [--latency-frames N] [--no-latency]
  *
- * Proves a build: every path (CNN, slopes, frame) of the model linked into this binary, for raw and
+ * Proves a build: every path (CNN, slopes, frame, slopes_gc, hybrid) of the model linked into this binary, for raw and
  * float frames, with every kernel variant this CPU runs and 1 and 2 threads, must give bit for bit
  * the outputs of the independent NumPy golden model (codegen/golden.py) stored in GOLDEN_DIR
  * (written by `python -m codegen.golden_vectors`), the same status for every frame, and leave the
@@ -35,7 +35,12 @@ extern const pwfsrec_model PWFS_MODEL;
 static const char *g_dir = ".";
 static long g_latency_frames = 10000;
 static const float SENTINEL = 12345.678f;      /* what an untouched output row holds */
-static const char *PATH_NAMES[3] = {"cnn", "slopes", "frame"};
+static const char *PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
+
+static const pwfsrec_program *prog_of(const pwfsrec_model *m, int p)
+{
+    return p == 0 ? &m->cnn : p == 1 ? &m->slopes : p == 2 ? &m->frame : p == 3 ? &m->slopes_gc : &m->hybrid;
+}
 
 /* Every kernel variant, in the order the checks run them; `supported` says whether this CPU runs it. */
 #define N_VARIANTS 3
@@ -148,17 +153,100 @@ static void check_path(pwfsrec_path path, int is_f32)
     free(out); free(fr.data); free(ex.data); free(stx.data);
 }
 
+/* init and a call with an edited copy of the model whose slopes_gc GAIN op (and the hybrid's) gets
+ * `gains` / `edge2`; returns the init status, or the call's on frame `i` when init passed (out
+ * must then still hold SENTINEL on error). */
+static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off, int threads, const uint16_t *frame,
+                         float *out, int n_modes)
+{
+    pwfsrec_model edited = PWFS_MODEL;
+    pwfsrec_op *ops[2] = {NULL, NULL};
+    pwfsrec_program *progs[2] = {&edited.slopes_gc, &edited.hybrid};
+    for (int p = 0; p < 2; p++) {
+        if (progs[p]->n_ops == 0) continue;
+        ops[p] = malloc((size_t)progs[p]->n_ops * sizeof(pwfsrec_op));
+        memcpy(ops[p], progs[p]->ops, (size_t)progs[p]->n_ops * sizeof(pwfsrec_op));
+        for (int32_t k = 0; k < progs[p]->n_ops; k++)
+            if (ops[p][k].type == PWFSREC_OP_GAIN) {
+                if (gains) ops[p][k].gains = gains;
+                if (edge2) ops[p][k].edge2 = edge2;
+                if (out_off >= 0) ops[p][k].out = out_off;
+            }
+        progs[p]->ops = ops[p];
+    }
+    void *mem = NULL;
+    assert_int_equal(posix_memalign(&mem, 64, pwfsrec_ctx_bytes(&edited)), 0);
+    pwfsrec_options o;
+    pwfsrec_options_default(&o);
+    o.threads = threads;
+    o.idle = PWFSREC_IDLE_YIELD;
+    pwfsrec_status st = pwfsrec_init(mem, pwfsrec_ctx_bytes(&edited), &edited, &o);
+    if (st == PWFSREC_OK) {
+        for (int k = 0; k < n_modes; k++) out[k] = SENTINEL;
+        st = pwfsrec_reconstruct(mem, &edited, PWFSREC_PATH_SLOPES_GC, frame, out);
+        pwfsrec_shutdown(mem);
+    }
+    free(mem); free(ops[0]); free(ops[1]);
+    return (int)st;
+}
+
+/* The GAIN op's contract beyond the golden vectors: an infinite gain table gives
+ * E_NONFINITE_OUTPUT with the output untouched (1 and 2 threads); init refuses edges that are not
+ * strictly ascending or not > 0, and an output overlapping the input; the gains as generated pass. */
+static void test_gain_op(void **s)
+{
+    (void)s;
+    const pwfsrec_program *g = &MODEL->slopes_gc;
+    if (g->n_ops == 0) skip();
+    const pwfsrec_op *op = NULL;
+    for (int32_t k = 0; k < g->n_ops; k++) if (g->ops[k].type == PWFSREC_OP_GAIN) op = &g->ops[k];
+    assert_non_null(op);
+    npy_array fr, stx;
+    assert_int_equal(load("frames_u16.npy", &fr), 0);
+    assert_int_equal(load("status_slopes_gc_u16.npy", &stx), 0);
+    int64_t i = 0;
+    while (i < fr.shape[0] && ((const int32_t *)stx.data)[i] != 0) i++;
+    assert_true(i < fr.shape[0]);
+    const uint16_t *frame = (const uint16_t *)fr.data + (size_t)i * MODEL->frame_h * MODEL->frame_w;
+    const int n = op->n_values, nb = op->n_bins;
+    float *out = malloc((size_t)n * sizeof *out);
+    float *gains = malloc((size_t)nb * n * sizeof *gains);
+    memcpy(gains, op->gains, (size_t)nb * n * sizeof *gains);
+    assert_int_equal(gain_edit_run(gains, NULL, -1, 1, frame, out, n), PWFSREC_OK);
+    /* a gain table the generator would refuse: Inf times any nonzero mode is not finite */
+    for (size_t k = 0; k < (size_t)nb * n; k++) gains[k] = INFINITY;
+    for (int threads = 1; threads <= 2; threads++) {
+        assert_int_equal(gain_edit_run(gains, NULL, -1, threads, frame, out, n), PWFSREC_E_NONFINITE_OUTPUT);
+        for (int k = 0; k < n; k++) assert_true(out[k] == SENTINEL);
+    }
+    if (nb >= 3) {
+        float *e2 = malloc((size_t)(nb - 1) * sizeof *e2);
+        memcpy(e2, op->edge2, (size_t)(nb - 1) * sizeof *e2);
+        e2[1] = e2[0];                                                /* not strictly ascending */
+        assert_int_equal(gain_edit_run(NULL, e2, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        memcpy(e2, op->edge2, (size_t)(nb - 1) * sizeof *e2);
+        e2[0] = 0.0f;                                                 /* not > 0 */
+        assert_int_equal(gain_edit_run(NULL, e2, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        free(e2);
+    }
+    assert_int_equal(gain_edit_run(NULL, NULL, op->in + 1, 1, frame, out, n), PWFSREC_E_MODEL);   /* overlap */
+    print_message("  gain: overflowing gains give E_NONFINITE_OUTPUT, outputs untouched; bad edges and an "
+                  "overlapping output refused at init\n");
+    free(out); free(gains); free(fr.data); free(stx.data);
+}
+
 /* All paths interleaved on one context, frame after frame: no path may disturb another's state
  * (the CNN keeps zero halos in the workspace between calls). */
 static void test_mixed_paths(void **s)
 {
     (void)s;
-    const pwfsrec_path paths[3] = {PWFSREC_PATH_CNN, PWFSREC_PATH_SLOPES, PWFSREC_PATH_FRAME};
-    npy_array fr, ex[3], stx[3];
+    const pwfsrec_path paths[PWFSREC_N_PATHS] = {PWFSREC_PATH_CNN, PWFSREC_PATH_SLOPES, PWFSREC_PATH_FRAME,
+                                                 PWFSREC_PATH_SLOPES_GC, PWFSREC_PATH_HYBRID};
+    npy_array fr, ex[PWFSREC_N_PATHS], stx[PWFSREC_N_PATHS];
     char name[256];
     assert_int_equal(load("frames_u16.npy", &fr), 0);
-    int present[3] = {0, 0, 0}, max_modes = 1;
-    for (int p = 0; p < 3; p++) {
+    int present[PWFSREC_N_PATHS] = {0, 0, 0, 0, 0}, max_modes = 1;
+    for (int p = 0; p < PWFSREC_N_PATHS; p++) {
         if (pwfsrec_n_modes(MODEL, paths[p]) == 0) continue;
         present[p] = 1;
         snprintf(name, sizeof name, "expected_%s_u16.npy", PATH_NAMES[paths[p]]);
@@ -178,7 +266,7 @@ static void test_mixed_paths(void **s)
             pwfsrec_ctx *ctx = new_ctx(threads, VARIANTS[vi], &st);
             assert_non_null(ctx);
             for (int64_t i = 0; i < n; i++)
-                for (int p = 0; p < 3; p++) {
+                for (int p = 0; p < PWFSREC_N_PATHS; p++) {
                     if (!present[p]) continue;
                     const int nm = pwfsrec_n_modes(MODEL, paths[p]);
                     st = pwfsrec_reconstruct(ctx, MODEL, paths[p], (const uint16_t *)fr.data + i * npx, out);
@@ -199,7 +287,7 @@ static void test_mixed_paths(void **s)
     assert_true(checked > 0);
     free(out);
     free(fr.data);
-    for (int p = 0; p < 3; p++)
+    for (int p = 0; p < PWFSREC_N_PATHS; p++)
         if (present[p]) { free(ex[p].data); free(stx[p].data); }
 }
 
@@ -209,6 +297,10 @@ static void test_slopes_u16(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES,
 static void test_slopes_f32(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES, 1); }
 static void test_frame_u16(void **s) { (void)s; check_path(PWFSREC_PATH_FRAME, 0); }
 static void test_frame_f32(void **s) { (void)s; check_path(PWFSREC_PATH_FRAME, 1); }
+static void test_slopes_gc_u16(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES_GC, 0); }
+static void test_slopes_gc_f32(void **s) { (void)s; check_path(PWFSREC_PATH_SLOPES_GC, 1); }
+static void test_hybrid_u16(void **s) { (void)s; check_path(PWFSREC_PATH_HYBRID, 0); }
+static void test_hybrid_f32(void **s) { (void)s; check_path(PWFSREC_PATH_HYBRID, 1); }
 
 /* map[q] = 1 where the conv computes plane offset q (its support, from its tile list), else 0. */
 static void support_map(const pwfsrec_op *op, unsigned char *map)
@@ -225,6 +317,7 @@ static size_t op_extent(const pwfsrec_op *op)
     return op->type == PWFSREC_OP_CONV2D ? (size_t)op->cout * op->geom.plane_stride
          : op->type == PWFSREC_OP_LINEAR ? (size_t)op->n_blocks * 16
          : op->type == PWFSREC_OP_GATHER ? (size_t)op->n
+         : (op->type == PWFSREC_OP_GAIN || op->type == PWFSREC_OP_ADD) ? (size_t)op->n_values
          : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->n_valid
          : op->type == PWFSREC_OP_RELU ? (size_t)op->count
          : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->geom.h * op->geom.w
@@ -253,8 +346,8 @@ static void test_layers_all_variants(void **s)
         assert_non_null(a);
         assert_non_null(b);
         n_compared++;
-        for (int p = 0; p < 3; p++) {
-            const pwfsrec_program *prog = p == 0 ? &MODEL->cnn : p == 1 ? &MODEL->slopes : &MODEL->frame;
+        for (int p = 0; p < PWFSREC_N_PATHS; p++) {
+            const pwfsrec_program *prog = prog_of(MODEL, p);
             for (int32_t k = 1; k <= prog->n_ops; k++) {
                 pwfsrec_status sa, sb;
                 const float *oa = pwfsrec_debug_run(a, MODEL, (pwfsrec_path)p, fr.data, k, &sa);
@@ -300,8 +393,8 @@ static void test_debug_run_ops_in_steps(void **s)
     pwfsrec_ctx *a = new_ctx(1, PWFSREC_KERNELS_AUTO, &st), *b = new_ctx(1, PWFSREC_KERNELS_AUTO, &st);
     assert_non_null(a);
     assert_non_null(b);
-    for (int p = 0; p < 3; p++) {
-        const pwfsrec_program *prog = p == 0 ? &MODEL->cnn : p == 1 ? &MODEL->slopes : &MODEL->frame;
+    for (int p = 0; p < PWFSREC_N_PATHS; p++) {
+        const pwfsrec_program *prog = prog_of(MODEL, p);
         if (prog->n_ops == 0) continue;
         const float *oa = NULL;
         for (int32_t k = 0; k < prog->n_ops; k++) {
@@ -547,7 +640,7 @@ static void test_latency(void **s)
     const size_t npx = (size_t)MODEL->frame_h * MODEL->frame_w;
     double *t = malloc((size_t)g_latency_frames * sizeof(double));
     float *out = malloc(4096 * sizeof(float));
-    for (int p = 0; p < 3; p++) {
+    for (int p = 0; p < PWFSREC_N_PATHS; p++) {
         if (pwfsrec_n_modes(MODEL, (pwfsrec_path)p) == 0) continue;
         char name[64];
         npy_array stx;
@@ -614,6 +707,8 @@ int main(int argc, char **argv)
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_cnn_u16), cmocka_unit_test(test_cnn_f32), cmocka_unit_test(test_slopes_u16),
         cmocka_unit_test(test_slopes_f32), cmocka_unit_test(test_frame_u16), cmocka_unit_test(test_frame_f32),
+        cmocka_unit_test(test_slopes_gc_u16), cmocka_unit_test(test_slopes_gc_f32), cmocka_unit_test(test_hybrid_u16),
+        cmocka_unit_test(test_hybrid_f32), cmocka_unit_test(test_gain_op),
         cmocka_unit_test(test_mixed_paths),
         cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_debug_run_ops_in_steps),
         cmocka_unit_test(test_conv_support),
