@@ -1,0 +1,62 @@
+"""pwfs-loop --out DIR [--config FILE] [--seeing ARCSEC] [--magnitude M] [--steps N]
+             [--reconstructors a,b,...] [--seed S] [--threads T]
+
+Runs the closed loop (loop/README.md). Flags override the config file, which overrides
+loop/default.json. A bad configuration or input: one line on stderr, exit status 2, nothing written."""
+import os
+
+# BLAS on one thread: the DM's matrix products then give the same bits whatever --threads is.
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_v] = "1"
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        print(f"pwfs-loop: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def main(argv=None):
+    ap = _Parser(prog="pwfs-loop", description="closed-loop AO harness: sim_ref PWFS + libpwfsrec reconstructors")
+    ap.add_argument("--out", required=True, help="output directory (summary.json, per-step .npy, plots)")
+    ap.add_argument("--config", help="JSON file overriding loop/default.json")
+    ap.add_argument("--seeing", type=float, help="seeing at 500 nm, arcsec (sets r0 = 0.98 lambda / seeing)")
+    ap.add_argument("--magnitude", type=float, help="guide star magnitude")
+    ap.add_argument("--steps", type=int, help="loop steps (frames)")
+    ap.add_argument("--reconstructors", help="comma-separated: slopes, slopes_gc, hybrid, cnn, frame, or auto")
+    ap.add_argument("--seed", type=int, help="seed of the atmosphere and the detector noise")
+    ap.add_argument("--threads", type=int, help="reconstructor loops run in parallel on this many threads")
+    a = ap.parse_args(argv)
+    from .config import ConfigError, load
+    from .run import run
+    over = {}
+    if a.seeing is not None:
+        over["atmosphere.seeing_arcsec"] = a.seeing
+    if a.magnitude is not None:
+        over["wfs.magnitude"] = a.magnitude
+    if a.steps is not None:
+        over["steps"] = a.steps
+    if a.reconstructors is not None:
+        over["reconstructors"] = a.reconstructors if a.reconstructors == "auto" else a.reconstructors.split(",")
+    if a.seed is not None:
+        over["seed"] = a.seed
+    if a.threads is not None:
+        over["threads"] = a.threads
+    try:
+        cfg = load(a.config, over)
+        s = run(cfg, a.out, log=lambda m: print(m, file=sys.stderr))
+    except ConfigError as e:
+        print(f"pwfs-loop: {e}", file=sys.stderr)
+        return 2
+    for name, r in s["reconstructors"].items():
+        print(f"{name}: residual {r['residual_nm_mean']:.1f} nm, H Strehl long {r['strehl_h_long']:.3f}, "
+              f"latency p50 {r['latency_us_p50']:.0f} us, errors {r['error_frames']}, "
+              f"{'DIVERGED' if r['diverged'] else 'stable'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
