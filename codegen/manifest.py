@@ -70,7 +70,11 @@ def model_hash(d):
         raw = f.read()
     h.update(raw)
     for name in referenced_npy(json.loads(raw)):
-        with open(os.path.join(d, name), "rb") as f:
+        path = os.path.join(d, name)
+        if os.path.basename(name) != name or not os.path.isfile(path):      # a key load_model does not read
+            raise InputError(f"{os.path.join(d, 'manifest.json')}: {name!r} is not a '<name>.npy' file in the "
+                             f"model directory ({path} does not exist)")
+        with open(path, "rb") as f:
             h.update(f.read())
     return h.hexdigest()
 

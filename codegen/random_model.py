@@ -114,6 +114,8 @@ def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_mod
 
 def _rss_edges(calib, n_modes, n_bins, n_frames):
     """n_bins - 1 ascending edges (nm) splitting the golden frames' base-estimate RSS into bins."""
+    if n_bins == 1:
+        return []
     from .golden import Golden, linear_chain
     from .golden_vectors import synthetic_frames
     g = Golden(calib_dir=calib)

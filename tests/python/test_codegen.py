@@ -17,7 +17,7 @@ from codegen.random_calib import write_calibration
 from codegen.random_model import write_model
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-BUILD = os.path.join(ROOT, "build")
+BUILD = os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build"))
 SMALL = dict(det_px=40, pupil_px=16, offset_px=10)
 
 

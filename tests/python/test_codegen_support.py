@@ -22,7 +22,7 @@ from codegen.golden_vectors import write_vectors
 from codegen.random_model import write_model
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-CORE = os.path.join(ROOT, "build", "lib", "libpwfsrec_core.a")
+CORE = os.path.join(os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build")), "lib", "libpwfsrec_core.a")
 H, W = 11, 13                     # not square, so a transposed index shows
 
 

@@ -1,6 +1,7 @@
 """The default build (`make`: build/bin/pwfs-reconstruct and the model linked into libpwfsrec) against
 the independent NumPy golden model, bit for bit, on every path and thread count; the CNN against a
-PyTorch float64 forward of the same manifest; the CLI's bad-input handling."""
+PyTorch float64 forward of the same manifest; the CLI's bad-input handling. PWFS_BUILD names another
+build tree (default build/)."""
 import json
 import os
 import shlex
@@ -14,7 +15,7 @@ from codegen.golden import Golden
 from codegen.golden_vectors import synthetic_frames
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-BUILD = os.path.join(ROOT, "build")
+BUILD = os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build"))
 CLI = os.path.join(BUILD, "bin", "pwfs-reconstruct")
 
 
@@ -37,9 +38,16 @@ def run_cli(*args):
     return subprocess.run([CLI, *map(str, args)], capture_output=True, text=True)
 
 
-@pytest.mark.parametrize("path", ["cnn", "slopes", "frame"])
+@pytest.mark.parametrize("path", ["cnn", "slopes", "frame", "slopes_gc", "hybrid"])
 def test_cli_is_bit_exact_with_the_golden_model(default_build, path):
     d, g = default_build["dir"], default_build["golden"]
+    if not g.has_path(path):             # a model without linear_base (or not residual): a clear refusal
+        out = d / f"{path}_none.npy"
+        r = run_cli("--frames", d / "frames.npy", "--out", out, "--path", path)
+        assert r.returncode == 2 and not out.exists()
+        assert r.stderr.strip().startswith(f"pwfs-reconstruct: --path {path}: this model was generated without "
+                                           f"that path"), r.stderr
+        return
     want, st = getattr(g, path)(default_build["frames"])
     assert all(s == "OK" for s in st)
     for threads in ("1", "2"):
@@ -106,6 +114,18 @@ def test_cli_bad_input(default_build, tmp_path):
     assert np.all(np.isfinite(y[0])) and np.all(np.isnan(y[1:]))
     np.save(tmp_path / "wrong.npy", np.zeros((2, 10, 10), np.uint16))
     r = run_cli("--frames", tmp_path / "wrong.npy", "--out", out)
-    assert r.returncode == 2 and "expected uint16 or float32 [N, 140, 140]" in r.stderr
+    h, w = default_build["frames"].shape[1:]
+    assert r.returncode == 2 and f"expected uint16 or float32 [N, {h}, {w}]" in r.stderr
     r = run_cli("--frames", tmp_path / "bad.npy", "--out", out, "--threads", "3")
     assert r.returncode == 2 and "--threads must be 1 or 2" in r.stderr
+    r = run_cli("--frames", tmp_path / "bad.npy", "--out", out, "--path", "nope")
+    assert r.returncode == 2 and "--path must be cnn, slopes, frame, slopes_gc or hybrid" in r.stderr
+
+
+def test_cli_unknown_option_and_missing_value():
+    for args in (["--bogus"], ["--frames", "f.npy", "--bogus", "x"]):
+        r = run_cli(*args)
+        assert r.returncode == 2
+        assert r.stderr.splitlines()[0] == "pwfs-reconstruct: unknown option --bogus", r.stderr
+    r = run_cli("--frames")
+    assert r.returncode == 2 and r.stderr.splitlines()[0] == "pwfs-reconstruct: missing value after --frames"
