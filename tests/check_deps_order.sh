@@ -38,6 +38,7 @@ for goal in "${goals[@]}"; do
     }
     target ~ /\/\.deps-ok$/ || target ~ /\/venv-path$/ { next }  # the install steps themselves
     /^(\S*\/)?make / { next }  # a sub-make: its own recipes follow, traced the same way
+    /^(printf|echo) / && !/ \| |&&/ { next }  # writes text (a wrapper script), runs nothing
     {
       line = $0
       if (match(line, /(^|[^A-Za-z0-9_.=\/-])(cc|gcc|clang|valgrind|pkg-config)([^A-Za-z0-9_.-]|$)/) && !deps)
@@ -48,7 +49,8 @@ for goal in "${goals[@]}"; do
         if (!(p in venv)) fail("runs python before " p " is written (target " target ")")
         line = substr(line, RSTART + RLENGTH)
       }
-      if (match(line, /(^|[^A-Za-z0-9_.=\/-])python[0-9.]*([ \t]|$)/)) fail("runs a python outside the venv (target " target ")")
+      if (line ~ /\/bin\/python[0-9.]*([ \t"]|$)/ || line ~ /(^|[;&|(`][ \t]*)python[0-9.]*([ \t]|$)/)
+        fail("runs a python outside the venv (target " target ")")
       tools++
     }
     END { if (!bad && !deps) { printf "check-deps-order: make %s never runs the deps step\n", goal > "/dev/stderr"; exit 1 } }
