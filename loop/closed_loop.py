@@ -128,6 +128,9 @@ class ClosedLoop:
         if k >= self.transient:
             self.psf_sum = psf if self.psf_sum is None else self.psf_sum + psf
             self.n_long += 1
+        elif self.n_long == 0:
+            # until the transient ends: kept for a loop that diverges inside it
+            self.psf_early = psf if k == 0 else self.psf_early + psf
         # the WFS sees the residual
         tf = time.perf_counter()
         self.wfs.frame(self.optics.to_grid(res), out=self.frac)
@@ -167,7 +170,8 @@ class ClosedLoop:
         self.fifo = self.fifo[1:] + [(new, opd)]
         self.steps_run = k + 1
         # divergence: residual above the threshold, or the DM at its stroke, for consecutive steps
-        self.run_high = self.run_high + 1 if rms > self.div_nm else 0
+        # (the residual criterion from the end of the transient on: a converging loop starts high)
+        self.run_high = self.run_high + 1 if (rms > self.div_nm and k >= self.transient) else 0
         self.run_sat = self.run_sat + 1 if self.saturated[k] else 0
         if self.run_high >= self.div_n or self.run_sat >= self.div_n:
             self.diverged = True
@@ -178,7 +182,8 @@ class ClosedLoop:
         self.t_step[k] = time.perf_counter() - t0
 
     def summary(self, status_string) -> dict:
-        after = slice(self.transient, self.steps_run)
+        # a loop that diverged inside the transient is judged on the steps it ran
+        after = slice(self.transient if self.steps_run > self.transient else 0, self.steps_run)
         r = self.residual_nm[after]
         r = r[np.isfinite(r)]
         lat = self.latency_us[: self.steps_run]
@@ -186,7 +191,10 @@ class ClosedLoop:
         for s in np.unique(self.status[: self.steps_run]):
             if s != STATUS_OK:
                 errs[status_string(int(s))] = int(np.sum(self.status[: self.steps_run] == s))
-        long = float(self.psf_sum.max() / self.n_long) if self.n_long else float("nan")
+        if self.n_long:
+            long = float(self.psf_sum.max() / self.n_long)
+        else:
+            long = float(self.psf_early.max() / self.steps_run) if self.steps_run else float("nan")
         return {
             "strehl_h_long": long,
             "strehl_h_mean": float(np.nanmean(self.strehl_h[after])) if r.size else float("nan"),
@@ -196,7 +204,7 @@ class ClosedLoop:
             "diverged_at_step": self.diverged_at,
             "divergence_reason": self.diverged_reason,
             "steps_run": int(self.steps_run),
-            "long_exposure_steps": int(self.n_long),
+            "long_exposure_steps": int(self.n_long if self.n_long else self.steps_run),
             "error_frames": int(np.sum(self.status[: self.steps_run] != STATUS_OK)),
             "errors": errs,
             "stroke_saturated_steps": int(self.saturated.sum()),

@@ -121,6 +121,7 @@ class Runtime:
         return self.paths[path]
 
     def out_array(self, path: str) -> np.ndarray:
+        self.path_value(path)
         return np.empty(self.n_modes[path], np.float32)
 
     def reconstruct_status(self, frame: np.ndarray, path: str, out: np.ndarray) -> int:
