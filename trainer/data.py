@@ -151,6 +151,48 @@ class Dataset:
                 "frames": self.frames_kind, "n_frames": len(self),
                 "n_modes": int(self.coeffs.shape[1])}
 
+    def rows(self, name, idx):
+        """A copy of rows idx (increasing) of one array: frames, coeffs, rms_nm, rss_nm, linear_slopes."""
+        return np.array(getattr(self, name)[np.asarray(idx)])
+
+
+class Concat:
+    """Several datasets of one calibration read as one, nothing copied: global row i is row
+    i - offsets[k] of dataset k. `n` keeps only the first n rows of the whole."""
+
+    def __init__(self, datasets, n=0):
+        self.sets = list(datasets)
+        kinds = {d.frames_kind for d in self.sets}
+        if len(kinds) != 1:
+            raise ValueError(f"datasets mix noisy and noiseless frames: {[d.dir for d in self.sets]}")
+        self.frames_kind = kinds.pop()
+        self.offsets = np.cumsum([0] + [len(d) for d in self.sets])
+        self.n = int(self.offsets[-1]) if n <= 0 else min(int(n), int(self.offsets[-1]))
+
+    def __len__(self):
+        return self.n
+
+    def rows(self, name, idx):
+        idx = np.asarray(idx)
+        k = np.searchsorted(self.offsets, idx, side="right") - 1
+        parts = [self.sets[j].rows(name, idx[k == j] - self.offsets[j]) for j in np.unique(k)]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def chunks(self, name, size=512):
+        """(start, rows) over the first n rows, in order, `size` at a time."""
+        for i in range(0, self.n, size):
+            yield i, self.rows(name, np.arange(i, min(i + size, self.n)))
+
+    def describe(self):
+        """One dataset: its own description (as before sets were mixed). Several: their list, and a
+        metadata_sha256 over their metadata hashes in order (what an exported model records)."""
+        if len(self.sets) == 1:
+            return self.sets[0].describe()
+        shas = [d.metadata_sha256 for d in self.sets]
+        return {"sets": [d.describe() for d in self.sets], "frames": self.frames_kind,
+                "n_frames": int(self.offsets[-1]),
+                "metadata_sha256": hashlib.sha256("\n".join(shas).encode()).hexdigest()}
+
 
 def open_dataset(path, calib, frames="auto"):
     """frames: "noisy" (frames.npy), "noiseless" (frames_noiseless.npy) or "auto" (noisy when present)."""
@@ -317,11 +359,11 @@ class Preprocess:
 
 
 def load_batch(ds, idx, pre, n_modes, cache=None):
-    """x (B, C, h, w) float32, y (B, n_modes) float32 nm, rms (B,) float32 nm for frame indices idx,
+    """ds a Dataset or Concat. x (B, C, h, w) float32, y (B, n_modes) float32 nm, rms (B,) float32 nm for frame indices idx,
     x from cache (pre applied to every frame beforehand) when given. Indices are read in increasing
     order: memory-mapped reads then walk the file forward."""
     idx = np.sort(np.asarray(idx))
-    x = cache[idx] if cache is not None else pre(ds.frames[idx])
-    y = np.array(ds.coeffs[idx, :n_modes], dtype=np.float32)    # a copy: torch wants writable
-    rms = np.array(ds.rms_nm[idx], dtype=np.float32)
+    x = cache[idx] if cache is not None else pre(ds.rows("frames", idx))
+    y = np.array(ds.rows("coeffs", idx)[:, :n_modes], dtype=np.float32)    # a copy: torch wants writable
+    rms = np.array(ds.rows("rms_nm", idx), dtype=np.float32)
     return x, y, rms

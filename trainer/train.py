@@ -1,8 +1,16 @@
 """Trains the CNN reconstructor on `pwfs-sim` datasets (paper: "Model Training").
 
-    python -m trainer.train --config demo|paper|FILE.json --train DIR --val DIR --calib DIR --out DIR \
-        [--key=value ...]                     # any TrainConfig field, e.g. --bf16=true --lr=1e-4
+    python -m trainer.train --config demo|cpu|ship|paper|FILE.json --train DIR [DIR ...] \
+        --val DIR [DIR ...] --calib DIR --out DIR [--key=value ...]   # any TrainConfig field
     torchrun --nproc_per_node=G -m trainer.train ...   # DDP: the global batch stays batch_size
+
+Several --train (or --val) directories are read as one set, without copying (memory-mapped; they
+must share the calibration). --fresh_noise=true trains on their noiseless frames and draws the
+detector noise anew for every sample every epoch (noise.py), at a magnitude uniform in
+[mag_min, mag_max]. --target=residual trains the network on truth minus the gain-scheduled slopes
+linear estimate of the same noisy frame (gains.py: the gains are fitted once before training and
+saved in the checkpoint); loss and validation are on base + network, the final reconstructor.
+
 
 The out directory holds
   ckpt.pt   the latest state (weights, optimizer, early-stopping state, curves); running the same
@@ -26,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import data
+from . import data, gains, noise
 from .model import ModelConfig, PWFSNet, count_parameters, describe, init_seeded
 
 
@@ -46,6 +54,18 @@ class TrainConfig:
     max_train_frames: int = 0     # use only the first N training frames (0: all), for quick runs
     cache_inputs: bool = True     # preprocess the training set once into RAM (1.3 GB at the paper's
                                   # 17,100 frames): per batch it costs ~0.45 s per 256 frames on 2 cores
+                                  # (not with fresh_noise: each epoch's inputs are new)
+    # Fresh detector noise (noise.py): train on frames_noiseless.npy, noise drawn per sample per epoch
+    # at a magnitude uniform in [mag_min, mag_max] (equal: a fixed magnitude); validation on frames.npy.
+    fresh_noise: bool = False
+    mag_min: float = 8.0
+    mag_max: float = 8.0
+    # Target (gains.py): "modes" (the true coefficients) or "residual" (truth minus the gain-scheduled
+    # slopes linear estimate of the same noisy frame, gain_bins RSS bins fitted before training on the
+    # training set, with gain_fit_draws noise draws of it under fresh_noise).
+    target: str = "modes"
+    gain_bins: int = 5
+    gain_fit_draws: int = 1
     # Optimisation (paper: AdamW, lr 8e-5, weight decay 1e-5, batch 256, MSE, early stopping).
     lr: float = 8e-5
     weight_decay: float = 1e-5    # decoupled, as AdamW in Keras and PyTorch: p -= lr * wd * p
@@ -82,6 +102,9 @@ RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "ca
 # not optimisation, limits it); 17,100 frames (make reproduce's size, preset cpu): 82 nm. So the demo
 # trains on 6,000 frames. The epoch bound, not the time limit (a safety net), ends a normal run, so
 # the result does not depend on the machine's speed.
+# "ship": the shipped model (mk/ship.mk's data: noiseless frames at f-values 1.8, 2.0, 2.2 in
+# chunks, given as several --train directories): the cpu preset's quadrant CNN on the residual of the
+# gain-scheduled slopes reconstructor, with fresh noise at magnitudes 7.5-10.5.
 PRESETS = {
     "paper": {"ckpt_every_steps": 20},
     "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
@@ -91,6 +114,30 @@ PRESETS = {
     "cpu": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
             "max_epochs": 200, "patience": 8, "bf16": True, "channels_last": True, "ckpt_every_steps": 100},
 }
+PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=7.5, mag_max=10.5)
+
+
+def check_config(cfg):
+    """One-line ValueError for settings that cannot run."""
+    if cfg.target not in ("modes", "residual"):
+        raise ValueError(f"--target must be modes or residual, not {cfg.target!r}")
+    if cfg.gain_bins < 1 or cfg.gain_fit_draws < 1:
+        raise ValueError(f"--gain_bins ({cfg.gain_bins}) and --gain_fit_draws ({cfg.gain_fit_draws}) must be >= 1")
+    if not (-5 <= cfg.mag_min <= cfg.mag_max <= 30):
+        raise ValueError(f"the magnitude range [{cfg.mag_min}, {cfg.mag_max}] must be increasing, within "
+                         f"[-5, 30] (as pwfs-sim's)")
+    if cfg.fresh_noise and cfg.frames == "noisy":
+        raise ValueError("--fresh_noise draws its own noise from frames_noiseless.npy: not with --frames=noisy")
+    if cfg.fresh_noise and cfg.scaling != "fixed":
+        raise ValueError(f"--fresh_noise preprocesses in torch with the fixed scale only, not --scaling={cfg.scaling}")
+    if cfg.frames not in ("auto", "noisy", "noiseless"):
+        raise ValueError(f"--frames must be auto, noisy or noiseless, not {cfg.frames!r}")
+    return cfg
+
+
+def seed_of(*key):
+    """A 62-bit seed from integers (the run seed, a purpose, epoch, step...)."""
+    return int(np.random.SeedSequence([int(k) for k in key]).generate_state(1, np.uint64)[0] >> 2)
 
 
 def load_config(name_or_path, overrides=()):
@@ -106,12 +153,21 @@ def load_config(name_or_path, overrides=()):
         if key not in fields:
             raise SystemExit(f"train: unknown option --{key}")
         typ = fields[key].type
-        d[key] = {"bool": lambda v: v.lower() in ("1", "true", "yes"), "int": int, "float": float,
-                  "str": str}[typ if isinstance(typ, str) else typ.__name__](val)
+        typ = typ if isinstance(typ, str) else typ.__name__
+        if typ == "bool" and val.lower() not in ("1", "true", "yes", "0", "false", "no"):
+            raise SystemExit(f"train: --{key}={val}: expected true or false")
+        try:
+            d[key] = {"bool": lambda v: v.lower() in ("1", "true", "yes"), "int": int, "float": float,
+                      "str": str}[typ](val)
+        except ValueError:
+            raise SystemExit(f"train: --{key}={val}: not a {typ}") from None
     unknown = set(d) - set(fields)
     if unknown:
         raise SystemExit(f"train: unknown config keys {sorted(unknown)}")
-    return TrainConfig(**d)
+    try:
+        return check_config(TrainConfig(**d))
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"train: {e}") from None
 
 
 def git_describe():
@@ -152,8 +208,9 @@ def frame_loss(pred, y, rms, cfg):
 
 
 @torch.no_grad()
-def validate(model, x_val, y_val, cfg, device, amp):
-    """Unweighted validation MSE (nm^2, early stopping) and mean residual RSS over the modes (nm)."""
+def validate(model, x_val, y_val, cfg, device, amp, base_val=None):
+    """Unweighted validation MSE (nm^2, early stopping) and mean residual RSS over the modes (nm),
+    of base + network when there is a linear base."""
     model.eval()
     se, rss = 0.0, 0.0
     for i in range(0, len(x_val), cfg.eval_batch_size):
@@ -162,7 +219,10 @@ def validate(model, x_val, y_val, cfg, device, amp):
             x = x.contiguous(memory_format=torch.channels_last)
         with amp:
             pred = model(x)
-        err = pred.float() - torch.from_numpy(y_val[i:i + cfg.eval_batch_size]).to(device)
+        pred = pred.float()
+        if base_val is not None:
+            pred = pred + torch.from_numpy(base_val[i:i + cfg.eval_batch_size]).to(device)
+        err = pred - torch.from_numpy(y_val[i:i + cfg.eval_batch_size]).to(device)
         se += float((err.double() ** 2).sum())
         rss += float((err.double() ** 2).sum(1).sqrt().sum())
     model.train()
@@ -187,6 +247,69 @@ class StopFlag:
             signal.signal(s, h)
 
 
+def _dirs(d):
+    return [os.fspath(x) for x in d] if isinstance(d, (list, tuple)) else [os.fspath(d)]
+
+
+def open_sets(dirs, calib, frames, role):
+    if len(set(map(os.path.abspath, dirs))) != len(dirs):
+        raise ValueError(f"a {role} directory is given twice: {' '.join(dirs)}")
+    return [data.open_dataset(d, calib, frames) for d in dirs]
+
+
+def training_detector(sets):
+    """The one detector (noise.Detector) of the training sets' metadata; refused when they differ."""
+    dets = {d.dir: noise.Detector.from_metadata(d.metadata, f"{d.dir}/metadata.json") for d in sets}
+    if len(set(dets.values())) > 1:
+        raise ValueError(f"training sets with different detectors or photometry: {sorted(dets)}")
+    return next(iter(dets.values()))
+
+
+class Inputs:
+    """Raw frames (a torch batch) -> network input, in torch, for frames drawn on the fly."""
+
+    def __init__(self, pre, device):
+        self.layout, self.scale = pre.layout, pre.scale
+        self.ref = torch.from_numpy(pre.ref).to(device)
+
+    def __call__(self, frames):
+        return noise.to_layout(noise.reduced_intensity(frames, self.ref, self.scale), self.layout)
+
+
+@torch.no_grad()
+def linear_estimates(sets, lin, cfg, det, device, draws):
+    """(chat (N, n), truth (N, n)) of the training set: the linear estimate of each noisy frame, or
+    of `draws` noise draws of each noiseless one (magnitudes from the configured range)."""
+    chat, truth = [], []
+    for d in range(draws):
+        for i, fr in sets.chunks("frames", 256):
+            f = torch.from_numpy(fr)
+            if cfg.fresh_noise:
+                f, _ = noise.noisy_batch(f, det, (cfg.mag_min, cfg.mag_max), seed_of(cfg.seed, 2, d, i), device)
+            chat.append(lin(f.to(device).float()).cpu().numpy())
+            truth.append(sets.rows("coeffs", np.arange(i, i + len(fr)))[:, :cfg.n_modes])
+    return np.concatenate(chat), np.concatenate(truth).astype(np.float32)
+
+
+def fit_linear_base(sets, lin, cfg, det, device):
+    """The checkpoint's "linear_base": the scheduled table (cfg.gain_bins bins) the residual target
+    uses, and the per-mode table (one bin) for the evaluation's baselines."""
+    chat, truth = linear_estimates(sets, lin, cfg, det, device, cfg.gain_fit_draws if cfg.fresh_noise else 1)
+    sched, per_mode = gains.fit_gains(chat, truth, cfg.gain_bins), gains.fit_gains(chat, truth, 1)
+    res = lambda est: float(np.sqrt(((est - truth) ** 2).sum(1)).mean())  # noqa: E731
+    return {"reconstructor": "slopes", "n_modes": cfg.n_modes, "scheduled": sched.state_dict(),
+            "per_mode": per_mode.state_dict(), "n_fit": len(chat),
+            "fit_rss_nm": {"linear": res(chat), "per_mode": res(per_mode.apply(chat)),
+                           "scheduled": res(sched.apply(chat))}}
+
+
+@torch.no_grad()
+def base_of(frames_iter, lin, table, device):
+    """Gain-scheduled linear estimates of fixed frames, (N, n) float32."""
+    return np.concatenate([table.apply(lin(torch.from_numpy(np.asarray(f, np.float32)).to(device))).cpu().numpy()
+                           for f in frames_iter])
+
+
 def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
     # DDP under torchrun (RANK/WORLD_SIZE/LOCAL_RANK set); a plain process is world size 1.
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -202,17 +325,22 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         torch.cuda.set_device(device)
     torch.set_num_threads(cfg.threads)
     main = rank == 0
-    os.makedirs(out_dir, exist_ok=True)
+    check_config(cfg)
     ckpt_path, best_path = os.path.join(out_dir, "ckpt.pt"), os.path.join(out_dir, "best.pt")
     log_path = os.path.join(out_dir, "log.json")
 
+    # Everything is checked before out_dir is made: a refused run leaves nothing behind.
     calib = data.open_calibration(calib_dir)
-    tr = data.open_dataset(train_dir, calib, cfg.frames)
-    va = data.open_dataset(val_dir, calib, cfg.frames)
-    for ds in (tr, va):
+    tr_sets = open_sets(_dirs(train_dir), calib, "noiseless" if cfg.fresh_noise else cfg.frames, "--train")
+    va_sets = open_sets(_dirs(val_dir), calib, "noisy" if cfg.fresh_noise else cfg.frames, "--val")
+    for ds in tr_sets + va_sets:
         if ds.coeffs.shape[1] < cfg.n_modes:
             raise ValueError(f"{ds.dir}: {ds.coeffs.shape[1]} modes, n_modes = {cfg.n_modes}")
-    n_train = len(tr) if cfg.max_train_frames <= 0 else min(cfg.max_train_frames, len(tr))
+    tr = data.Concat(tr_sets, cfg.max_train_frames)
+    va = data.Concat(va_sets)
+    n_train = len(tr)
+    det = training_detector(tr_sets) if cfg.fresh_noise else None
+    lin = gains.SlopesLinear(calib.dir, cfg.n_modes, device) if cfg.target == "residual" else None
     provenance = {"train": tr.describe(), "val": va.describe(),
                   "calibration": {"dir": os.path.abspath(calib.dir), "id": calib.id,
                                   "sha256": calib.sha256},
@@ -239,12 +367,20 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         pre = data.Preprocess.from_state(ck["preprocess"])
         model = PWFSNet(mcfg)
         model.load_state_dict(ck["model"])
+        linear_base = ck.get("linear_base")
         st = ck["state"]
         provenance["code_version_at_start"] = ck["provenance"].get("code_version_at_start",
                                                                    ck["provenance"]["code_version"])
     else:
         pre = data.Preprocess(calib.reference_frame, cfg.layout, cfg.scaling, cfg.scale)
-        pre.fit(tr.frames[:n_train])
+        if cfg.scaling == "pixel":                       # an ablation: a copy of the set is fine
+            pre.fit(np.concatenate([f for _, f in tr.chunks("frames")]))
+        linear_base = fit_linear_base(tr, lin, cfg, det, device) if lin is not None else None
+        if linear_base is not None and main:
+            r = linear_base["fit_rss_nm"]
+            print(f"train: linear base fitted on {linear_base['n_fit']} frames, mean residual RSS "
+                  f"{r['linear']:.2f} (slopes) -> {r['per_mode']:.2f} (per-mode gains) -> "
+                  f"{r['scheduled']:.2f} nm ({cfg.gain_bins} RSS bins)", file=sys.stderr)
         mask = data.mask_indices(calib.valid_pixels, calib.frame_shape, cfg.layout)
         c, h, w = data.layout_shape(calib.frame_shape, cfg.layout)
         mcfg = ModelConfig(in_channels=c, height=h, width=w, channels=cfg.channels, depth=cfg.depth,
@@ -255,9 +391,12 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
               "best_val_rss_nm": float("inf"), "best_epoch": -1, "bad_epochs": 0, "curves": [],
               "epoch_loss_sum": 0.0, "status": "running"}
         provenance["code_version_at_start"] = provenance["code_version"]
+    os.makedirs(out_dir, exist_ok=True)
 
     if main:
-        print(f"train: {describe(mcfg)}; {n_train} train / {len(va)} val frames ({tr.frames_kind}), "
+        print(f"train: {describe(mcfg)}; {n_train} train frames in {len(tr_sets)} set(s) ({tr.frames_kind}"
+              f"{f', fresh noise at magnitudes {cfg.mag_min}-{cfg.mag_max}' if cfg.fresh_noise else ''}), "
+              f"{len(va)} val frames, target {cfg.target}, "
               f"device {device}, world {world}, {'resuming at step ' + str(st['global_step']) if ck else 'fresh'}",
               file=sys.stderr)
     log = {"config": dataclasses.asdict(cfg), "model_args": dataclasses.asdict(mcfg),
@@ -283,15 +422,45 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         from torch.nn.parallel import DistributedDataParallel
         net = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
     amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
-    x_val = pre(va.frames[:])                                        # (Nv, C, h, w) float32, in RAM
+    x_val = np.concatenate([pre(f) for _, f in va.chunks("frames")])  # (Nv, C, h, w) float32, in RAM
     x_train = None
-    if cfg.cache_inputs:                                             # (N, C, h, w) float32, in RAM
-        x_train = np.concatenate([pre(tr.frames[i:i + 512]) for i in range(0, n_train, 512)])
-    y_val = np.array(va.coeffs[:, :cfg.n_modes], dtype=np.float32)  # (Nv, n_modes)
+    if cfg.cache_inputs and not cfg.fresh_noise:                     # (N, C, h, w) float32, in RAM
+        x_train = np.concatenate([pre(f) for _, f in tr.chunks("frames")])
+    y_val = np.concatenate([c[:, :cfg.n_modes] for _, c in va.chunks("coeffs")]).astype(np.float32)
+    table = gains.GainTable.from_state(linear_base["scheduled"]) if linear_base else None
+    base_val = base_train = None
+    if table is not None:                    # the base of fixed frames, once: (N, n_modes) float32
+        base_val = base_of((f for _, f in va.chunks("frames", 256)), lin, table, device)
+        if not cfg.fresh_noise:
+            base_train = base_of((f for _, f in tr.chunks("frames", 256)), lin, table, device)
+    inputs = Inputs(pre, device) if cfg.fresh_noise else None
+    if main and st["global_step"] == 0 and table is not None:
+        e = np.sqrt(((base_val - y_val).astype(np.float64) ** 2).sum(1)).mean()
+        print(f"train: validation RSS of the linear base alone {e:.3f} nm", file=sys.stderr)
+
+    def batch(b):
+        """(x, y, rms, base) tensors on the device for this rank's share of global batch b."""
+        if not cfg.fresh_noise:
+            mine = np.sort(b[rank::world])
+            x, y, rms = (torch.from_numpy(a).to(device) for a in data.load_batch(tr, mine, pre, cfg.n_modes, x_train))
+            base = torch.from_numpy(base_train[mine]).to(device) if base_train is not None else None
+            return x, y, rms, base
+        # The whole global batch's noise is drawn on every rank (one seed per step), so the noise of
+        # a frame does not depend on the number of ranks; each rank keeps its share.
+        bb = np.sort(b)
+        adu, _ = noise.noisy_batch(torch.from_numpy(tr.rows("frames", bb)), det, (cfg.mag_min, cfg.mag_max),
+                                   seed_of(cfg.seed, 1, st["epoch"], st["step_in_epoch"]), device)
+        keep = torch.from_numpy(np.searchsorted(bb, np.sort(b[rank::world]))).to(device)
+        adu = adu[keep]
+        idx = bb[keep.cpu().numpy()]
+        y = torch.from_numpy(np.array(tr.rows("coeffs", idx)[:, :cfg.n_modes], np.float32)).to(device)
+        rms = torch.from_numpy(np.array(tr.rows("rms_nm", idx), np.float32)).to(device)
+        base = table.apply(lin(adu)) if table is not None else None
+        return inputs(adu), y, rms, base
 
     def snapshot():
         return {"model_args": dataclasses.asdict(mcfg), "config": dataclasses.asdict(cfg),
-                "preprocess": pre.state_dict(), "provenance": provenance,
+                "preprocess": pre.state_dict(), "provenance": provenance, "linear_base": linear_base,
                 "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}}
 
     def save_ckpt():
@@ -322,12 +491,13 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
                     save_ckpt()
                     return st
                 b = batches[st["step_in_epoch"]]
-                x, y, rms = data.load_batch(tr, b[rank::world], pre, cfg.n_modes, x_train)
-                x, y, rms = (torch.from_numpy(a).to(device) for a in (x, y, rms))
+                x, y, rms, base = batch(b)
                 if cfg.channels_last:
                     x = x.contiguous(memory_format=torch.channels_last)
                 with amp:
                     pred = net(x)                                           # (b, n_modes)
+                if base is not None:
+                    pred = pred.float() + base                      # the reconstructor: base + network
                 # Sum over this rank's share / global batch * world: DDP's gradient mean over the ranks
                 # then equals the single-process gradient of the global batch mean.
                 loss = frame_loss(pred, y, rms, cfg).sum() * (world / len(b))
@@ -351,14 +521,15 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
             if bar is not None:
                 bar.close()
             # Epoch end: validation, early stopping, checkpoints.
-            val_mse, val_rss = validate(model, x_val, y_val, cfg, device, amp)
+            val_mse, val_rss = validate(model, x_val, y_val, cfg, device, amp, base_val)
             row = {"epoch": st["epoch"], "steps": st["global_step"],
                    "train_loss": st["epoch_loss_sum"] / max(len(batches), 1),
                    "val_mse": val_mse, "val_rss_nm": val_rss, "lr": st["lr"], "seconds": time.time() - t_epoch}
             st["curves"].append(row)
             if main:
                 print(f"epoch {row['epoch']}: loss {row['train_loss']:.4g}, val mse {val_mse:.4g} nm^2, "
-                      f"val rss {val_rss:.3f} nm ({row['seconds']:.0f} s)", file=sys.stderr)
+                      f"val rss {val_rss:.3f} nm ({row['seconds']:.0f} s{time_left(row, st, cfg, t_start)})",
+                      file=sys.stderr)
             st["epoch"] += 1
             st["step_in_epoch"], st["epoch_loss_sum"] = 0, 0.0
             if val_mse < st["best_val_mse"]:
@@ -399,11 +570,19 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
             torch.distributed.destroy_process_group()
 
 
+def time_left(row, st, cfg, t_start):
+    """", at most ~N min left" from this epoch's time and the epoch bound (and the time limit)."""
+    left = row["seconds"] * (cfg.max_epochs - row["epoch"] - 1)
+    if cfg.time_limit_min:
+        left = min(left, max(60 * cfg.time_limit_min - (time.time() - t_start), 0.0))
+    return f", at most ~{left / 60:.1f} min left"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m trainer.train", description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default="demo", help="demo, paper, or a JSON file of TrainConfig fields")
-    ap.add_argument("--train", required=True)
-    ap.add_argument("--val", required=True)
+    ap.add_argument("--config", default="demo", help=f"{', '.join(PRESETS)}, or a JSON file of TrainConfig fields")
+    ap.add_argument("--train", required=True, nargs="+", help="dataset directories, read as one set")
+    ap.add_argument("--val", required=True, nargs="+")
     ap.add_argument("--calib", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--no-progress", action="store_true")
