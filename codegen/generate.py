@@ -16,6 +16,7 @@ import numpy as np
 from . import GENERATOR_VERSION
 from . import layout as L
 from .emit import array_body, c_name, c_string, check_prefix, float_literal
+from .fingerprint import mismatch as fingerprint_mismatch
 from .linear_base import load_linear_base, plan_hybrid, plan_slopes_gc
 from .manifest import InputError, load_calibration, load_model
 
@@ -191,6 +192,12 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
         raise InputError(f"--saturation-adu must be in 1..65536, not {saturation_adu}")
     model = load_model(model_dir)
     calib = load_calibration(calib_dir, (model["frame_h"], model["frame_w"])) if calib_dir else None
+    if calib is not None and model["calibration_fingerprint"] is not None:
+        why = fingerprint_mismatch(model["calibration_fingerprint"], calib_dir)
+        if why:
+            raise InputError(f"{calib_dir} is not the calibration {model_dir} was trained on: {why}; "
+                             f"give its CALIB, or recompute it with `make calibrate` from this tree "
+                             f"(the same KL basis on every machine)")
     arr = Arrays(prefix)
     programs = {"cnn": _plan_cnn(model, arr, storage)}
     if calib is not None:

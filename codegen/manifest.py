@@ -177,7 +177,8 @@ def load_model(d):
         raise InputError(f"{w}: the last layer gives {shape[1:]} but n_modes is {n_modes}")
     return {"name": str(m.get("name", "model")), "layout": layout, "frame_h": fh, "frame_w": fw,
             "input": (c, h, wd), "scale": float(scale), "reference_frame": i0, "layers": layers,
-            "n_modes": n_modes, "sha256": model_hash(d), "dir": d}
+            "n_modes": n_modes, "sha256": model_hash(d), "dir": d,
+            "calibration_fingerprint": m.get("calibration_fingerprint")}
 
 
 def load_calibration(d, frame_shape=None):

@@ -74,6 +74,18 @@ def write_calibration(out, detector_px=36, pupil_det_px=12, offset=9, n_modes=20
     np.save(os.path.join(out, "valid_pixels.npy"), valid)
     np.save(os.path.join(out, "pupil_footprint.npy"), foot)
     np.save(os.path.join(out, "interaction_frame.npy"), d.astype(np.float32))
+    # The files that identify a basis (codegen/fingerprint.py): a pupil, orthonormal piston-free
+    # "modes" on it and a slopes reconstructor; random, as the responses above.
+    P = 16
+    r = np.hypot(*np.meshgrid(np.arange(P) + 0.5 - P / 2, np.arange(P) + 0.5 - P / 2)) / (P / 2)
+    pupil = (r <= 1) & (r >= 0.125)
+    q, _ = np.linalg.qr(np.c_[np.ones(pupil.sum()), rng.normal(size=(pupil.sum(), n_modes))])
+    modes = np.zeros((n_modes, P, P), np.float32)
+    modes[:, pupil] = (q[:, 1:] * np.sqrt(pupil.sum())).T
+    np.save(os.path.join(out, "pupil.npy"), pupil.astype(np.uint8))
+    np.save(os.path.join(out, "kl_modes.npy"), modes)
+    np.save(os.path.join(out, "reconstructor_slopes.npy"),
+            rng.normal(size=(n_modes, 2 * valid.shape[1])).astype(np.float32))
     return out
 
 
