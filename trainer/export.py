@@ -92,6 +92,7 @@ def export_model(ckpt_path, out_dir, name=None, onnx=True):
             "best_epoch": ck.get("epoch"), "val_rss_nm": ck.get("val_rss_nm"),
         },
     }
+    manifest = with_linear_base(manifest, ck, tensors, cfg.n_modes)
     # Write beside, then swap in: never a half-written model directory.
     out_dir = os.path.abspath(out_dir)
     tmp = out_dir + ".tmp"
@@ -110,6 +111,29 @@ def export_model(ckpt_path, out_dir, name=None, onnx=True):
         shutil.rmtree(out_dir, ignore_errors=True)
         os.replace(tmp, out_dir)
     return manifest
+
+
+def with_linear_base(manifest, ck, tensors, n_modes):
+    """A network trained on the residual of the gain-scheduled slopes estimate (train.py
+    target=residual) carries its base: "linear_base" (the gain table linear_gains.npy, float32
+    [B, n_modes], and the B-1 RSS bin edges) and "cnn_output": "residual", right after "n_modes"."""
+    lb = ck.get("linear_base")
+    if ck["config"].get("target", "modes") != "residual" or not lb:
+        return manifest
+    sched = lb["scheduled"]
+    g = np.asarray(sched["gains"], np.float32)
+    if g.shape != (len(sched["edges"]) + 1, n_modes) or lb["n_modes"] != n_modes:
+        raise ValueError(f"the checkpoint's gain table {g.shape} does not fit {n_modes} modes")
+    tensors["linear_gains.npy"] = g
+    out = {}
+    for k, v in manifest.items():
+        out[k] = v
+        if k == "n_modes":
+            out["linear_base"] = {"reconstructor": "slopes", "n_modes": n_modes,
+                                  "rss_edges_nm": [float(e) for e in sched["edges"]],
+                                  "gains": "linear_gains.npy"}
+            out["cnn_output"] = "residual"
+    return out
 
 
 def _same_files(a, b):
@@ -204,9 +228,30 @@ def write_onnx(model_dir, path):
         f.write(m.SerializeToString())
 
 
-def numpy_forward(model_dir, frames):
+def numpy_linear_base(model_dir, calib_dir, frames):
+    """The gain-scheduled slopes estimate (N, n_modes) float64 of raw frames (N, H, W) from an exported
+    model's linear_base (None when it has none): docs/optics.md slopes, rows 0..n-1 of the
+    calibration's reconstructor_slopes.npy, bin b = number of edges <= the estimate's RSS."""
+    manifest, arrays = load_exported(model_dir)
+    lb = manifest.get("linear_base")
+    if lb is None:
+        return None
+    load = lambda n: np.load(os.path.join(calib_dir, n))  # noqa: E731
+    valid, ref = load("valid_pixels.npy").astype(np.int64), load("reference_slopes.npy")
+    r = load("reconstructor_slopes.npy")[:lb["n_modes"]].astype(np.float64)
+    f = np.asarray(frames, np.float64).reshape(len(frames), -1)
+    i1, i2, i3, i4 = (f[:, valid[k]] for k in range(4))
+    n = (i1 + i2 + i3 + i4).mean(1, keepdims=True)
+    s = np.concatenate([(i1 - i2 + i4 - i3) / n, (i1 - i4 + i2 - i3) / n], 1) - ref
+    chat = s @ r.T
+    b = (np.sqrt((chat ** 2).sum(1))[:, None] >= np.asarray(lb["rss_edges_nm"])[None, :]).sum(1)
+    return chat * arrays[lb["gains"]].astype(np.float64)[b]
+
+
+def numpy_forward(model_dir, frames, calib_dir=None):
     """Raw frames (N, H, W) -> modes (N, n_modes), float64, straight from the manifest: the reference
-    for the PyTorch, ONNX and C paths (no torch here)."""
+    for the PyTorch, ONNX and C paths (no torch here). A residual network's output is added to its
+    linear base when calib_dir is given (else the network's own output)."""
     manifest, arrays = load_exported(model_dir)
     scale = manifest["preprocess"]["scale"]
     i0 = arrays[manifest["preprocess"]["reference_frame"]].astype(np.float64)
@@ -239,6 +284,8 @@ def numpy_forward(model_dir, frames):
             x = x @ arrays[layer["weight"]].astype(np.float64).T
             if layer["bias"]:
                 x = x + arrays[layer["bias"]].astype(np.float64)
+    if calib_dir is not None and manifest.get("cnn_output") == "residual":
+        x = x + numpy_linear_base(model_dir, calib_dir, frames)
     return x
 
 
