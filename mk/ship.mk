@@ -33,3 +33,33 @@ ship-data: calibrate
 	  $(SIM) dataset --calib $(CALIB) --out $(SHIP)/test/test_m8_p$$p --frames $(SHIP_FTEST_FRAMES) \
 	    --magnitude 8 --fvalue $$p --seed $$((500 + i)) --save-noiseless --threads $(SIM_THREADS); \
 	done
+
+# Training, export and evaluation of the shipped reconstructor (the `ship` preset of trainer/train.py:
+# quadrant CNN on the residual of the gain-scheduled slopes estimate, fresh detector noise every
+# epoch at magnitudes 7.5-10.5). Resumable like the data: rerun to continue.
+SHIP_NAME ?= hybrid_quadrant
+SHIP_TRAIN_ARGS ?=
+SHIP_TRAIN = $(foreach c,$(shell seq 0 $$(($(SHIP_CHUNKS) - 1))),$(foreach p,$(SHIP_FVALUES),$(SHIP)/data/train_m8_p$(p)_c$(c)))
+SHIP_VAL = $(foreach p,$(SHIP_FVALUES),$(SHIP)/data/val_m8_p$(p))
+SHIP_TESTS = $(foreach t,m8_p2.0 m9_p2.0 m10_p2.0 m8_p1.8 m8_p2.2,$(SHIP)/test/test_$(t))
+
+.PHONY: ship-train ship-export ship-evaluate ship-release
+ship-train: ship-data | $(VENV_STAMP)
+	$(PY) -m trainer.train --config ship --train $(SHIP_TRAIN) --val $(SHIP_VAL) --calib $(CALIB) \
+	  --out $(SHIP)/run $(SHIP_TRAIN_ARGS)
+
+ship-export: ship-train
+	$(PY) -m trainer.export --ckpt $(SHIP)/run/best.pt --out $(SHIP)/model --name $(SHIP_NAME) --calib $(CALIB)
+
+# Through the C library built from the exported model (hybrid, slopes_gc and slopes paths).
+ship-evaluate: ship-export
+	$(MAKE) --no-print-directory generate all MODEL=$(SHIP)/model CALIB=$(CALIB)
+	$(MAKE) --no-print-directory evaluate EVAL_MODEL=$(SHIP)/model EVAL_RUN=$(SHIP)/run \
+	  EVAL_TESTS="$(SHIP_TESTS)" REPORT=$(SHIP)/report
+	@echo "ship: report in $(SHIP)/report/report.md"
+
+# Copies the exported model into the repository as the released one (no ONNX: the manifest and
+# .npy files are the model; the card, models/$(SHIP_NAME)/README.md, is written from the report).
+ship-release: ship-export
+	@mkdir -p models/$(SHIP_NAME)
+	cp $(SHIP)/model/manifest.json $(SHIP)/model/*.npy models/$(SHIP_NAME)/
