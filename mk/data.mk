@@ -8,6 +8,11 @@ CALIB ?= $(BUILD)/calib/default
 calibrate: $(SIM)
 	$(SIM) calibrate --out $(CALIB) --threads $(SIM_THREADS)
 
+# For rules that need a calibration to exist (the released model's library): made once (~3 min on 2
+# cores); `make calibrate` is what refreshes it after the simulator changed.
+$(CALIB)/metadata.json: | $(SIM)
+	$(SIM) calibrate --out $(CALIB) --threads $(SIM_THREADS)
+
 # $(call sim_dataset,OUT,FRAMES,MAGNITUDE,FVALUE,SEED): one dataset directory.
 define sim_dataset
 	$(SIM) dataset --calib $(CALIB) --out $(1) --frames $(2) --magnitude $(3) --fvalue $(4) \

@@ -1,8 +1,9 @@
 """Exports a trained checkpoint to the model format (docs/model-format.md, version 1) and to ONNX.
 
-    python -m trainer.export --ckpt RUN/best.pt --out MODEL_DIR [--name NAME] [--no-onnx]
+    python -m trainer.export --ckpt RUN/best.pt --out MODEL_DIR [--name NAME] [--no-onnx] [--calib DIR]
 
-MODEL_DIR gets manifest.json, the tensors as .npy (BatchNorm folded into the convs), and model.onnx
+MODEL_DIR gets manifest.json (with the fingerprint of the calibration it was trained on,
+codegen/fingerprint.py), the tensors as .npy (BatchNorm folded into the convs), and model.onnx
 (the same network from the same arrays; input x float32 [batch, C, H, W] = the preprocessed frame,
 output modes [batch, n_modes]). Deterministic: the same checkpoint gives byte-identical files (no
 timestamps; provenance comes from the checkpoint, not from the time of export).
@@ -19,6 +20,8 @@ import sys
 
 import numpy as np
 import torch
+
+from codegen.fingerprint import fingerprint
 
 from .model import ModelConfig, PWFSNet
 from .train import RUN_CONTROL
@@ -45,9 +48,10 @@ def load_checkpoint(path):
     return ck, model.eval()
 
 
-def export_model(ckpt_path, out_dir, name=None, onnx=True):
+def export_model(ckpt_path, out_dir, name=None, onnx=True, calib_dir=None):
     ck, model = load_checkpoint(ckpt_path)
     cfg = model.cfg
+    calib_fp = calibration_fingerprint(ck, calib_dir, cfg.n_modes)
     if ck["preprocess"]["scaling"] != "fixed":
         raise ValueError(f"{ckpt_path}: {ck['preprocess']['scaling']}-wise scaling cannot be exported; "
                          f"model format v1 carries only the fixed scale (train with scaling=fixed)")
@@ -79,6 +83,7 @@ def export_model(ckpt_path, out_dir, name=None, onnx=True):
         "preprocess": {"scale": float(ck["preprocess"]["scale"]), "reference_frame": "reference_frame.npy"},
         "layers": layers,
         "n_modes": cfg.n_modes,
+        "calibration_fingerprint": calib_fp,
         "provenance": {
             "dataset_metadata_sha256": pv["train"]["metadata_sha256"],
             "validation_metadata_sha256": pv["val"]["metadata_sha256"],
@@ -111,6 +116,21 @@ def export_model(ckpt_path, out_dir, name=None, onnx=True):
         shutil.rmtree(out_dir, ignore_errors=True)
         os.replace(tmp, out_dir)
     return manifest
+
+
+def calibration_fingerprint(ck, calib_dir, n_modes):
+    """The fingerprint (codegen/fingerprint.py) of the calibration the checkpoint was trained on:
+    calib_dir, or the directory the training run recorded; refused when its metadata.json is not
+    the one training saw."""
+    rec = ck["provenance"]["calibration"]
+    d = calib_dir or rec.get("dir")
+    meta = os.path.join(d or "", "metadata.json")
+    if not d or not os.path.isfile(meta):
+        raise ValueError(f"the calibration the model was trained on ({d}) is not there; give it with --calib")
+    with open(meta, "rb") as f:
+        if hashlib.sha256(f.read()).hexdigest() != rec["sha256"]:
+            raise ValueError(f"{d} is not the calibration the model was trained on (its metadata.json differs)")
+    return fingerprint(d, n_modes)
 
 
 def with_linear_base(manifest, ck, tensors, n_modes):
@@ -295,9 +315,11 @@ def main(argv=None):
     ap.add_argument("--out", required=True)
     ap.add_argument("--name", default=None)
     ap.add_argument("--no-onnx", action="store_true")
+    ap.add_argument("--calib", default=None,
+                    help="the calibration the model was trained on (default: the directory the run recorded)")
     a = ap.parse_args(argv)
     try:
-        m = export_model(a.ckpt, a.out, a.name, onnx=not a.no_onnx)
+        m = export_model(a.ckpt, a.out, a.name, onnx=not a.no_onnx, calib_dir=a.calib)
     except (ValueError, FileNotFoundError) as e:
         print(f"export: {e}", file=sys.stderr)
         return 2
