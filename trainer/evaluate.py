@@ -14,7 +14,13 @@ datasets is searched for them):
               without --run, a torch network built from MODEL_DIR's tensors;
   cnn_c       `pwfs-reconstruct --path cnn` (the C library users ship; checked to be built from
               MODEL_DIR and CALIB by its generated header and the build hash linked into it);
+              `--path hybrid` (base + network) for a network trained on the residual of its base;
   linear      the simulator's slopes reconstructor (linear_slopes.npy): the paper's baseline;
+  gain_mode   the slopes reconstructor (gains.py, torch, from the test frames) times per-mode gains;
+  gain_sched  the same with gains scheduled in RSS bins of the estimate: the model's own linear_base
+              when it has one (a residual network), else both tables fitted on the run's training
+              sets' linear_slopes.npy (gains.py: least squares of the truth on the estimate);
+  sched_c     `--path slopes_gc`: the scheduled base in the C library (models with a linear_base);
   slopes_c    `--path slopes`: the same reconstructor in the C library (a consistency number);
   frame       `--path frame`: the full-frame linear reconstructor (NumPy float64 without the C library);
   ridge       trainer/ridge.py, fitted on the run's training set (its validation set picks lambda);
@@ -181,8 +187,10 @@ class CNN:
     """A network evaluated in PyTorch, float32, eval mode (no autocast, whatever it was trained with)."""
 
     def __init__(self, label, module, pre, n_modes, params, ident, train_cond=None, config=None,
-                 run_dir=None, log=None):
+                 run_dir=None, log=None, base=None):
         self.label, self.module, self.pre, self.n_modes = label, module, pre, n_modes
+        self.base = base          # gains.GainTable a residual network's output is added to, or None
+        self.lin = None           # gains.SlopesLinear of the calibration (attach_base)
         self.params, self.ident = params, ident          # ident: sha256 of best.pt or the model hash
         self.train_cond = train_cond or {}               # magnitude, fvalue of its training set
         self.config = config or {}
@@ -192,14 +200,22 @@ class CNN:
     def sample_weights(self):
         return bool(self.config.get("sample_weights", True))
 
+    def attach_base(self, calib_dir):
+        if self.base is not None:
+            from .gains import SlopesLinear
+            self.lin = SlopesLinear(calib_dir, self.n_modes)
+
     def predict(self, frames, device, batch=64):
         import torch
         out = np.empty((len(frames), self.n_modes), np.float64)
         self.module.to(device).eval()
         with torch.no_grad():
             for i in range(0, len(frames), batch):
-                x = torch.from_numpy(self.pre(np.asarray(frames[i:i + batch]))).to(device)
+                f = np.asarray(frames[i:i + batch])
+                x = torch.from_numpy(self.pre(f)).to(device)
                 out[i:i + batch] = self.module(x).double().cpu().numpy()
+                if self.base is not None:
+                    out[i:i + batch] += self.base.apply(self.lin(torch.from_numpy(f.astype(np.float32)))).double().numpy()
         return out
 
 
@@ -228,12 +244,56 @@ def load_run(run_dir, label=None):
     if os.path.isfile(os.path.join(run_dir, "log.json")):
         with open(os.path.join(run_dir, "log.json")) as f:
             log = json.load(f)
+    from .gains import GainTable
     ck, model = load_checkpoint(best)
     pre = data.Preprocess.from_state(ck["preprocess"])
     log.setdefault("provenance", ck.get("provenance", {}))
+    lb = ck.get("linear_base")
+    base = GainTable.from_state(lb["scheduled"]) if lb and ck["config"].get("target") == "residual" else None
     return CNN(label or os.path.basename(os.path.normpath(run_dir)), model, pre, model.cfg.n_modes,
                count_parameters(model), data.sha256_file(best), _run_train_condition(run_dir, log),
-               ck.get("config", {}), run_dir, log), ck
+               ck.get("config", {}), run_dir, log, base), ck
+
+
+def manifest_table(manifest, arrays):
+    """gains.GainTable of an exported model's linear_base, or None."""
+    from .gains import GainTable
+    lb = manifest.get("linear_base")
+    if not lb:
+        return None
+    return GainTable(np.asarray(lb["rss_edges_nm"], np.float64), np.asarray(arrays[lb["gains"]], np.float32))
+
+
+def train_dirs(pv_train):
+    """The training set directories a run's provenance names (one set, or the "sets" of several)."""
+    pv_train = pv_train or {}
+    if pv_train.get("sets"):
+        return [s.get("dir") for s in pv_train["sets"]]
+    return [pv_train["dir"]] if pv_train.get("dir") else []
+
+
+def gain_baselines(main, ck, manifest, arrays, calib, n_modes, train_override=None):
+    """(per-mode GainTable, scheduled GainTable, note): from the model's linear_base when it has one
+    (the per-mode table from its checkpoint's, when the run is given), else fitted on the training
+    sets' linear_slopes.npy (the simulator's estimates of their noisy frames) and coeffs.npy."""
+    from . import data, gains
+    sched = manifest_table(manifest, arrays)
+    lb = (ck or {}).get("linear_base")
+    if sched is not None and lb:
+        return gains.GainTable.from_state(lb["per_mode"]), sched, "the model's linear_base (fitted before training)"
+    dirs = [train_override] if train_override else train_dirs((main.log.get("provenance") or {}).get("train"))
+    dirs = [d for d in dirs if d and os.path.isfile(os.path.join(d, "linear_slopes.npy"))]
+    if not dirs:
+        return None, sched, "no gain baselines: the training sets (with linear_slopes.npy) are not there (give --train)"
+    try:
+        sets = [data.open_dataset(d, calib) for d in dirs]
+    except data.CalibrationMismatch as e:
+        raise InputError(str(e)) from None
+    chat = np.concatenate([np.asarray(d.linear_slopes[:, :n_modes], np.float32) for d in sets])
+    truth = np.concatenate([np.asarray(d.coeffs[:, :n_modes], np.float32) for d in sets])
+    bins = int((main.config or {}).get("gain_bins", 5))
+    note = f"fitted on the {len(chat)} frames of the training set(s) {', '.join(dirs)}"
+    return gains.fit_gains(chat, truth, 1), sched or gains.fit_gains(chat, truth, bins), note
 
 
 def load_manifest_cnn(model_dir, label=None):
@@ -282,6 +342,7 @@ def load_manifest_cnn(model_dir, label=None):
             return x
 
     net = Net()
+    base = manifest_table(manifest, arrays) if manifest.get("cnn_output") == "residual" else None
     ref = arrays[manifest["preprocess"]["reference_frame"]]
     pre = data.Preprocess(ref, inp["layout"], "fixed", manifest["preprocess"]["scale"])
     n_params = int(sum(a.size for k, a in arrays.items() if k not in (manifest["preprocess"]["reference_frame"],)
@@ -290,7 +351,7 @@ def load_manifest_cnn(model_dir, label=None):
                n_params, model_hash(model_dir),
                {"magnitude": None, "fvalue": None, "dir": None, "metadata_sha256":
                 (manifest.get("provenance") or {}).get("dataset_metadata_sha256")},
-               (manifest.get("provenance") or {}).get("train_config") or {})
+               (manifest.get("provenance") or {}).get("train_config") or {}, base=base)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -391,7 +452,9 @@ class Cache:
 
 LABELS = {"cnn": "CNN", "cnn_torch": "CNN (PyTorch)", "cnn_c": "CNN (C library)",
           "linear": "linear, slopes (simulator)", "slopes_c": "linear, slopes (C library)",
-          "frame": "linear, full frame", "ridge": "ridge, reduced intensities"}
+          "frame": "linear, full frame", "ridge": "ridge, reduced intensities",
+          "gain_mode": "linear + per-mode gains", "gain_sched": "linear + scheduled gains",
+          "sched_c": "linear + scheduled gains (C library)"}
 
 
 class TestResult:
@@ -459,6 +522,7 @@ def evaluate_all(args):
     # The main CNN: the run's checkpoint, which must be the exported model.
     tmp_root = args.tmp_root
     work = tempfile.mkdtemp(prefix="work-", dir=tmp_root)
+    ck = None
     if args.run:
         main_cnn, ck = load_run(args.run, "CNN")
         export_model(os.path.join(args.run, "best.pt"), os.path.join(work, "model"), onnx=False)
@@ -478,6 +542,16 @@ def evaluate_all(args):
             raise InputError(f"--compare {spec}: expected LABEL=RUN_DIR")
         c, _ = load_run(rd, label)
         compares.append(c)
+    from .export import load_exported
+    residual = manifest.get("cnn_output") == "residual"
+    for c in [main_cnn] + compares:
+        c.attach_base(args.calib)
+    g_mode, g_sched, gain_note = gain_baselines(main_cnn, ck, manifest, load_exported(args.model)[1], calib,
+                                                n_modes, args.train)
+    lin = None
+    if g_sched is not None:
+        from .gains import SlopesLinear
+        lin = SlopesLinear(args.calib, n_modes)
 
     # The C library.
     cinfo = None
@@ -559,12 +633,23 @@ def evaluate_all(args):
         for c in compares:
             est["cnn:" + c.label] = cache.get({**key, "cnn": c.ident, "v": 1},
                                               lambda c=c: masked(lambda f: c.predict(f, device)))
+        if lin is not None:
+            def lin_est(f):
+                return np.concatenate([lin(torch.from_numpy(np.asarray(f[i:i + 256], np.float32))).numpy()
+                                       for i in range(0, len(f), 256)])
+            chat = masked(lin_est)
+            est["gain_sched"] = g_sched.apply(chat.astype(np.float32)).astype(np.float64)
+            if g_mode is not None:
+                est["gain_mode"] = g_mode.apply(chat.astype(np.float32)).astype(np.float64)
         if cinfo is not None:
             fpath = os.path.join(t.dir, "frames.npy" if t.ds.frames_kind == "noisy" else "frames_noiseless.npy")
             if t.n < len(t.ds):
                 fpath = os.path.join(work, "frames.npy")
                 np.save(fpath, np.ascontiguousarray(frames))
-            for path, k in (("cnn", "cnn_c"), ("slopes", "slopes_c"), ("frame", "frame")):
+            paths = [("hybrid" if residual else "cnn", "cnn_c"), ("slopes", "slopes_c"), ("frame", "frame")]
+            if manifest.get("linear_base"):
+                paths.append(("slopes_gc", "sched_c"))
+            for path, k in paths:
                 def make(path=path):
                     m, st = run_c(args.cli, fpath, path, args.c_threads, work)
                     m[st != 0] = np.nan                 # refused frames (saturated, no flux)
@@ -599,6 +684,7 @@ def evaluate_all(args):
     return {"tests": tests, "main": main_cnn, "compares": compares, "cinfo": cinfo, "ridge": rg,
             "ridge_note": ridge_note, "n_modes": n_modes, "manifest": manifest, "model_hash": mhash,
             "calib": calib, "cnn_source": cnn_source, "tmp_root": tmp_root, "seconds": time.time() - t0,
+            "gain_note": gain_note, "residual": residual,
             "device": str(device)}
 
 
@@ -732,14 +818,18 @@ def summarize(R):
     n = window_stats(ht.x, ht.x, lo, hi)["n"]
     head["n"] = n
     for key, name in (("linear", "linear_nm"), ("cnn", "cnn_nm"), ("ridge", "ridge_nm"), ("frame", "frame_nm"),
-                      ("cnn_torch", "cnn_torch_nm"), ("cnn_c", "cnn_c_nm"), ("slopes_c", "slopes_c_nm")):
+                      ("cnn_torch", "cnn_torch_nm"), ("cnn_c", "cnn_c_nm"), ("slopes_c", "slopes_c_nm"),
+                      ("gain_mode", "gain_mode_nm"), ("gain_sched", "gain_sched_nm"), ("sched_c", "sched_c_nm")):
         head[name] = _stats(ht.x, ht.res[key], lo, hi)[0] if key in ht.res else {"mean": None, "std": None}
     head["few_frames"] = n < FEW_FRAMES
     if head["linear_nm"]["mean"] and head["cnn_nm"]["mean"] is not None:
         head["reduction"] = 1 - head["cnn_nm"]["mean"] / head["linear_nm"]["mean"]
+    for k in ("gain_mode", "gain_sched"):
+        if head[k + "_nm"]["mean"] and head["cnn_nm"]["mean"] is not None:
+            head[f"ratio_cnn_over_{k}"] = head["cnn_nm"]["mean"] / head[k + "_nm"]["mean"]
 
     cross = {"8": None, "9": None, "10": None}
-    cross_frame, cross_ridge = {}, {}
+    cross_frame, cross_ridge, cross_gain = {}, {}, {}
     for mag, t in tests_by_magnitude(R).items():
         k = _mag_key(mag) or t.name
         if t.n < WINDOW or "linear" not in t.res:
@@ -750,6 +840,8 @@ def summarize(R):
             cross_frame[k] = crossover(t.x, t.res["frame"], t.res["cnn"], WINDOW)
         if "ridge" in t.res:
             cross_ridge[k] = crossover(t.x, t.res["ridge"], t.res["cnn"], WINDOW)
+        if "gain_sched" in t.res:
+            cross_gain[k] = crossover(t.x, t.res["gain_sched"], t.res["cnn"], WINDOW)
 
     c_rss = c_coef = c_curve = None
     s_coef = s_rss = None
@@ -783,6 +875,15 @@ def summarize(R):
              "mean_residual_nm": {k: _num(v.mean()) for k, v in t.res.items()},
              "window_150_nm": {k: _stats(t.x, v, lo, hi)[0] for k, v in t.res.items()},
              "window_150_n": window_stats(t.x, t.x, lo, hi)["n"]}
+        # Ratios of mean residuals, CNN over each gain baseline: over all frames and per 25 nm bin of x.
+        for k in ("gain_mode", "gain_sched"):
+            if k in t.res:
+                bins = {}
+                for b0 in np.arange(0, float(np.ceil(max(t.x.max(), 1) / 25) * 25), 25.0):
+                    sel = (t.x >= b0) & (t.x < b0 + 25)
+                    if sel.sum():
+                        bins[f"{b0:.0f}-{b0 + 25:.0f}"] = _num(t.res["cnn"][sel].mean() / t.res[k][sel].mean())
+                d[f"ratio_cnn_over_{k}"] = {"all": _num(t.res["cnn"].mean() / t.res[k].mean()), "by_rms_bin": bins}
         if "linear" in t.est:
             eb_c, eb_l = error_by_mode(t.est["cnn"], t.truth, n_modes), error_by_mode(t.est["linear"], t.truth, n_modes)
             ratio = eb_c / np.maximum(eb_l, 1e-30)
@@ -831,6 +932,8 @@ def summarize(R):
         "crossover_nm": {k: _num(v) for k, v in cross.items()},
         "crossover_vs_frame_nm": {k: _num(v) for k, v in cross_frame.items()},
         "crossover_vs_ridge_nm": {k: _num(v) for k, v in cross_ridge.items()},
+        "crossover_vs_gain_sched_nm": {k: _num(v) for k, v in cross_gain.items()},
+        "gain_baselines": R.get("gain_note"),
         "c_vs_torch_max_nm": _num(c_rss),
         "c_vs_torch_max_coeff_nm": _num(c_coef),
         "c_vs_torch_max_curve_nm": _num(c_curve),
@@ -924,12 +1027,28 @@ def write_report(path, R, M, figs):
     w(f"| linear, full frame | {_ms(h['frame_nm'])} | (not in the paper) |")
     if h["slopes_c_nm"]["mean"] is not None:
         w(f"| linear, slopes (C library) | {_ms(h['slopes_c_nm'])} | |")
+    w(f"| linear + per-mode gains | {_ms(h['gain_mode_nm'])} | (not in the paper) |")
+    w(f"| linear + scheduled gains | {_ms(h['gain_sched_nm'])} | (not in the paper) |")
+    if h["sched_c_nm"]["mean"] is not None:
+        w(f"| linear + scheduled gains (C library) | {_ms(h['sched_c_nm'])} | |")
     red = h.get("reduction")
     if red is None:
         w("\nCNN vs linear: n/a (paper: 38 % less residual, \"about 40 %\").\n")
     else:
         w(f"\nCNN vs linear: the CNN's residual is {100 * abs(red):.0f} % {'below' if red >= 0 else 'ABOVE'} "
           f"the linear one's (paper: 38 % below, \"about 40 %\").\n")
+    rg = [(k, h.get(f"ratio_cnn_over_{k}")) for k in ("gain_mode", "gain_sched")]
+    if any(v is not None for _, v in rg):
+        w("CNN over the gain baselines at 150 nm: " + ", ".join(
+            f"{LABELS[k]} {_f(v, 3)}" for k, v in rg) + f" (below 1: the CNN is better). Gains: {M['gain_baselines']}.\n")
+        for t in R["tests"]:
+            r = M["tests"][t.name].get("ratio_cnn_over_gain_sched")
+            if r:
+                w(f"- `{t.name}`, CNN / scheduled gains, mean residual ratio: all frames {_f(r['all'], 3)}; by RMS "
+                  f"bin " + ", ".join(f"{b} {_f(v, 2)}" for b, v in r["by_rms_bin"].items()))
+        w("")
+    elif M.get("gain_baselines"):
+        w(f"- {M['gain_baselines']}.\n")
     s = M["strehl_h_band"]
     w("### H-band Marechal Strehl\n")
     if s:
@@ -948,18 +1067,20 @@ def write_report(path, R, M, figs):
     w("## Crossover: the RMS above which the CNN beats the linear reconstructor\n")
     w("The last crossing of the two moving averages, after which the CNN stays better (n/a: the CNN is "
       "not better at the top of the data).\n")
-    w("| magnitude | vs slopes (ours) | paper | vs full frame | vs ridge |\n| --- | --- | --- | --- | --- |")
+    w("| magnitude | vs slopes (ours) | paper | vs full frame | vs ridge | vs scheduled gains |\n"
+      "| --- | --- | --- | --- | --- | --- |")
     for k, v in M["crossover_nm"].items():
         have = any(_mag_key(t.magnitude) == k for t in R["tests"])
         if not have and v is None:
-            w(f"| {k} | (no test set) | {PAPER['crossover_nm'].get(k, '')} | | |")
+            w(f"| {k} | (no test set) | {PAPER['crossover_nm'].get(k, '')} | | | |")
             continue
         w(f"| {k} | {_f(v, 0) + ' nm' if v is not None else 'n/a'} | {PAPER['crossover_nm'].get(k, '')} nm | "
-          f"{_f(M['crossover_vs_frame_nm'].get(k), 0)} | {_f(M['crossover_vs_ridge_nm'].get(k), 0)} |")
+          f"{_f(M['crossover_vs_frame_nm'].get(k), 0)} | {_f(M['crossover_vs_ridge_nm'].get(k), 0)} | "
+          f"{_f(M['crossover_vs_gain_sched_nm'].get(k), 0)} |")
     w("")
 
     w("## Residual by RMS bin\n")
-    keys = [k for k in ("linear", "frame", "ridge", "cnn") if any(k in t.res for t in R["tests"])]
+    keys = [k for k in ("linear", "frame", "ridge", "gain_mode", "gain_sched", "cnn") if any(k in t.res for t in R["tests"])]
     cmp_keys = [k for k, _ in model_list(R)[1:]]
     for t in R["tests"]:
         ks = [k for k in keys + cmp_keys if k in t.res]
@@ -1129,7 +1250,9 @@ def main(argv=None):
           f"{_ms(h['linear_nm'])}, CNN {_ms(h['cnn_nm'])}, ridge {_ms(h['ridge_nm'])} nm "
           f"(paper 71 +/- 9 vs 44 +/- 11); crossover "
           f"{', '.join(f'm{k} {_f(v, 0)}' for k, v in M['crossover_nm'].items() if v is not None) or 'n/a'} nm "
-          f"(paper 75/85/120); c_vs_torch {_g(M['c_vs_torch_max_nm'])} nm", file=sys.stderr)
+          f"(paper 75/85/120); c_vs_torch {_g(M['c_vs_torch_max_nm'])} nm; CNN / scheduled gains at 150 nm "
+          f"{_f(h.get('ratio_cnn_over_gain_sched'), 3)}, / per-mode gains {_f(h.get('ratio_cnn_over_gain_mode'), 3)}",
+          file=sys.stderr)
     print(f"evaluate: report in {os.path.join(args.out, 'report.md')}")
     if M["c_vs_torch_ok"] is False:
         print(f"evaluate: C LIBRARY AND PYTORCH DISAGREE by {_g(M['c_vs_torch_max_nm'])} nm "

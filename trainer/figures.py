@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from . import evaluate as ev  # noqa: E402
 
 STYLE = {"linear": ("tab:blue", "-"), "frame": ("tab:green", "--"), "ridge": ("tab:purple", ":"),
-         "cnn": ("tab:red", "-")}
+         "gain_mode": ("tab:cyan", "-."), "gain_sched": ("tab:olive", "--"), "cnn": ("tab:red", "-")}
 CMP_COLORS = ["tab:orange", "tab:brown", "tab:olive", "tab:cyan", "tab:pink", "tab:gray"]
 DPI = 110
 
@@ -72,7 +72,7 @@ def fig_residual_vs_rms(R, M, out):
     models = ev.magnitude_models(R)
     fig, axes = _panels(len(by))
     for ax, (mag, t) in zip(axes, by.items()):
-        for key in ["linear", "frame", "ridge"] + [k for k, _ in models]:
+        for key in ["linear", "frame", "ridge", "gain_mode", "gain_sched"] + [k for k, _ in models]:
             if key in t.res:
                 c, ls = _style(R, key)
                 band(ax, t.x, t.res[key], _label(R, key), c, ls)
@@ -130,7 +130,7 @@ def fig_error_by_mode(R, M, out):
         return _skip(title, "no test set with the simulator's linear_slopes.npy")
     fig, axes = _panels(len(by))
     for ax, (mag, t) in zip(axes, by.items()):
-        _error_by_mode_panel(ax, R, t, ["linear", "frame", "ridge", "cnn"])
+        _error_by_mode_panel(ax, R, t, ["linear", "frame", "ridge", "gain_mode", "gain_sched", "cnn"])
         ax.set_title(f"magnitude {ev._mag_key(mag)}, f-value {t.fvalue} ({t.n} frames)")
     axes[0].legend(fontsize=7, loc="lower left")
     return {"file": _save(fig, out, "error_by_mode.png"), "title": title,

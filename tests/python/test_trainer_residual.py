@@ -13,7 +13,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-from trainer import data, export, gains, noise, train as T  # noqa: E402
+from trainer import data, evaluate as ev, export, gains, noise, train as T  # noqa: E402
 
 N_MODES = 30
 
@@ -68,10 +68,16 @@ def test_noise_is_a_function_of_the_seed(sets, calib):
     assert (torch.diff(tot[order]) < 0).all()
 
 
-def test_residual_run_checkpoint_export(sets, calib, tmp_path):
+@pytest.fixture(scope="module")
+def residual_run(sets, calib, tmp_path_factory):
+    run = tmp_path_factory.mktemp("residual_run") / "run"
+    st = T.train(cfg(), [sets / "tr18", sets / "tr22"], sets / "val", calib.path, str(run), progress=False)
+    return run, st
+
+
+def test_residual_run_checkpoint_export(sets, calib, tmp_path, residual_run):
     c = cfg()
-    run = tmp_path / "run"
-    st = T.train(c, [sets / "tr18", sets / "tr22"], sets / "val", calib.path, str(run), progress=False)
+    run, st = residual_run
     assert st["status"] == "done" and len(st["curves"]) == 2
     ck = torch.load(run / "best.pt", weights_only=False)
     lb = ck["linear_base"]
@@ -190,3 +196,47 @@ def test_ship_preset():
         {k: v for k, v in vars(cpu).items() if k not in ("target", "fresh_noise", "mag_min", "mag_max")}
     d = T.load_config("demo")
     assert d.target == "modes" and not d.fresh_noise
+
+
+def test_evaluate_gain_baselines(sets, calib, tmp_path, residual_run):
+    """evaluate.py's gain baselines: the residual model's own tables, its CNN as base + network; for a
+    plain model, tables fitted on its training set's linear_slopes.npy."""
+    run, _ = residual_run
+    model = tmp_path / "model"
+    export.export_model(str(run / "best.pt"), str(model), onnx=False)
+    ck = torch.load(run / "best.pt", weights_only=False)
+    va = data.open_dataset(sets / "val", data.open_calibration(calib.path), "noisy")
+    frames, y = np.asarray(va.frames[:]), np.asarray(va.coeffs[:, :N_MODES], np.float64)
+    lin = gains.SlopesLinear(calib.path, N_MODES)
+    chat = lin(torch.from_numpy(frames.astype(np.float32))).numpy()
+    res = lambda est: float(np.sqrt(((est - y) ** 2).sum(1)).mean())  # noqa: E731
+    want = {"gain_sched": res(gains.GainTable.from_state(ck["linear_base"]["scheduled"]).apply(chat)),
+            "gain_mode": res(gains.GainTable.from_state(ck["linear_base"]["per_mode"]).apply(chat)),
+            "cnn": res(export.numpy_forward(model, frames, calib_dir=calib.path))}
+    for extra in (["--run", str(run)], []):          # from the checkpoint, and from the manifest alone
+        out = tmp_path / f"report{len(extra)}"
+        assert ev.main(["--model", str(model), "--calib", str(calib.path), "--test", str(sets / "val"),
+                        "--out", str(out), "--no-cache", "--no-c", "--no-ridge", *extra]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        got = m["tests"]["val"]["mean_residual_nm"]
+        assert got["gain_sched"] == pytest.approx(want["gain_sched"], rel=1e-5)
+        assert got["cnn"] == pytest.approx(want["cnn"], rel=1e-4)
+        assert m["tests"]["val"]["ratio_cnn_over_gain_sched"]["all"] == pytest.approx(got["cnn"] / got["gain_sched"])
+        if extra:
+            assert got["gain_mode"] == pytest.approx(want["gain_mode"], rel=1e-5)
+            assert "linear_base" in m["gain_baselines"]
+        report = (out / "report.md").read_text()
+        assert "linear + scheduled gains" in report and "vs scheduled gains" in report
+    # A plain model trained on noisy frames: both tables fitted on its training set's estimates.
+    plain = tmp_path / "plain"
+    T.train(cfg(target="modes", fresh_noise=False, max_epochs=1), sets / "tr18", sets / "val", calib.path,
+            str(plain), progress=False)
+    export.export_model(str(plain / "best.pt"), str(tmp_path / "plain_model"), onnx=False)
+    out = tmp_path / "report_plain"
+    assert ev.main(["--model", str(tmp_path / "plain_model"), "--run", str(plain), "--calib", str(calib.path),
+                    "--test", str(sets / "val"), "--out", str(out), "--no-cache", "--no-c", "--no-ridge"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    tr = data.open_dataset(sets / "tr18", data.open_calibration(calib.path), "noisy")
+    t5 = gains.fit_gains(np.asarray(tr.linear_slopes[:, :N_MODES]), np.asarray(tr.coeffs[:, :N_MODES]), 3)
+    assert m["tests"]["val"]["mean_residual_nm"]["gain_sched"] == pytest.approx(res(t5.apply(chat)), rel=1e-5)
+    assert "fitted on the 96 frames" in m["gain_baselines"]
