@@ -7,6 +7,9 @@ codegen/fingerprint.py), the tensors as .npy (BatchNorm folded into the convs), 
 (the same network from the same arrays; input x float32 [batch, C, H, W] = the preprocessed frame,
 output modes [batch, n_modes]). Deterministic: the same checkpoint gives byte-identical files (no
 timestamps; provenance comes from the checkpoint, not from the time of export).
+A network trained on the residual of the gain-scheduled slopes estimate (train.py target=residual)
+also gets linear_gains.npy and the manifest's "linear_base" and "cnn_output": "residual"; its ONNX
+graph is the network alone (the residual).
 Also here: model_hash (the hash the code generator writes into generated C) and a plain NumPy
 forward of an exported model, the reference the tests and evaluate.py hold the other paths against.
 """
