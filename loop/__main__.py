@@ -1,5 +1,6 @@
 """pwfs-loop --out DIR [--config FILE] [--seeing ARCSEC] [--magnitude M] [--steps N]
-             [--reconstructors a,b,...] [--seed S] [--threads T]
+             [--reconstructors a,b,...|auto|all] [--seed S] [--threads T] [--gain G]
+             [--calib DIR] [--runtime-so F] [--sim-so F]
 
 Runs the closed loop (loop/README.md). Flags override the config file, which overrides
 loop/default.json. A bad configuration or input: one line on stderr, exit status 2, nothing written."""
@@ -26,9 +27,14 @@ def main(argv=None):
     ap.add_argument("--seeing", type=float, help="seeing at 500 nm, arcsec (sets r0 = 0.98 lambda / seeing)")
     ap.add_argument("--magnitude", type=float, help="guide star magnitude")
     ap.add_argument("--steps", type=int, help="loop steps (frames)")
-    ap.add_argument("--reconstructors", help="comma-separated: slopes, slopes_gc, hybrid, cnn, frame, or auto")
+    ap.add_argument("--reconstructors",
+                    help="comma-separated: slopes, slopes_gc, hybrid, cnn, frame; or auto, or all")
     ap.add_argument("--seed", type=int, help="seed of the atmosphere and the detector noise")
     ap.add_argument("--threads", type=int, help="reconstructor loops run in parallel on this many threads")
+    ap.add_argument("--gain", type=float, help="integrator gain (controller.gain)")
+    ap.add_argument("--calib", help="calibration directory (calib)")
+    ap.add_argument("--runtime-so", help="libpwfsrec.so of the model (runtime_so)")
+    ap.add_argument("--sim-so", help="libpwfsloop_sim.so (sim_so)")
     a = ap.parse_args(argv)
     from .config import ConfigError, load
     from .run import run
@@ -40,11 +46,15 @@ def main(argv=None):
     if a.steps is not None:
         over["steps"] = a.steps
     if a.reconstructors is not None:
-        over["reconstructors"] = a.reconstructors if a.reconstructors == "auto" else a.reconstructors.split(",")
+        over["reconstructors"] = a.reconstructors if a.reconstructors in ("auto", "all") else a.reconstructors.split(",")
     if a.seed is not None:
         over["seed"] = a.seed
     if a.threads is not None:
         over["threads"] = a.threads
+    for flag, key in ((a.gain, "controller.gain"), (a.calib, "calib"), (a.runtime_so, "runtime_so"),
+                      (a.sim_so, "sim_so")):
+        if flag is not None:
+            over[key] = flag
     try:
         cfg = load(a.config, over)
         s = run(cfg, a.out, log=lambda m: print(m, file=sys.stderr))

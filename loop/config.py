@@ -44,16 +44,22 @@ def _str(key, v):
     return v
 
 
+LINEAR = ("slopes", "slopes_gc", "frame")
+NEURAL = ("hybrid", "cnn")
+# "all": every one of these the model has (frame, the full-frame linear path, only when named)
+ALL = ("slopes", "slopes_gc", "hybrid", "cnn")
+
+
 def _recs(key, v):
-    if v == "auto":
+    if v in ("auto", "all"):
         return v
     if isinstance(v, str):
         v = [s.strip() for s in v.split(",")]
     if not isinstance(v, list) or not v or not all(isinstance(s, str) and s for s in v):
-        raise ConfigError(f"{key} must be \"auto\" or a non-empty list of reconstructor names, not {v!r}")
+        raise ConfigError(f"{key} must be \"auto\", \"all\" or a non-empty list of reconstructor names, not {v!r}")
     if len(set(v)) != len(v):
         raise ConfigError(f"{key} names a reconstructor twice: {v!r}")
-    known = ("slopes", "slopes_gc", "hybrid", "cnn", "frame")
+    known = LINEAR + NEURAL
     for s in v:
         if s not in known:
             raise ConfigError(f"{key}: unknown reconstructor {s!r} (known: {', '.join(known)})")
@@ -139,19 +145,28 @@ def _validate(cfg, schema, prefix=""):
             cfg[k] = check(key, cfg[k])
 
 
-def load(config_file=None, overrides: dict | None = None) -> dict:
-    """defaults <- config file <- overrides (dotted keys, e.g. {"wfs.magnitude": 9}) -> checked config."""
+def read_json_object(path, what="config file") -> dict:
+    try:
+        user = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {path} does not exist") from None
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{what} {path}: {e}") from None
+    if not isinstance(user, dict):
+        raise ConfigError(f"{what} {path} must hold a JSON object")
+    return user
+
+
+def load(config_file=None, overrides: dict | None = None, user: dict | None = None) -> dict:
+    """defaults <- config file <- `user` (a dict of the same form) <- overrides (dotted keys, e.g.
+    {"wfs.magnitude": 9}) -> checked config."""
     cfg = json.loads(DEFAULT_FILE.read_text())
     if config_file is not None:
-        try:
-            user = json.loads(Path(config_file).read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"config file {config_file} does not exist") from None
-        except (OSError, ValueError) as e:
-            raise ConfigError(f"config file {config_file}: {e}") from None
+        _merge(cfg, read_json_object(config_file), SCHEMA)
+    if user is not None:
         if not isinstance(user, dict):
-            raise ConfigError(f"config file {config_file} must hold a JSON object")
-        _merge(cfg, user, SCHEMA)
+            raise ConfigError("the loop configuration must be a JSON object")
+        _merge(cfg, copy.deepcopy(user), SCHEMA)
     for dotted, v in (overrides or {}).items():
         node, parts = cfg, dotted.split(".")
         for p in parts[:-1]:

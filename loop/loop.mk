@@ -32,22 +32,24 @@ $(PIC_OBJ_DIR)/runtime/%.o: runtime_c/%.c $(RT_HEADERS) $(wildcard runtime_c/ker
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) -fPIC -c $< -o $@
 
-# $(1) generated dir, $(2) prefix, $(3) object dir, $(4) output .so
+# $(1) generated dir, $(2) prefix, $(3) object dir, $(4) output .so, $(5) the stamp that codegen's
+# rule touches after writing $(1) (empty for a directory generated outside make). The objects depend
+# on the stamp, so a regenerated model (even one whose .c is unchanged and whose weights blob alone
+# was rewritten) is recompiled, and no file of $(1) needs a rule of its own.
 define LOOP_RT_SO_RULE
-$(3)/$(2).o: $(1)/$(2).c $(1)/$(2).h $(RT_HEADERS)
+$(3)/$(2).o: $(1)/$(2).c $(1)/$(2).h $(5) $(RT_HEADERS)
 	@mkdir -p $$(@D)
 	$(CC) $(RT_CFLAGS) -fPIC -I$(1) -c $$< -o $$@
-$(3)/$(2)_weights.o: $(1)/$(2)_weights.S $(1)/$(2)_weights.bin
+$(3)/$(2)_weights.o: $(1)/$(2)_weights.S $(if $(5),$(5),$(1)/$(2)_weights.bin)
 	@mkdir -p $$(@D)
 	$(CC) -fPIC -c -Wa,-I$(1) $$< -o $$@
-$(4): $(RT_PIC_OBJ) $(3)/$(2).o $(3)/$(2)_weights.o loop/build_info.py $(RT_HEADERS)
+$(4): $(RT_PIC_OBJ) $(3)/$(2).o $(3)/$(2)_weights.o $(5) loop/build_info.py $(RT_HEADERS)
 	@mkdir -p $$(@D)
 	$(CC) -shared -Wl,-z,noexecstack $(RT_PIC_OBJ) $(3)/$(2).o $(3)/$(2)_weights.o -o $$@.tmp $(RT_LIBS)
 	python3 loop/build_info.py --pwfsrec-h runtime_c/include/pwfsrec.h --model-h $(1)/$(2).h --prefix $(2) --out $$@.json
 	mv $$@.tmp $$@
 endef
-$(eval $(call LOOP_RT_SO_RULE,$(GEN_DIR),$(GEN_PREFIX),$(PIC_OBJ_DIR)/generated,$(LOOP_RT_SO)))
-$(LOOP_RT_SO): $(GEN_STAMP)
+$(eval $(call LOOP_RT_SO_RULE,$(GEN_DIR),$(GEN_PREFIX),$(PIC_OBJ_DIR)/generated,$(LOOP_RT_SO),$(GEN_STAMP)))
 ifneq ($(LOOP_SO),)
 $(eval $(call LOOP_RT_SO_RULE,$(LOOP_GEN_DIR),$(LOOP_GEN_PREFIX),$(dir $(LOOP_SO))obj,$(LOOP_SO)))
 loop-so: $(LOOP_SO)

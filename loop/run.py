@@ -15,7 +15,7 @@ import numpy as np
 
 from .atmosphere import Atmosphere, r0_to_seeing, seeing_to_r0
 from .closed_loop import ClosedLoop, Optics
-from .config import ConfigError
+from .config import ALL, ConfigError
 from .runtime import Runtime, calibration_sha256, load_info
 from .wfs import Wfs
 
@@ -47,7 +47,9 @@ def _check_inputs(cfg) -> dict:
 
 def _pick_reconstructors(cfg, rt: Runtime) -> list[str]:
     want = cfg["reconstructors"]
-    if want == "auto":
+    if want == "all":
+        want = [n for n in ALL if n in rt.paths]
+    elif want == "auto":
         want = ["slopes"] + (["slopes_gc"] if "slopes_gc" in rt.paths else []) + \
                (["hybrid"] if "hybrid" in rt.paths else ["cnn"] if "cnn" in rt.paths else [])
     for name in want:
