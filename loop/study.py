@@ -382,7 +382,8 @@ def results(study, recs, scans, mains, best, info, base_cfg, n_steps, n_scan_ste
                                                            [r for r in recs if r in NEURAL])})
     scan = {_fmt(s): {r: {_fmt(g): _rec_row(scans[(s, r, g)][1]["reconstructors"][r], g, scans[(s, r, g)][0].rel)
                           for g in study["gains"]} for r in recs} for s in study["seeing_arcsec"]}
-    return {"study": study, "reconstructors": list(recs), "linear": [r for r in recs if r in LINEAR],
+    kept = {k: v for k, v in study.items() if k not in ("jobs", "probe_steps")}   # no effect on the numbers
+    return {"study": kept, "reconstructors": list(recs), "linear": [r for r in recs if r in LINEAR],
             "neural": [r for r in recs if r in NEURAL], "model": info.get("model_name"),
             "build_hash": info.get("build_hash"), "calibration": base_cfg["calib"], "runtime_so": base_cfg["runtime_so"],
             "frame_rate_hz": base_cfg["frame_rate_hz"], "steps": n_steps,
@@ -514,7 +515,9 @@ def main(argv=None):
     log(f"{PROG}: model {info.get('model_name')} (build {str(bh)[:12]}), reconstructors {', '.join(recs)}; "
         f"{len(seeing)} seeing x {len(mags)} magnitudes, {len(gains)} gains; "
         f"{len(scans)} scan runs of {n_scan_steps} steps + {len(seeing) * len(mags) * len(recs)} runs of "
-        f"{n_steps} steps; {n_todo} to run")
+        f"{n_steps} steps; to run: {len(pending_scan)} of {len(scans)} scan runs, "
+        f"{'at most ' if mains is None else ''}{len(pending_main)} of {len(seeing) * len(mags) * len(recs)} runs"
+        f"{' (their gains come from the scan)' if mains is None else ''}")
     if n_todo and study["probe_steps"]:
         try:
             cost = _probe(base | {"atmosphere": {**base["atmosphere"], "seeing_arcsec": seeing[len(seeing) // 2]},
@@ -530,7 +533,7 @@ def main(argv=None):
             ", ".join(f"{r} {per[r]:.0f} ms" for r in recs) +
             f" (atmosphere {cost['atmosphere_ms']:.0f} ms of it), {cost['setup_s']:.1f} s per run to start")
         log(f"{PROG}: expected wall time {_hms(total / study['jobs'])} for {n_todo} runs on {study['jobs']} "
-            f"job(s) (loops that diverge stop early: less)")
+            f"job(s) (a loop that diverges stops early: less)")
     if a.dry_run:
         return 0
 
@@ -544,12 +547,14 @@ def main(argv=None):
         if not todo:
             return
         t0 = time.perf_counter()
+        i = [0]
 
         def report(run, wall):
             done[0] += 1
+            i[0] += 1
             s = run.summary(bh)
             r = s["reconstructors"][run.rec]
-            log(f"  [{done[0]}/{n_todo}] {what} seeing {_fmt(run.seeing)} mag {_fmt(run.magnitude)} {run.rec} "
+            log(f"  [{what} {i[0]}/{len(todo)}] seeing {_fmt(run.seeing)} mag {_fmt(run.magnitude)} {run.rec} "
                 f"gain {_fmt(run.gain)}: H Strehl {r['strehl_h_long']:.3f}, {r['residual_nm_mean']:.1f} nm"
                 f"{', DIVERGED' if r['diverged'] else ''} ({wall:.0f} s, {time.perf_counter() - t0:.0f} s in)")
             return s
