@@ -1,5 +1,5 @@
 """pwfs-loop --out DIR [--config FILE] [--seeing ARCSEC] [--magnitude M] [--steps N]
-             [--reconstructors a,b,...|auto|all] [--seed S] [--threads T] [--gain G]
+             [--reconstructors a,b,...|auto] [--seed S] [--threads T] [--gain G]
              [--calib DIR] [--runtime-so F] [--sim-so F]
 
 Runs the closed loop (loop/README.md). Flags override the config file, which overrides
@@ -28,7 +28,7 @@ def main(argv=None):
     ap.add_argument("--magnitude", type=float, help="guide star magnitude")
     ap.add_argument("--steps", type=int, help="loop steps (frames)")
     ap.add_argument("--reconstructors",
-                    help="comma-separated: slopes, slopes_gc, hybrid, cnn, frame; or auto, or all")
+                    help="comma-separated: slopes, slopes_gc, hybrid, cnn, frame; or auto")
     ap.add_argument("--seed", type=int, help="seed of the atmosphere and the detector noise")
     ap.add_argument("--threads", type=int, help="reconstructor loops run in parallel on this many threads")
     ap.add_argument("--gain", type=float, help="integrator gain (controller.gain)")
@@ -46,7 +46,7 @@ def main(argv=None):
     if a.steps is not None:
         over["steps"] = a.steps
     if a.reconstructors is not None:
-        over["reconstructors"] = a.reconstructors if a.reconstructors in ("auto", "all") else a.reconstructors.split(",")
+        over["reconstructors"] = a.reconstructors if a.reconstructors == "auto" else a.reconstructors.split(",")
     if a.seed is not None:
         over["seed"] = a.seed
     if a.threads is not None:

@@ -46,17 +46,15 @@ def _str(key, v):
 
 LINEAR = ("slopes", "slopes_gc", "frame")
 NEURAL = ("hybrid", "cnn")
-# "all": every one of these the model has (frame, the full-frame linear path, only when named)
-ALL = ("slopes", "slopes_gc", "hybrid", "cnn")
 
 
 def _recs(key, v):
-    if v in ("auto", "all"):
+    if v == "auto":
         return v
     if isinstance(v, str):
         v = [s.strip() for s in v.split(",")]
     if not isinstance(v, list) or not v or not all(isinstance(s, str) and s for s in v):
-        raise ConfigError(f"{key} must be \"auto\", \"all\" or a non-empty list of reconstructor names, not {v!r}")
+        raise ConfigError(f"{key} must be \"auto\" or a non-empty list of reconstructor names, not {v!r}")
     if len(set(v)) != len(v):
         raise ConfigError(f"{key} names a reconstructor twice: {v!r}")
     known = LINEAR + NEURAL

@@ -78,7 +78,7 @@ $(LOOP_BIN): loop/loop.mk $(VENV_STAMP)
 # The library is the one `make loop` builds from the generated model: give the model as for
 # `make generate` (MODEL=build/ship/model; generated against CALIB, build/calib/default). Every
 # STUDY_* left empty takes loop/study.json's value (the full grid: seeing 0.6-1.4", magnitudes
-# 8-10, every reconstructor of the model, gains 0.2-0.7, 1 s after a 0.2 s transient); comma
+# 8-10, the reconstructors of pwfs-loop's auto (slopes, slopes_gc, hybrid or cnn), gains 0.2-0.7, 1 s after a 0.2 s transient); comma
 # lists. STUDY_ARGS=--dry-run measures and prints the expected time only. Resumable: rerun after a stop.
 STUDY_OUT ?= $(BUILD)/loop-study
 STUDY_CONFIG ?=
@@ -107,7 +107,7 @@ loop-study: loop | $(VENV_STAMP)
 # After the trainer's demo steps (demo-train builds the library, .so included, from the demo model
 # generated against CALIB; demo-evaluate writes $(REPORT)/, replacing it): one short closed loop
 # of every reconstructor the library has, into $(REPORT)/loop/ (summary.json, residual.png, ...).
-DEMO_LOOP_ARGS ?= --seeing 0.8 --magnitude 8 --steps 300 --reconstructors all --seed 1 --threads 2
+DEMO_LOOP_ARGS ?= --seeing 0.8 --magnitude 8 --steps 300 --reconstructors auto --seed 1 --threads 2
 demo: demo-loop
 demo-loop: demo-evaluate
 	$(LOOP_BIN) --out $(REPORT)/loop --calib $(CALIB) --runtime-so $(LOOP_RT_SO) --sim-so $(LOOP_SIM_SO) $(DEMO_LOOP_ARGS)

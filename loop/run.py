@@ -15,7 +15,7 @@ import numpy as np
 
 from .atmosphere import Atmosphere, r0_to_seeing, seeing_to_r0
 from .closed_loop import ClosedLoop, Optics
-from .config import ALL, ConfigError
+from .config import ConfigError
 from .runtime import Runtime, calibration_sha256, load_info
 from .wfs import Wfs
 
@@ -46,10 +46,10 @@ def _check_inputs(cfg) -> dict:
 
 
 def _pick_reconstructors(cfg, rt: Runtime) -> list[str]:
+    """"auto": slopes, slopes_gc when the model has it, hybrid when it has it, else cnn (a residual
+    model's cnn path returns the network's correction alone, no estimate of the modes)."""
     want = cfg["reconstructors"]
-    if want == "all":
-        want = [n for n in ALL if n in rt.paths]
-    elif want == "auto":
+    if want == "auto":
         want = ["slopes"] + (["slopes_gc"] if "slopes_gc" in rt.paths else []) + \
                (["hybrid"] if "hybrid" in rt.paths else ["cnn"] if "cnn" in rt.paths else [])
     for name in want:

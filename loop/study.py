@@ -1,7 +1,7 @@
 """pwfs-loop-study: the closed-loop study over seeing, guide-star magnitude and reconstructor.
 
     python -m loop.study --out DIR [--config STUDY.json] [--seeing 0.6,0.8] [--magnitudes 8,9]
-        [--reconstructors all|a,b] [--gains 0.2,0.3] [--scan-magnitude M] [--transient-s T]
+        [--reconstructors auto|a,b] [--gains 0.2,0.3] [--scan-magnitude M] [--transient-s T]
         [--duration-s D] [--scan-duration-s D] [--seed S] [--jobs J] [--probe-steps N]
         [--loop-config FILE] [--calib DIR] [--runtime-so F] [--sim-so F] [--dry-run]
 
@@ -41,7 +41,7 @@ import time  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from .config import ALL, LINEAR, NEURAL, ROOT, ConfigError, load, read_json_object  # noqa: E402
+from .config import LINEAR, NEURAL, ROOT, ConfigError, load, read_json_object  # noqa: E402
 
 PROG = "pwfs-loop-study"
 STUDY_FILE = Path(__file__).resolve().parent / "study.json"
@@ -81,12 +81,12 @@ def _num(lo, hi, integer=False, lo_open=False):
 
 
 def _recs(key, v):
-    if v == "all":
+    if v == "auto":
         return v
     if isinstance(v, str):
         v = [s.strip() for s in v.split(",")]
     if not isinstance(v, list) or not v or not all(isinstance(s, str) and s for s in v):
-        raise ConfigError(f"{key} must be \"all\" or a non-empty list of reconstructor names, not {v!r}")
+        raise ConfigError(f"{key} must be \"auto\" or a non-empty list of reconstructor names, not {v!r}")
     for s in v:
         if s not in LINEAR + NEURAL:
             raise ConfigError(f"{key}: unknown reconstructor {s!r} (known: {', '.join(LINEAR + NEURAL)})")
@@ -406,7 +406,7 @@ def _write_if_changed(path: Path, text: str) -> bool:
 def prepare(study, out: Path):
     """Everything checked before anything is written: the base loop configuration, the library and
     calibration, the reconstructors, DIR. Returns (base_cfg, info, recs)."""
-    from .run import _check_inputs, check_out_dir
+    from .run import _check_inputs, _pick_reconstructors, check_out_dir
     from .runtime import Runtime
     base = load(study["loop_config"], {"seed": study["seed"], "threads": 1}, user=study["loop"])
     rate = base["frame_rate_hz"]
@@ -416,17 +416,9 @@ def prepare(study, out: Path):
     info = _check_inputs(base)
     rt = Runtime(base["runtime_so"])
     try:
-        have = set(rt.paths)
+        recs = _pick_reconstructors(dict(base, reconstructors=study["reconstructors"]), rt)
     finally:
         rt.close()
-    if study["reconstructors"] == "all":
-        recs = [r for r in ALL if r in have]
-    else:
-        recs = list(study["reconstructors"])
-        for r in recs:
-            if r not in have:
-                raise ConfigError(f"reconstructor {r!r}: the model in {base['runtime_so']} has no such path "
-                                  f"(it has {', '.join(sorted(have))})")
     if out.exists():
         if not out.is_dir() or (any(out.iterdir()) and not (out / MARKER).is_file()):
             raise ConfigError(f"--out {out} exists and is not an earlier {PROG} output (no {MARKER})")
@@ -444,7 +436,7 @@ def main(argv=None):
     ap.add_argument("--config", help="JSON study config overriding loop/study.json")
     ap.add_argument("--seeing", help="comma-separated seeing values at 500 nm (arcsec)")
     ap.add_argument("--magnitudes", help="comma-separated guide-star magnitudes")
-    ap.add_argument("--reconstructors", help="all, or comma-separated names")
+    ap.add_argument("--reconstructors", help="auto (as pwfs-loop), or comma-separated names")
     ap.add_argument("--gains", help="comma-separated integrator gains to scan")
     ap.add_argument("--scan-magnitude", type=float)
     ap.add_argument("--transient-s", type=float)
