@@ -189,6 +189,11 @@ def test_dry_run_writes_nothing(small, tmp_path):
     r = run(*study_cmd(small, out, "--dry-run"))
     assert "expected wall time" in r.stderr and not out.exists()
     assert [p.name for p in tmp_path.iterdir()] == []
+    # auto: pwfs-loop's choice (this residual model's cnn path is a correction alone); no probe: no estimate
+    r = run(*study_cmd(small, out, "--reconstructors", "auto", "--probe-steps", "0", "--dry-run"))
+    assert "reconstructors slopes, slopes_gc, hybrid;" in r.stderr and "expected wall time" not in r.stderr
+    assert "2 seeing x 1 magnitudes, 2 gains; 12 scan runs of 35 steps + 6 runs of 45 steps" in r.stderr
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("what", ["unknown_key", "empty_seeing", "gain_range", "bad_rec", "missing_path",
