@@ -105,11 +105,12 @@ loop-study: loop | $(VENV_STAMP)
 	$(PY) -m loop.study --out $(STUDY_OUT) --calib $(CALIB) --runtime-so $(LOOP_RT_SO) --sim-so $(LOOP_SIM_SO) $(STUDY_FLAGS)
 
 # ---- The loop's part of `make demo` ---------------------------------------------------------------
-# After the trainer's demo steps (demo-train builds the library, .so included, from the demo model
-# generated against CALIB; demo-evaluate writes $(REPORT)/, replacing it): one short closed loop
+# After the trainer's demo steps (demo-evaluate writes $(REPORT)/, replacing it) and the released
+# model's evaluation (demo-released, mk/ship.mk: the library, .so included, is then the released
+# model's, generated against CALIB; the demo's own model when none is released): one short closed loop
 # of every reconstructor the library has, into $(REPORT)/loop/ (summary.json, residual.png, ...).
 DEMO_LOOP_ARGS ?= --seeing 0.8 --magnitude 8 --steps 300 --reconstructors auto --seed 1 --threads 2
 demo: demo-loop
-demo-loop: demo-evaluate
+demo-loop: demo-released
 	$(LOOP_BIN) --out $(REPORT)/loop --calib $(CALIB) --runtime-so $(LOOP_RT_SO) --sim-so $(LOOP_SIM_SO) $(DEMO_LOOP_ARGS)
 	@echo "demo: closed loop in $(REPORT)/loop/ (summary.json, residual.png)"

@@ -63,3 +63,19 @@ ship-evaluate: ship-export
 ship-release: ship-export
 	@mkdir -p models/$(SHIP_NAME)
 	cp $(SHIP)/model/manifest.json $(SHIP)/model/*.npy models/$(SHIP_NAME)/
+
+# `make demo`'s part for the released reconstructor: after the demo has trained and evaluated its
+# own small model (build/report/), the library is generated again from the released model (the
+# default of `make generate`) and evaluated through it on the demo's test set, whose seed the released
+# model never saw: $(REPORT)/released/. The closed-loop demo then runs on this library.
+.PHONY: demo-released
+demo: demo-released
+demo-released: demo-evaluate
+ifneq ($(RELEASED),)
+	$(MAKE) --no-print-directory generate all CALIB=$(CALIB)
+	$(PY) -m trainer.evaluate --model $(RELEASED) --calib $(CALIB) --test $(DEMO)/test_m8_p2.0 --no-ridge \
+	  --cli $(BUILD)/bin/pwfs-reconstruct --cache $(BUILD)/eval-cache --out $(REPORT)/released
+	@echo "demo: the released model $(RELEASED) on the demo's test set: $(REPORT)/released/report.md"
+else
+	@echo "demo: no released model at $(RELEASED_MODEL); skipped its evaluation"
+endif
