@@ -50,6 +50,7 @@ include mk/reproduce.mk
 include mk/ship.mk
 -include bench/bench.mk
 -include loop/loop.mk
+-include bound/bound.mk
 include tests/tests.mk
 
 # The calibration the library is generated with: CALIB when given; with an explicit MODEL, CALIB's
