@@ -240,3 +240,27 @@ def test_evaluate_gain_baselines(sets, calib, tmp_path, residual_run):
     t5 = gains.fit_gains(np.asarray(tr.linear_slopes[:, :N_MODES]), np.asarray(tr.coeffs[:, :N_MODES]), 3)
     assert m["tests"]["val"]["mean_residual_nm"]["gain_sched"] == pytest.approx(res(t5.apply(chat)), rel=1e-5)
     assert "fitted on the 96 frames" in m["gain_baselines"]
+
+
+@pytest.mark.slow
+def test_ddp_fresh_noise_matches_one_process(sets, calib, tmp_path):
+    """Each rank draws the whole global batch's noise and keeps its share: two processes learn what
+    one does (fresh noise, residual target)."""
+    import os
+    import subprocess
+    c = cfg(threads=1)
+    dirs = [sets / "tr18", sets / "tr22"]
+    one = T.train(c, dirs, sets / "val", calib.path, str(tmp_path / "one"), progress=False)
+    torchrun = Path(sys.executable).with_name("torchrun")
+    keys = ("layout", "channels", "depth", "kernel", "n_modes", "batch_size", "lr", "max_epochs", "threads",
+            "target", "fresh_noise", "mag_min", "mag_max", "gain_bins")
+    args = [f"--{k}={getattr(c, k)}" for k in keys]
+    subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29633", "-m", "trainer.train",
+                    "--config", "paper", "--train", *map(str, dirs), "--val", str(sets / "val"),
+                    "--calib", str(calib.path), "--out", str(tmp_path / "two"), "--no-progress", *args],
+                   check=True, cwd=ROOT, capture_output=True, timeout=300, env=dict(os.environ))
+    two = json.loads((tmp_path / "two" / "log.json").read_text())["state"]
+    assert two["status"] == "done" and two["global_step"] == one["global_step"]
+    for a, b in zip(one["curves"], two["curves"]):
+        assert b["val_mse"] == pytest.approx(a["val_mse"], rel=1e-3)
+        assert b["train_loss"] == pytest.approx(a["train_loss"], rel=1e-3)
