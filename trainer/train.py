@@ -104,7 +104,10 @@ RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "ca
 # the result does not depend on the machine's speed.
 # "ship": the shipped model (mk/ship.mk's data: noiseless frames at f-values 1.8, 2.0, 2.2 in
 # chunks, given as several --train directories): the cpu preset's quadrant CNN on the residual of the
-# gain-scheduled slopes reconstructor, with fresh noise at magnitudes 7.5-10.5.
+# gain-scheduled slopes reconstructor, with fresh noise at magnitude 8. Magnitudes 7.5-10.5 instead
+# were measured (3,000 frames, 20 epochs) to cost 8 % of the m8 residual (26.5 -> 28.7 nm; the gains
+# fitted over the range alone cost 5 %) for 15 % at m10 (53.9 -> 45.6 nm): set --mag_min/--mag_max
+# to train for faint stars.
 PRESETS = {
     "paper": {"ckpt_every_steps": 20},
     "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
@@ -114,7 +117,7 @@ PRESETS = {
     "cpu": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
             "max_epochs": 200, "patience": 8, "bf16": True, "channels_last": True, "ckpt_every_steps": 100},
 }
-PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=7.5, mag_max=10.5)
+PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=8.0, mag_max=8.0)
 
 
 def check_config(cfg):

@@ -191,7 +191,7 @@ def test_bad_training_sets(sets, calib, tmp_path, capsys, train_dirs, phrase):
 def test_ship_preset():
     s = T.load_config("ship")
     cpu = T.load_config("cpu")
-    assert s.target == "residual" and s.fresh_noise and (s.mag_min, s.mag_max) == (7.5, 10.5)
+    assert s.target == "residual" and s.fresh_noise and (s.mag_min, s.mag_max) == (8.0, 8.0)
     assert {k: v for k, v in vars(s).items() if k not in ("target", "fresh_noise", "mag_min", "mag_max")} == \
         {k: v for k, v in vars(cpu).items() if k not in ("target", "fresh_noise", "mag_min", "mag_max")}
     d = T.load_config("demo")
