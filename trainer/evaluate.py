@@ -845,6 +845,7 @@ def summarize(R):
 
     c_rss = c_coef = c_curve = None
     s_coef = s_rss = None
+    g_rss = None
     if R["cinfo"] is not None:
         c_rss = c_coef = c_curve = 0.0
         s_coef = s_rss = 0.0
@@ -854,6 +855,8 @@ def summarize(R):
             if t.n >= WINDOW:
                 a, b = _curve_stats(t.x, t.res["cnn_c"]), _curve_stats(t.x, t.res["cnn_torch"])
                 c_curve = max(c_curve, float(np.max(np.abs(a[1] - b[1]))), float(np.max(np.abs(a[2] - b[2]))))
+            if "sched_c" in t.res and "gain_sched" in t.res:
+                g_rss = max(g_rss or 0.0, float(np.max(np.abs(t.res["sched_c"] - t.res["gain_sched"]), initial=0)))
             if "linear" in t.est:
                 s_coef = max(s_coef, float(np.max(np.abs(t.est["slopes_c"] - t.est["linear"]), initial=0)))
                 s_rss = max(s_rss, float(np.max(np.abs(t.res["slopes_c"] - t.res["linear"]), initial=0)))
@@ -940,6 +943,7 @@ def summarize(R):
         "c_vs_torch_ok": ok,
         "c_vs_torch_tolerance_nm": TOLERANCE_NM,
         "slopes_c_vs_simulator": {"max_coeff_nm": _num(s_coef), "max_rss_nm": _num(s_rss)},
+        "sched_c_vs_torch_max_rss_nm": _num(g_rss),
         "frame_c_vs_numpy_max_coeff_nm": _num(max((t.checks["frame_c_vs_numpy_max_coeff_nm"] for t in tests
                                                     if "frame_c_vs_numpy_max_coeff_nm" in t.checks), default=None)),
         "strehl_h_band": strehl,
@@ -1111,6 +1115,10 @@ def write_report(path, R, M, figs):
         w(f"- Slopes reconstructor, C library vs the simulator's linear_slopes.npy: max |coefficient "
           f"difference| = {_g(sc['max_coeff_nm'])} nm, max |RSS difference| = {_g(sc['max_rss_nm'])} nm "
           f"(the runtime's float arithmetic differs from the simulator's in the last bits, docs/arithmetic.md).")
+        if M["sched_c_vs_torch_max_rss_nm"] is not None:
+            w(f"- Scheduled-gain base, C library (`--path slopes_gc`) vs torch: max |RSS difference| = "
+              f"{_g(M['sched_c_vs_torch_max_rss_nm'])} nm" + (" (the CNN above is `--path hybrid`, base + network)."
+                                                             if R.get("residual") else "."))
         if M["frame_c_vs_numpy_max_coeff_nm"] is not None:
             w(f"- Full-frame reconstructor, C library (float32) vs NumPy float64: max |coefficient difference| = "
               f"{_g(M['frame_c_vs_numpy_max_coeff_nm'])} nm.")
