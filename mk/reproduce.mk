@@ -1,6 +1,6 @@
-# make reproduce: the paper-scale run (issue 4, section 5), end to end and resumable: pwfs-sim skips
+# make reproduce-paper: the paper's own experiment at its scale, end to end and resumable: pwfs-sim skips
 # every dataset that is complete, training resumes from its checkpoint, evaluation caches outputs.
-# An interrupted `make reproduce` is continued by running it again.
+# An interrupted `make reproduce-paper` is continued by running it again.
 #   datasets: for each f-value, 17,100 train / 900 validation / 2,000 test frames at magnitude 8 with
 #             their noiseless frames; magnitudes 9 and 10 re-draw only the detector noise (`noise`).
 #   training: m8 p2.0 (the headline model), m9 p2.0, m8 p1.8, m8 p2.2 (f-value robustness), and m8 p2.0
@@ -14,13 +14,13 @@ REPRO_TEST_FRAMES ?= 2000
 REPRO_FVALUES ?= 1.8 2.0 2.2
 # REPRO_CONFIG=paper is the paper's optimiser (batch 256, lr 8e-5: for a GPU); REPRO_CONFIG=cpu is
 # what 2 CPU cores can afford (quadrant layout, batch 64, lr 1e-3 cut on plateaus; trainer/train.py),
-# e.g. `make reproduce REPRO_CONFIG=cpu REPRO_TRAIN_ARGS=--time_limit_min=35` (rerun to continue).
+# e.g. `make reproduce-paper REPRO_CONFIG=cpu REPRO_TRAIN_ARGS=--time_limit_min=35` (rerun to continue).
 REPRO_CONFIG ?= paper
 REPRO_TRAIN_ARGS ?= --bf16=true --channels_last=true
 REPRO_RUN = $(REPRO)/runs/$(1)
 
-.PHONY: reproduce reproduce-data reproduce-train reproduce-evaluate
-reproduce: reproduce-evaluate
+.PHONY: reproduce-paper reproduce-data reproduce-train reproduce-evaluate
+reproduce-paper: reproduce-evaluate
 
 reproduce-data: calibrate
 	@mkdir -p $(REPRO)/data $(REPRO)/test
@@ -57,4 +57,4 @@ reproduce-evaluate: reproduce-train
 	$(MAKE) --no-print-directory evaluate EVAL_MODEL=$(REPRO)/model/m8_p2.0 \
 	  EVAL_RUN=$(call REPRO_RUN,m8_p2.0) EVAL_TESTS=$(REPRO)/test REPORT=$(REPRO)/report \
 	  EVAL_COMPARE="m9=$(call REPRO_RUN,m9_p2.0) p1.8=$(call REPRO_RUN,m8_p1.8) p2.2=$(call REPRO_RUN,m8_p2.2) unweighted=$(call REPRO_RUN,m8_p2.0_unweighted)"
-	@echo "reproduce: report in $(REPRO)/report/report.md"
+	@echo "reproduce-paper: report in $(REPRO)/report/report.md"

@@ -43,7 +43,10 @@ SHIP_TRAIN = $(foreach c,$(shell seq 0 $$(($(SHIP_CHUNKS) - 1))),$(foreach p,$(S
 SHIP_VAL = $(foreach p,$(SHIP_FVALUES),$(SHIP)/data/val_m8_p$(p))
 SHIP_TESTS = $(foreach t,m8_p2.0 m9_p2.0 m10_p2.0 m8_p1.8 m8_p2.2,$(SHIP)/test/test_$(t))
 
-.PHONY: ship-train ship-export ship-evaluate ship-release
+.PHONY: reproduce ship-train ship-export ship-evaluate ship-release
+# `make reproduce` remakes the released reconstructor from nothing: data, training, export, and its
+# evaluation through the C library ($(SHIP)/report). `make ship-release` then copies it to models/.
+reproduce: ship-evaluate
 ship-train: ship-data | $(VENV_STAMP)
 	$(PY) -m trainer.train --config ship --train $(SHIP_TRAIN) --val $(SHIP_VAL) --calib $(CALIB) \
 	  --out $(SHIP)/run $(SHIP_TRAIN_ARGS)

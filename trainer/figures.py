@@ -278,7 +278,7 @@ def fig_fvalue(R, M, out):
     groups = ev.fvalue_groups(R)
     if not groups:
         return _skip(title, "needs test sets at two f-values (test_m{mag}_p{fvalue}) and, for the full "
-                            "figure, models trained on each (--compare LABEL=RUN); make reproduce supplies them")
+                            "figure, models trained on each (--compare LABEL=RUN); make reproduce-paper supplies them")
     g = groups[0]
     tests = sorted(g["tests"].items())
     fig, axes = plt.subplots(len(tests), 2, figsize=(11, 4 * len(tests)), squeeze=False)
@@ -327,7 +327,7 @@ def fig_ablation(R, M, out):
     groups = ev.ablation_groups(R)
     if not groups:
         return _skip(title, "needs a run trained with --sample_weights=false on the main model's "
-                            "training set (--compare LABEL=RUN); make reproduce supplies it")
+                            "training set (--compare LABEL=RUN); make reproduce-paper supplies it")
     g = groups[0]
     t = g["test"]
     fig, axes = plt.subplots(2, 1, figsize=(7, 8))

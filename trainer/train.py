@@ -99,7 +99,7 @@ RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "ca
 # rate, since a few thousand frames at batch 256 give too few steps for lr 8e-5. Measured on the
 # paper grid (crossover = RMS above which the CNN beats the slopes reconstructor at magnitude 8):
 # 3,000 frames, ~50 epochs: 109 nm; the same with the lr cut on plateaus and 84 epochs: 108 nm (data,
-# not optimisation, limits it); 17,100 frames (make reproduce's size, preset cpu): 82 nm. So the demo
+# not optimisation, limits it); 17,100 frames (make reproduce-paper's size, preset cpu): 82 nm. So the demo
 # trains on 6,000 frames. The epoch bound, not the time limit (a safety net), ends a normal run, so
 # the result does not depend on the machine's speed.
 # "ship": the shipped model (mk/ship.mk's data: noiseless frames at f-values 1.8, 2.0, 2.2 in
@@ -112,7 +112,7 @@ PRESETS = {
     "paper": {"ckpt_every_steps": 20},
     "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
              "max_epochs": 40, "patience": 8, "bf16": True, "channels_last": True, "time_limit_min": 9.0},
-    # Paper-scale data on 2 CPU cores (make reproduce REPRO_CONFIG=cpu): the demo's fast settings,
+    # Paper-scale data on 2 CPU cores (make reproduce-paper REPRO_CONFIG=cpu): the demo's fast settings,
     # with the lr cut on plateaus since the epochs are few and long; bound the run by time_limit_min.
     "cpu": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
             "max_epochs": 200, "patience": 8, "bf16": True, "channels_last": True, "ckpt_every_steps": 100},

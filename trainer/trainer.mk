@@ -62,7 +62,7 @@ demo-train: export-model
 # Evaluation (trainer/evaluate.py). EVAL_TESTS: dataset directories, or directories searched for
 # test_m{mag}_p{fvalue} datasets. EVAL_COMPARE: LABEL=RUN_DIR of other training runs, evaluated in
 # PyTorch beside the main model (trained on another magnitude or f-value, or without sample weights:
-# the robustness and ablation figures appear when they are there; make reproduce fills it in).
+# the robustness and ablation figures appear when they are there; make reproduce-paper fills it in).
 # Needs the C library built from EVAL_MODEL (demo-train does it); EVAL_ARGS=--no-c skips it.
 EVAL_MODEL ?= $(MODEL_DIR)
 EVAL_RUN ?= $(TRAIN_RUN)
