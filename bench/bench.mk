@@ -1,9 +1,11 @@
 # bench: `make bench` -> $(BENCH_OUT)/latency.json, latency.md, hist_*.png (bench/README.md).
 #   make bench [BENCH_CALLS=100000] [BENCH_CALLS_1T=...] [BENCH_MAX_S=0] [BENCH_FIFO=0] [BENCH_LOCK=1]
+#              [BENCH_SHIPPED_CALLS=100000] [BENCH_SHIPPED_MAX_S=0]
 #   make bench-smoke     a few hundred calls into $(BUILD)/bench-smoke (tests/python/test_bench.py)
 # The kernels come from their own prefixed generations in $(BENCH_GEN) (fp32, fp16, bf16 storage):
 # bp_<storage> = the paper-size model + the calibration (CNN, slopes and full-frame paths),
-# bq_<storage> = the random quadrant model (CNN only), all linked into one driver.
+# bq_<storage> = the random quadrant model (CNN only), bs_<storage> = the shipped (default) model on its
+# calibration, all linked into one driver.
 BENCH_OUT ?= $(BUILD)/bench
 BENCH_GEN := $(BUILD)/bench/gen
 BENCH_OBJ := $(BUILD)/bench/obj
@@ -28,6 +30,14 @@ BENCH_PAPER_MODEL ?= $(if $(filter full,$(BENCH_DEMO_LAYOUT)),$(BENCH_DEMO_MODEL
 BENCH_QUAD_MODEL ?= $(if $(filter quadrants,$(BENCH_DEMO_LAYOUT)),$(BENCH_DEMO_MODEL),$(BUILD)/models/random_quadrant_cnn)
 BENCH_CALIB := $(if $(wildcard $(BUILD)/calib/default/metadata.json),$(BUILD)/calib/default,$(BUILD)/calib/random_paper)
 BENCH_FRAMES_FROM ?= $(BUILD)/demo/test_m8_p2.0/frames.npy
+# The shipped reconstructor (`kernels["shipped"]`): the default model (DEFAULT_MODEL: the released one
+# once $(RELEASED_MODEL) holds it, else codegen's seeded random paper CNN) on its calibration
+# (DEFAULT_CALIB) in the library's storage, built as bs_<storage>; its hybrid path when it has one, else cnn.
+BENCH_SHIPPED_MODEL ?= $(DEFAULT_MODEL)
+BENCH_SHIPPED_CALIB ?= $(DEFAULT_CALIB)
+BENCH_SHIPPED_STORAGE ?= $(STORAGE)
+BENCH_SHIPPED_CALLS ?= 100000
+BENCH_SHIPPED_MAX_S ?= 0
 # The smoke run (`make test`, through tests/python/test_bench.py) always measures codegen's seeded
 # random models on the random calibration and synthetic frames (no dataset: `none`), in its own tree,
 # whatever this BUILD holds.
@@ -40,6 +50,9 @@ BENCH_PAPER_MODEL := $(BUILD)/models/random_paper_cnn
 BENCH_QUAD_MODEL := $(BUILD)/models/random_quadrant_cnn
 BENCH_CALIB := $(BUILD)/calib/random_paper
 BENCH_FRAMES_FROM := none
+BENCH_SHIPPED_MODEL := $(BUILD)/models/random_hybrid_quadrant
+BENCH_SHIPPED_CALIB := $(BUILD)/calib/random_paper
+BENCH_SHIPPED_STORAGE := fp32
 endif
 BENCH_SRC := bench/pwfs_bench.c bench/bench_util.c bench/bench_util.h bench/bench_floor.h
 
@@ -66,6 +79,13 @@ BENCH_IDS += $(3)
 endef
 $(foreach s,$(BENCH_STORAGES),$(eval $(call BENCH_MODEL_BUILD,paper_$(s),$(s),bp_$(s),$(BENCH_PAPER_MODEL),$(BENCH_CALIB))))
 $(foreach s,$(BENCH_STORAGES),$(eval $(call BENCH_MODEL_BUILD,quad_$(s),$(s),bq_$(s),$(BENCH_QUAD_MODEL),)))
+$(eval $(call BENCH_MODEL_BUILD,shipped,$(BENCH_SHIPPED_STORAGE),bs_$(BENCH_SHIPPED_STORAGE),$(BENCH_SHIPPED_MODEL),$(BENCH_SHIPPED_CALIB)))
+
+# The smoke run's stand-in for a released hybrid model: a seeded random quadrant CNN with a 4-table
+# gain-scheduled linear base and a residual output (codegen/random_model.py).
+$(BUILD)/models/random_hybrid_quadrant/manifest.json: codegen/random_model.py codegen/synthetic.py $(BUILD)/calib/random_paper/metadata.json | $(VENV_STAMP)
+	$(PY) -m codegen.random_model --out $(@D) --layout quadrants --seed 3 --calib $(BUILD)/calib/random_paper \
+	  --linear-base 4 --residual --name random_hybrid_quadrant
 
 $(BENCH_OBJ)/bench_floor.o: bench/bench_floor.c bench/bench_floor.h bench/bench_util.h $(RT_HEADERS)
 	@mkdir -p $(@D)
@@ -83,15 +103,17 @@ bench-build: $(BENCH_BIN) $(BENCH_OPENBLAS_BIN)
 
 BENCH_ARGS = --bin $(BENCH_BIN) --openblas-bin $(BENCH_OPENBLAS_BIN) --paper-model $(BENCH_PAPER_MODEL) \
   --quad-model $(BENCH_QUAD_MODEL) --calib $(BENCH_CALIB) --frames-from $(BENCH_FRAMES_FROM) \
-  --lock $(BENCH_LOCK) --fifo $(BENCH_FIFO)
+  --lock $(BENCH_LOCK) --fifo $(BENCH_FIFO) --shipped-model $(BENCH_SHIPPED_MODEL) \
+  --shipped-calib $(BENCH_SHIPPED_CALIB) --shipped-id bs_$(BENCH_SHIPPED_STORAGE)
 bench: bench-build | $(VENV_STAMP)
 	$(PY) bench/bench.py --out $(BENCH_OUT) $(BENCH_ARGS) --calls $(BENCH_CALLS) --calls-1t $(BENCH_CALLS_1T) \
 	  --warmup $(BENCH_WARMUP) --max-seconds $(BENCH_MAX_S) --min-calls $(BENCH_MIN_CALLS) \
-	  --peer-calls $(BENCH_PEER_CALLS) --slow-calls $(BENCH_SLOW_CALLS)
+	  --peer-calls $(BENCH_PEER_CALLS) --slow-calls $(BENCH_SLOW_CALLS) --shipped-calls $(BENCH_SHIPPED_CALLS) \
+	  --shipped-max-seconds $(BENCH_SHIPPED_MAX_S)
 	@echo "bench: $(BENCH_OUT)/latency.md"
 
 # For make test (through tests/python/test_bench.py): the same run, a few hundred calls, no timing checked.
 BENCH_SMOKE_OUT ?= $(BUILD)/bench-smoke
 bench-smoke: bench-build | $(VENV_STAMP)
 	$(PY) bench/bench.py --out $(BENCH_SMOKE_OUT) $(BENCH_ARGS) --smoke --calls 300 --calls-1t 200 --warmup 30 \
-	  --min-calls 100 --peer-calls 200 --slow-calls 10
+	  --min-calls 100 --peer-calls 200 --slow-calls 10 --shipped-calls 300 --shipped-max-seconds 0

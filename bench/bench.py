@@ -271,11 +271,163 @@ def preprocess(model_dir, manifest, ring):
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
+def shipped_onnx(model_dir, calib, out_path):
+    """The shipped reconstructor as one ONNX graph from the raw frame to the modes (uint16 [H, W] in,
+    float32 [1, n_modes] out), written to out_path; returns a description of what it holds.
+
+    The network part is model.onnx beside the manifest (trainer/export.py) or, without one,
+    trainer.export.write_onnx of the manifest. Around it, in the same graph: the CNN preprocessing
+    (x = I 1000 / sum I - 1000 I0 / sum I0, re-laid per input.layout) and, for a model with a
+    linear_base and cnn_output "residual", the hybrid's linear part (docs/arithmetic.md sections 5-6):
+    the slopes of the valid pixels, the first n rows of the calibration's slopes reconstructor, the
+    estimate's rss2, its bin among the squared edges, that bin's gains, and the sum with the network's
+    output. In float32 ONNX ops, not the runtime's exact chains, so it agrees with the C to rounding."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from trainer.export import write_onnx
+
+    m = load_json(os.path.join(model_dir, "manifest.json"))
+    net_path = os.path.join(model_dir, "model.onnx")
+    if os.path.isfile(net_path):
+        what = "network: model.onnx beside manifest.json (trainer/export.py)"
+    else:
+        net_path = out_path + ".net.onnx"
+        write_onnx(model_dir, net_path)
+        what = "network: trainer.export.write_onnx of the manifest"
+    net = onnx.load(net_path)
+    net_in, net_out = net.graph.input[0].name, net.graph.output[0].name
+    i0 = np.load(os.path.join(model_dir, m["preprocess"]["reference_frame"])).astype(np.float64)
+    h, w = i0.shape
+    scale = float(m["preprocess"]["scale"])
+    ref_cnn = ((scale * i0) / math.fsum(i0.ravel())).astype(np.float32)
+    nodes, inits = [], []
+
+    def const(name, arr):
+        inits.append(numpy_helper.from_array(np.asarray(arr), name))
+        return name
+
+    def node(op, ins, out, **kw):
+        nodes.append(helper.make_node(op, ins, [out], name=out, **kw))
+        return out
+
+    f = node("Cast", ["frame"], "pre.f", to=TensorProto.FLOAT)
+    total = node("ReduceSum", [f], "pre.total", keepdims=0)
+    sc = node("Div", [const("pre.scale", np.float32(scale)), total], "pre.sc")
+    xc = node("Sub", [node("Mul", [f, sc], "pre.fs"), const("pre.ref_cnn", ref_cnn)], "pre.x")
+    if m["input"]["layout"] == "quadrants":
+        q = node("Reshape", [xc, const("pre.shape4", np.array([2, h // 2, 2, w // 2], np.int64))], "pre.q4")
+        q = node("Transpose", [q], "pre.qt", perm=[0, 2, 1, 3])
+        node("Reshape", [q, const("pre.shape_in", np.array([1, 4, h // 2, w // 2], np.int64))], "cnn.x")
+    else:
+        node("Reshape", [xc, const("pre.shape_in", np.array([1, 1, h, w], np.int64))], "cnn.x")
+    ren = {net_in: "cnn.x", net_out: "cnn.out"}
+    for nd in net.graph.node:
+        nd.input[:] = [ren.get(x, x) for x in nd.input]
+        nd.output[:] = [ren.get(x, x) for x in nd.output]
+        nodes.append(nd)
+    inits += list(net.graph.initializer)
+    lb = m.get("linear_base")
+    hybrid = lb is not None and m.get("cnn_output") == "residual"
+    if hybrid:
+        n = int(lb["n_modes"])
+        valid = np.load(os.path.join(calib, "valid_pixels.npy")).astype(np.int64).reshape(4, -1)
+        nv = valid.shape[1]
+        ref_s = np.load(os.path.join(calib, "reference_slopes.npy")).astype(np.float32).reshape(1, 2 * nv)
+        r = np.ascontiguousarray(np.load(os.path.join(calib, "reconstructor_slopes.npy"), mmap_mode="r")[:n],
+                                 dtype=np.float32)
+        gains = np.load(os.path.join(model_dir, lb["gains"])).astype(np.float32)
+        flat = node("Reshape", [f, const("lb.flat_shape", np.array([-1], np.int64))], "lb.flat")
+        a4 = node("Gather", [flat, const("lb.valid", valid)], "lb.a", axis=0)            # [4, nv]: I1..I4
+        inv_n = node("Div", [const("lb.nv", np.float32(nv)), node("ReduceSum", [a4], "lb.ssum", keepdims=0)],
+                     "lb.inv_n")
+        # nx = a1 - a2 + a4 - a3, ny = a1 - a4 + a2 - a3 (integers, exact in float32)
+        nxy = node("MatMul", [const("lb.comb", np.array([[1, -1, -1, 1], [1, 1, -1, -1]], np.float32)), a4],
+                   "lb.nxy")
+        nxy = node("Reshape", [nxy, const("lb.row_shape", np.array([1, 2 * nv], np.int64))], "lb.nxy_row")
+        s_ = node("Sub", [node("Mul", [nxy, inv_n], "lb.sn"), const("lb.ref_slopes", ref_s)], "lb.s")
+        v = node("Gemm", [s_, const("lb.R", r)], "lb.v", transB=1)                        # [1, n]
+        if gains.shape[0] > 1:
+            from codegen.linear_base import edge2_f32
+
+            e2 = np.asarray(edge2_f32(lb["rss_edges_nm"]), np.float32)
+            rss2 = node("ReduceSumSquare", [v], "lb.rss2", keepdims=0)
+            ge = node("Cast", [node("GreaterOrEqual", [rss2, const("lb.edge2", e2)], "lb.ge")], "lb.ge_i",
+                      to=TensorProto.INT64)
+            b = node("ReduceSum", [ge], "lb.bin", keepdims=0)
+            g = node("Gather", [const("lb.gains", gains), b], "lb.g", axis=0)
+        else:
+            g = const("lb.gains0", gains[0])
+        base = node("Mul", [v, g], "lb.base")
+        node("Add", [base, "cnn.out"], "modes")
+        what += ("; around it in the same graph: the preprocessing from the raw uint16 frame, the slopes, "
+                 f"the MVM on the first {n} rows of reconstructor_slopes.npy, the {gains.shape[0]}-table "
+                 "gain schedule and the add (ONNX ops)")
+    else:
+        node("Identity", ["cnn.out"], "modes")
+        what += "; the preprocessing from the raw uint16 frame in the same graph (ONNX ops)"
+    graph = helper.make_graph(nodes, m["name"] + "_shipped",
+                              [helper.make_tensor_value_info("frame", TensorProto.UINT16, [h, w])],
+                              [helper.make_tensor_value_info("modes", TensorProto.FLOAT, [1, m["n_modes"]])],
+                              inits)
+    opset = next((o.version for o in net.opset_import if o.domain in ("", "ai.onnx")), 17)
+    model = helper.make_model(graph, producer_name="pwfs-bench", opset_imports=[helper.make_opsetid("", opset)])
+    model.ir_version = net.ir_version
+    onnx.checker.check_model(model)
+    with open(out_path, "wb") as fo:
+        fo.write(model.SerializeToString())
+    return {"onnx": what, "path": "hybrid" if hybrid else "cnn",
+            "input": "raw uint16 frame (preprocessing timed, in the graph)"}
+
+
+def ort_run_overhead(ort, so, shape, xs, calls=2000):
+    """What one sess.run from Python costs around no work: an Identity graph on the same uint16 frame
+    (p50 and p99 in us), to read the shipped peer's times against."""
+    from onnx import TensorProto, helper
+
+    g = helper.make_graph([helper.make_node("Identity", ["frame"], ["out"])], "identity",
+                          [helper.make_tensor_value_info("frame", TensorProto.UINT16, list(shape))],
+                          [helper.make_tensor_value_info("out", TensorProto.UINT16, list(shape))])
+    mdl = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    mdl.ir_version = 8
+    sess = ort.InferenceSession(mdl.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    pc = time.perf_counter_ns
+    lat = np.zeros(calls, np.float64)
+    for i in range(calls + 200):
+        t0 = pc()
+        sess.run(None, {"frame": xs[i % len(xs)]})
+        if i >= 200:
+            lat[i - 200] = pc() - t0
+    lat.sort()
+    return {"what": "sess.run of an Identity graph on the same frame", "calls": calls,
+            "p50_us": round(nearest_rank(lat, 0.5) * 1e-3, 3), "p99_us": round(nearest_rank(lat, 0.99) * 1e-3, 3)}
+
+
 def peer_main(a):
     """Times one engine on one model: one frame per call from a ring of preprocessed inputs."""
     ring = np.load(a.ring)
     info = {"engine": a.engine, "threads": a.threads, "input": "preprocessed float32 frame (preprocessing not timed)"}
-    if a.engine == "torch":
+    if a.shipped_calib:
+        import onnxruntime as ort
+
+        info.update(shipped_onnx(a.model, a.shipped_calib, a.onnx_out))
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = a.threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        sess = ort.InferenceSession(a.onnx_out, so, providers=["CPUExecutionProvider"])
+        xs = [np.ascontiguousarray(x) for x in ring]
+        info.update({"version": ort.__version__, "intra_op_threads": a.threads,
+                     "mode": "CPUExecutionProvider, ORT_ENABLE_ALL, sequential, spinning allowed (default)"})
+        info["session_run_overhead"] = ort_run_overhead(ort, so, ring.shape[1:], xs)
+
+        def call(i):
+            return sess.run(None, {"frame": xs[i]})[0]
+
+        def to_np(y):
+            return y
+    elif a.engine == "torch":
         import torch
 
         torch.set_num_threads(a.threads)
@@ -411,17 +563,19 @@ class Bench:
         return self.floors["bandwidth"][key]
 
     # kernels
-    def run_kernel(self, fam, model_id, path, storage, threads, cost):
-        name = f"{fam}_{storage}_{threads}t"
-        calls = self.a.calls if threads == 2 else self.a.calls_1t
+    def run_kernel(self, fam, model_id, path, storage, threads, cost, name=None, calls=None, max_seconds=None,
+                   ring_path=None):
+        name = name or f"{fam}_{storage}_{threads}t"
+        if calls is None:
+            calls = self.a.calls if threads == 2 else self.a.calls_1t
         base = os.path.join(self.raw, name)
         args = [self.a.bin, "run", "--model", model_id, "--path", path, "--threads", threads,
-                "--frames", self.ring_path, "--calls", calls, "--warmup", self.a.warmup,
-                "--max-seconds", self.a.max_seconds, "--min-calls", min(self.a.min_calls, calls),
+                "--frames", ring_path or self.ring_path, "--calls", calls, "--warmup", self.a.warmup,
+                "--max-seconds", self.a.max_seconds if max_seconds is None else max_seconds,
+                "--min-calls", min(self.a.min_calls, calls),
                 "--lock", self.a.lock, "--fifo", self.a.fifo, "--raw-out", base + ".u64", "--json-out", base + ".json",
                 "--preempt-out", base + ".preempt.u8"]
-        if path in ("slopes", "frame", "cnn"):
-            args += ["--check-out", base + ".check.npy", "--check-frames", 4]
+        args += ["--check-out", base + ".check.npy", "--check-frames", 4]
         run_json(args)
         meta = load_json(base + ".json")
         lat = np.fromfile(base + ".u64", dtype="<u8")
@@ -430,7 +584,7 @@ class Bench:
         bw_floor = bw["min_ns"] * cost["bytes"] / bw["bytes"] * 1e-3           # best pass, rounded-up buffer scaled
         comp_floor = cost["flops"] / (self.peak_per_core() * threads) * 1e-3     # flop / (flop/ns) -> us
         floor = max(bw_floor, comp_floor)
-        e = {"kernel": fam, "threads": threads, "dtype": storage}
+        e = {"kernel": fam, "threads": threads, "dtype": storage, "path": path}
         e.update(stats)
         e.update({
             "floor_us": round(floor, 3), "floor_kind": "bandwidth" if bw_floor >= comp_floor else "compute",
@@ -439,7 +593,7 @@ class Bench:
             "p50_over_bandwidth_floor": round(stats["p50_us"] / bw_floor, 3),
             "p50_over_compute_floor": round(stats["p50_us"] / comp_floor, 3),
             "bytes": int(cost["bytes"]), "bytes_stored": int(cost["bytes_stored"]), "flops": int(cost["flops"]),
-            "flops_dense": int(cost["flops_dense"]),
+            "flops_dense": int(cost["flops_dense"]), "flops_conv": int(cost["flops_conv"]),
             "n_modes": cost["n_modes"], "model": meta["model_name"], "build_hash": meta["build_hash"][:16],
             "calls_requested": meta["calls_requested"], "warmup": meta["warmup"], "ring_frames": meta["ring_frames"],
             "failed_calls": meta["failed_calls"], "kernels_variant": meta["kernels"],
@@ -456,6 +610,67 @@ class Bench:
         self.checks[name] = base + ".check.npy"
         log(f"{name}: {stats['calls']} calls, p50 {stats['p50_us']:.1f} us, p99.9 {stats['p999_us']:.1f} us, "
             f"max {stats['max_us']:.1f} us, floor {floor:.1f} us ({e['floor_kind']}), x{e['p50_over_floor']:.2f}")
+        return e
+
+    def run_shipped(self, models):
+        """kernels["shipped"]: the default model as an RTC calls it, raw uint16 frame -> modes on 2
+        threads, its hybrid path when it has one (else cnn); floor = its convs at the FMA peak plus
+        its weight bytes (the slopes rows the hybrid reads included) at the read bandwidth, the ops
+        running one after the other. Then the ONNX Runtime peer of the same frame -> modes work."""
+        a = self.a
+        mid = a.shipped_id
+        if mid not in models:
+            self.notes.append(f"shipped: {mid} not linked into {a.bin}")
+            return
+        man = load_json(os.path.join(a.shipped_model, "manifest.json"))
+        residual = man.get("linear_base") is not None and man.get("cnn_output") == "residual"
+        paths = models[mid]["paths"]
+        if residual and "hybrid" not in paths:
+            raise SystemExit(f"bench: {a.shipped_model} is a residual model but {mid} has no hybrid path "
+                             "(generated without a calibration?)")
+        path = "hybrid" if "hybrid" in paths else "cnn"
+        h, w = models[mid]["frame_h"], models[mid]["frame_w"]
+        if os.path.realpath(a.shipped_calib) == os.path.realpath(a.calib) and (h, w) == self.ring_hw:
+            ring_path = self.ring_path
+        else:
+            ring, info = make_ring(h, w, a.ring, a.frames_from, a.shipped_calib, seed=5)
+            ring_path = os.path.join(self.raw, "ring_shipped.npy")
+            np.save(ring_path, ring)
+            self.notes.append(f"shipped: its own ring of {info['frames']} frames ({info['source']}, "
+                              f"calibration {os.path.relpath(a.shipped_calib, ROOT)})")
+        self.shipped_ring = ring_path
+        cost = dict(paths[path])
+        e = self.run_kernel("shipped", mid, path, models[mid]["paths"][path]["storage"], 2, cost, name="shipped",
+                            calls=a.shipped_calls, max_seconds=a.shipped_max_seconds, ring_path=ring_path)
+        bw = self.bandwidth(cost["bytes"], 2)
+        bw_floor = bw["min_ns"] * cost["bytes"] / bw["bytes"] * 1e-3
+        conv_floor = cost["flops_conv"] / (self.peak_per_core() * 2) * 1e-3
+        floor = conv_floor + bw_floor
+        u = e["unpreempted"] or {}
+        e.update({
+            "floor_us": round(floor, 3), "floor_kind": "sum: convs at the FMA peak + weights at the read bandwidth",
+            "floor_convs_compute_us": round(conv_floor, 3), "floor_weights_bandwidth_us": round(bw_floor, 3),
+            "p50_over_floor": round(e["p50_us"] / floor, 3),
+            "p999_unpreempted_us": u.get("p999_us"),
+            "preempted_fraction": round(u.get("calls_preempted", 0) / e["calls"], 6) if u else None,
+            "model_dir": os.path.relpath(a.shipped_model, ROOT), "calib": os.path.relpath(a.shipped_calib, ROOT),
+            "cnn_output": man.get("cnn_output", "modes"), "input_layout": man["input"]["layout"],
+            "linear_base": ({"n_modes": man["linear_base"]["n_modes"],
+                             "gain_tables": len(man["linear_base"]["rss_edges_nm"]) + 1} if residual else None),
+        })
+        log(f"shipped ({path}): floor {floor:.1f} us = convs {conv_floor:.1f} + weights {bw_floor:.1f} us "
+            f"(x{e['p50_over_floor']:.2f}); p99.9 unpreempted {e['p999_unpreempted_us']} us, preempted "
+            f"{e['preempted_fraction']}")
+        try:
+            self.engine("onnxruntime", "shipped", a.shipped_model, name="onnxruntime_shipped", ring_path=ring_path,
+                        c_check="shipped", extra=["--shipped-calib", a.shipped_calib])
+            p = self.peers["onnxruntime_shipped"]
+            p["c_over_ort_p50"] = round(e["p50_us"] / p["p50_us"], 4)
+            e["c_over_onnxruntime_p50"] = p["c_over_ort_p50"]
+            log(f"shipped: C / ONNX Runtime (p50) = {p['c_over_ort_p50']:.3f}")
+        except (RuntimeError, subprocess.SubprocessError) as ex:
+            self.notes.append(f"onnxruntime on the shipped model failed: {ex}")
+            log(f"onnxruntime on the shipped model failed: {ex}")
 
     def bit_exact(self, calib):
         """MVM outputs on the first ring frames against codegen/golden.py (the contract), per storage."""
@@ -523,16 +738,17 @@ class Bench:
         log(f"{name}: {meta['corename']}, {stats['calls']} calls, p50 {stats['p50_us']:.1f} us, "
             f"p99.9 {stats['p999_us']:.1f} us, max {stats['max_us']:.1f} us")
 
-    def engine(self, engine, fam, model_dir):
-        name = f"{'onnxruntime' if engine == 'onnxruntime' else 'torch'}_{fam}"
+    def engine(self, engine, fam, model_dir, name=None, ring_path=None, c_check=None, extra=()):
+        name = name or f"{'onnxruntime' if engine == 'onnxruntime' else 'torch'}_{fam}"
         base = os.path.join(self.raw, name)
+        onnx_name = (name if extra else os.path.basename(model_dir.rstrip("/"))) + ".onnx"
         run_json([sys.executable, os.path.abspath(__file__), "peer", "--engine", engine, "--model", model_dir,
-                  "--ring", self.ring_path, "--threads", 2, "--calls", self.a.slow_calls,
+                  "--ring", ring_path or self.ring_path, "--threads", 2, "--calls", self.a.slow_calls,
                   "--warmup", self.secs(20, 3), "--warmup-seconds", self.secs(5.0, 0.5),
                   "--max-seconds", self.a.max_seconds,
                   "--min-calls", min(self.a.min_calls, self.a.slow_calls), "--raw-out", base + ".u64",
                   "--json-out", base + ".json", "--check-out", base + ".check.npy",
-                  "--onnx-out", os.path.join(self.out, "onnx", os.path.basename(model_dir.rstrip("/")) + ".onnx")])
+                  "--onnx-out", os.path.join(self.out, "onnx", onnx_name), *extra])
         meta = load_json(base + ".json")
         stats, hist = summarize(np.fromfile(base + ".u64", dtype="<u8"))
         e = {"peer": engine, "kernel": fam, "threads": meta["threads"], "dtype": "fp32"}
@@ -542,7 +758,7 @@ class Bench:
         e.update(meta)
         e["steal_pct"] = steal.get("all", {}).get("steal_pct")
         e["loadavg"] = [round(x, 2) for x in os.getloadavg()]
-        c_check = self.checks.get(f"{fam}_fp32_2t")
+        c_check = self.checks.get(c_check or f"{fam}_fp32_2t")
         if c_check and os.path.isfile(c_check):
             got, ref = np.load(base + ".check.npy"), np.load(c_check)
             k = min(len(got), len(ref))
@@ -569,10 +785,11 @@ class Bench:
         h, w = paper0["frame_h"], paper0["frame_w"]
         ring, ring_info = make_ring(h, w, a.ring, a.frames_from, a.calib, seed=5)
         for m in models.values():
-            if (m["frame_h"], m["frame_w"]) != (h, w):
+            if m["id"] != a.shipped_id and (m["frame_h"], m["frame_w"]) != (h, w):
                 raise SystemExit(f"bench: model {m['id']} has a {m['frame_h']}x{m['frame_w']} frame, "
                                  f"the paper model {h}x{w}; one ring serves all")
         self.ring_path = os.path.join(self.raw, "ring.npy")
+        self.ring_hw = (h, w)
         np.save(self.ring_path, ring)
         log(f"ring: {len(ring)} frames {h}x{w} ({ring_info['source']}); calls {a.calls} (2 threads), "
             f"{a.calls_1t} (1 thread), warm-up {a.warmup}, per-kernel cap "
@@ -609,6 +826,7 @@ class Bench:
                     except (RuntimeError, subprocess.SubprocessError) as ex:
                         self.notes.append(f"OpenBLAS ({ct or 'default'}) on {fam} failed: {ex}")
                         log(f"OpenBLAS ({ct or 'default'}) on {fam} failed: {ex}")
+        self.run_shipped(models)
         self.fma()
         checks = self.bit_exact(a.calib)
         machine["loadavg_end"] = list(os.getloadavg())
@@ -641,7 +859,8 @@ class Bench:
                     "max_seconds_per_kernel": a.max_seconds, "peer_calls": a.peer_calls, "slow_calls": a.slow_calls,
                     "lock_memory": bool(a.lock), "sched_fifo": a.fifo, "smoke": bool(a.smoke),
                     "paper_model": os.path.relpath(a.paper_model, ROOT), "quad_model": os.path.relpath(a.quad_model, ROOT),
-                    "calib": os.path.relpath(a.calib, ROOT), "wall_s": round(time.time() - t_start, 1),
+                    "calib": os.path.relpath(a.calib, ROOT), "calls_shipped": a.shipped_calls,
+                    "shipped_model": os.path.relpath(a.shipped_model, ROOT), "wall_s": round(time.time() - t_start, 1),
                     "percentiles": "nearest rank over the measured calls (warm-up excluded)"},
             "notes": self.notes,
             "histograms": {"edges_us": [round(x, 4) for x in HIST_EDGES_US], "series": self.hist},
@@ -738,6 +957,7 @@ class Bench:
         groups = {
             "cnn_paper": ["onnxruntime_cnn_paper", "torch_cnn_paper"],
             "cnn_quadrant": ["onnxruntime_cnn_quadrant", "torch_cnn_quadrant"],
+            "shipped": ["onnxruntime_shipped"],
             "mvm_slopes": [n for n in self.peers if n.startswith("openblas_sgemv_slopes")],
             "mvm_frame": [n for n in self.peers if n.startswith("openblas_sgemv_frame")],
         }
@@ -752,9 +972,10 @@ class Bench:
                 c[c == 0] = np.nan
                 e = self.kernels.get(n) or self.peers.get(n)
                 lbl = f"{n} (p50 {e['p50_us']:.0f}, max {e['max_us']:.0f} us, n={e['calls']})"
-                ls = "--" if n in self.peers else ("-" if n.endswith("_2t") else ":")
+                ls = "--" if n in self.peers else ("-" if n.endswith("_2t") or n == "shipped" else ":")
                 ax.step(centers, c, where="mid", ls=ls, lw=1.3, label=lbl)
-            fl = [self.kernels[n]["floor_us"] for n in names if n in self.kernels and n.endswith("fp32_2t")]
+            fl = [self.kernels[n]["floor_us"] for n in names if n in self.kernels and (n.endswith("fp32_2t") or
+                                                                                        n == "shipped")]
             for f in fl:
                 ax.axvline(f, color="k", lw=0.8, alpha=0.6)
                 ax.text(f, 0.98, "fp32 floor, 2 cores ", rotation=90, va="top", ha="right", fontsize=7,
@@ -829,6 +1050,27 @@ def render_md(doc, pngs):
                  f"{k['flops_dense'] / 1e6:,.1f} | "
                  f"{k['bandwidth_floor_us']:,.1f} | {k['p50_over_bandwidth_floor']:.2f} | {k['compute_floor_us']:,.1f} | "
                  f"{k['p50_over_compute_floor']:.2f} |")
+    sh = doc["kernels"].get("shipped")
+    if sh:
+        ort = doc["peers"].get("onnxruntime_shipped")
+        L += ["", "## The shipped reconstructor (the default model as an RTC calls it)", "",
+              f"`{sh['model_dir']}` ({sh['model']}, {sh['input_layout']} input, cnn_output {sh['cnn_output']}) on "
+              f"`{sh['calib']}`, path **{sh['path']}**, {sh['dtype']}, 2 threads: raw uint16 frame in, modes out. "
+              "Floor = the convs' FLOPs at the FMA peak + the weight bytes (the slopes reconstructor rows the hybrid "
+              "reads included) at the read bandwidth, the ops running one after the other.", "",
+              "| path | calls | p50 us | p99.9 us | p99.9 unpreempted us | preempted | floor us (convs + weights) | "
+              "p50 / floor | ONNX Runtime p50 us | C / ORT (p50) |", "|---|---|---|---|---|---|---|---|---|---|",
+              f"| {sh['path']} | {sh['calls']:,} | {sh['p50_us']:,.1f} | {sh['p999_us']:,.1f} | "
+              f"{_fmt(sh['p999_unpreempted_us'])} | {100 * (sh['preempted_fraction'] or 0):.2f} % | "
+              f"{sh['floor_us']:,.1f} ({sh['floor_convs_compute_us']:,.1f} + {sh['floor_weights_bandwidth_us']:,.1f}) | "
+              f"{sh['p50_over_floor']:.2f} | {_fmt(ort['p50_us']) if ort else '-'} | "
+              f"{_fmt(ort['c_over_ort_p50'], 3) if ort else '-'} |"]
+        if ort:
+            ov = ort.get("session_run_overhead") or {}
+            L += ["", f"ONNX Runtime peer: {ort.get('onnx', '')}; timed from Python around `sess.run` of the raw "
+                  f"frame (an empty `sess.run` costs {_fmt(ov.get('p50_us'))} us p50 here); max |diff| vs the C "
+                  f"path {ort.get('max_abs_diff_vs_c_nm', float('nan')):.2g} nm (|modes| up to "
+                  f"{ort.get('max_abs_c_nm', float('nan')):.3g} nm)."]
     L += ["", "## Peers (same matrices, same model, same run)", "",
           "| peer | threads | calls | p50 us | p90 | p99 | p99.9 | p99.99 | max | what ran |", "|---|---|---|---|---|---|---|---|---|---|"]
     for n, p in doc["peers"].items():
@@ -921,6 +1163,8 @@ def main(argv=None):
     pp.add_argument("--json-out", required=True)
     pp.add_argument("--check-out", required=True)
     pp.add_argument("--onnx-out", required=True)
+    pp.add_argument("--shipped-calib", default=None,
+                    help="onnxruntime only: the whole frame -> modes graph (shipped_onnx) on this calibration")
     if argv is None:
         argv = sys.argv[1:]
     if argv and argv[0] == "peer":
@@ -944,6 +1188,11 @@ def main(argv=None):
     ap.add_argument("--slow-calls", type=int, default=1000, help="ONNX Runtime and PyTorch calls")
     ap.add_argument("--lock", type=int, default=1)
     ap.add_argument("--fifo", type=int, default=0)
+    ap.add_argument("--shipped-model", required=True, help="the default model's directory (manifest.json)")
+    ap.add_argument("--shipped-calib", required=True, help="its calibration")
+    ap.add_argument("--shipped-id", default="bs_fp32", help="its build linked into --bin")
+    ap.add_argument("--shipped-calls", type=int, default=100000, help="measured calls of the shipped entry")
+    ap.add_argument("--shipped-max-seconds", type=float, default=0, help="cap for the shipped entry (0: none)")
     ap.add_argument("--smoke", action="store_true", help="short floors (for make test)")
     a = ap.parse_args(argv)
     if a.calls_1t is None:

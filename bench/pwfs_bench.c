@@ -1,10 +1,10 @@
 /* pwfs-bench: latency of the generated kernels through the library API, and the hardware floors.
  *
  *   pwfs-bench list
- *   pwfs-bench run --model ID --path cnn|slopes|frame --threads 1|2 --frames RING.npy --calls N
+ *   pwfs-bench run --model ID --path cnn|slopes|frame|slopes_gc|hybrid --threads 1|2 --frames RING.npy --calls N
  *                  [--warmup W] [--max-seconds S --min-calls M] [--lock 0|1] [--fifo PRIO]
  *                  [--raw-out F.u64] [--preempt-out F.u8] [--check-out F.npy --check-frames K] [--json-out F.json]
- *   pwfs-bench layers --model ID --path cnn|slopes|frame --frames RING.npy [--calls N] [--json-out F.json]
+ *   pwfs-bench layers --model ID --path cnn|slopes|frame|slopes_gc|hybrid --frames RING.npy [--calls N] [--json-out F.json]
  *   pwfs-bench floor-bw --bytes B --threads 1|2 [--seconds S] [--json-out F.json]
  *   pwfs-bench floor-fma [--seconds S] [--json-out F.json]
  *
@@ -41,7 +41,7 @@ static const bench_model MODELS[] = {BENCH_MODELS};
 #undef X
 #define N_MODELS (sizeof MODELS / sizeof MODELS[0])
 
-static const char *PATH_NAMES[3] = {"cnn", "slopes", "frame"};
+static const char *PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
 
 static void die(const char *msg)
 {
@@ -76,8 +76,9 @@ static FILE *open_out(int argc, char **argv)
 
 /* ---- list: the linked models, with the weight bytes and FLOPs of each path ------------------- */
 /* flops: what the contract computes, each conv on its support pixels (docs/arithmetic.md section 4);
- * flops_dense: every conv on every pixel, as a model without the support would run. */
-typedef struct { double flops, flops_dense, bytes, bytes_stored; int wtype; int n_ops; } prog_cost;
+ * flops_dense: every conv on every pixel, as a model without the support would run; flops_conv: the
+ * convs' share of flops. */
+typedef struct { double flops, flops_dense, flops_conv, bytes, bytes_stored; int wtype; int n_ops; } prog_cost;
 
 static double support_pixels(const pwfsrec_op *op)
 {
@@ -117,6 +118,14 @@ static op_cost cost_of_op(const pwfsrec_op *op)
         c.bytes_stored = (double)op->n_blocks * 16.0 * op->n_in * el + (op->lin_bias ? 4.0 * op->n_out : 0.0);
         break;
     }
+    case PWFSREC_OP_GAIN:
+        /* the rss2 fma chain and one multiply per value; reads the edges and one gain table */
+        c.flops = 3.0 * op->n_values;
+        c.bytes = c.bytes_stored = 4.0 * ((double)op->n_values + (op->n_bins - 1));
+        break;
+    case PWFSREC_OP_ADD:
+        c.flops = (double)op->n_values;
+        break;
     default:
         break;
     }
@@ -134,6 +143,7 @@ static prog_cost cost_of(const pwfsrec_program *g)
         const op_cost o = cost_of_op(&g->ops[k]);
         c.flops += o.flops;
         c.flops_dense += o.flops_dense;
+        if (g->ops[k].type == PWFSREC_OP_CONV2D) c.flops_conv += o.flops;
         c.bytes += o.bytes;
         c.bytes_stored += o.bytes_stored;
         if (g->ops[k].type == PWFSREC_OP_LINEAR) c.wtype = g->ops[k].wtype;
@@ -160,16 +170,17 @@ static int cmd_list(int argc, char **argv)
         fprintf(f, "%s\n  {\"id\": \"%s\", \"name\": \"%s\", \"build_hash\": \"%s\", \"frame_h\": %d, \"frame_w\": %d, "
                    "\"workspace_bytes\": %zu, \"paths\": {", i ? "," : "", MODELS[i].id, m->name, m->hash_hex,
                 (int)m->frame_h, (int)m->frame_w, m->workspace_bytes);
-        const pwfsrec_program *progs[3] = {&m->cnn, &m->slopes, &m->frame};
+        const pwfsrec_program *progs[PWFSREC_N_PATHS] = {&m->cnn, &m->slopes, &m->frame, &m->slopes_gc, &m->hybrid};
         int first = 1;
-        for (int p = 0; p < 3; p++) {
+        for (int p = 0; p < PWFSREC_N_PATHS; p++) {
             if (progs[p]->n_ops == 0) continue;
             const prog_cost c = cost_of(progs[p]);
             const pwfsrec_op *op0 = &progs[p]->ops[0];
             fprintf(f, "%s\"%s\": {\"n_modes\": %d, \"n_ops\": %d, \"flops\": %.0f, \"flops_dense\": %.0f, "
-                       "\"bytes\": %.0f, \"bytes_stored\": %.0f, \"storage\": \"%s\", \"input\": \"%s\"}",
+                       "\"flops_conv\": %.0f, \"bytes\": %.0f, \"bytes_stored\": %.0f, \"storage\": \"%s\", "
+                       "\"input\": \"%s\"}",
                     first ? "" : ", ", PATH_NAMES[p], (int)progs[p]->n_out, c.n_ops, c.flops, c.flops_dense,
-                    c.bytes, c.bytes_stored, c.wtype >= 0 ? WT[c.wtype] : "none",
+                    c.flops_conv, c.bytes, c.bytes_stored, c.wtype >= 0 ? WT[c.wtype] : "none",
                     op0->type == PWFSREC_OP_PRE_CNN ? (op0->layout == PWFSREC_LAYOUT_QUADRANTS ? "quadrants" : "full")
                     : op0->type == PWFSREC_OP_PRE_SLOPES ? "slopes" : "frame");
             first = 0;
@@ -194,9 +205,9 @@ static const pwfsrec_model *model_path_ring(int argc, char **argv, int *path, np
         if (!strcmp(MODELS[i].id, id)) m = MODELS[i].model;
     if (!m) die("--model: not linked into this binary (pwfs-bench list)");
     *path = -1;
-    for (int p = 0; p < 3; p++)
+    for (int p = 0; p < PWFSREC_N_PATHS; p++)
         if (!strcmp(path_s, PATH_NAMES[p])) *path = p;
-    if (*path < 0) die("--path: cnn, slopes or frame");
+    if (*path < 0) die("--path: cnn, slopes, frame, slopes_gc or hybrid");
     if (pwfsrec_n_modes(m, (pwfsrec_path)*path) <= 0) die("this model was generated without that path");
     char err[512];
     if (npy_read(frames_p, ring, err, sizeof err) != 0) die(err);
@@ -359,7 +370,8 @@ static int cmd_layers(int argc, char **argv)
     npy_array ring;
     const pwfsrec_model *m = model_path_ring(argc, argv, &path, &ring);
     const char *id = opt_str(argc, argv, "--model", NULL);
-    const pwfsrec_program *g = path == 0 ? &m->cnn : path == 1 ? &m->slopes : &m->frame;
+    const pwfsrec_program *progs[PWFSREC_N_PATHS] = {&m->cnn, &m->slopes, &m->frame, &m->slopes_gc, &m->hybrid};
+    const pwfsrec_program *g = progs[path];
     const size_t npx = (size_t)m->frame_h * m->frame_w;
     const long n_ring = (long)ring.shape[0];
     const int n = g->n_ops;

@@ -1,6 +1,9 @@
 """Smoke run of `make bench` (bench/): a few hundred calls per kernel into build/bench-smoke, then only
 the shape of its output is checked: latency.json parses and has the keys issue 5 gives (machine,
-kernels, peers, histograms), latency.md and the histogram PNGs exist. Never a timing assertion."""
+kernels, peers, histograms), latency.md and the histogram PNGs exist; the shipped entry (the smoke's
+stand-in for a released model: codegen's random quadrant CNN with a linear base and a residual
+output) ran the hybrid path and its ONNX Runtime peer computes the same modes. Never a timing
+assertion. PWFS_BUILD names another build tree (default build/)."""
 import json
 import os
 import subprocess
@@ -8,7 +11,8 @@ import subprocess
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-OUT = os.path.join(ROOT, "build", "bench-smoke")
+BUILD = os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build"))
+OUT = os.path.join(BUILD, "bench-smoke")
 KERNEL_KEYS = ("threads", "dtype", "p50_us", "p90_us", "p99_us", "p999_us", "p9999_us", "max_us", "floor_us",
                "bytes", "flops", "calls")
 PEER_KEYS = ("threads", "p50_us", "p99_us", "p999_us", "p9999_us", "max_us", "calls")
@@ -17,7 +21,8 @@ PEER_KEYS = ("threads", "p50_us", "p99_us", "p999_us", "p9999_us", "max_us", "ca
 @pytest.fixture(scope="module")
 def smoke():
     env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS")}
-    r = subprocess.run(["make", "--no-print-directory", "-C", ROOT, "bench-smoke", f"BENCH_SMOKE_OUT={OUT}"],
+    build = [f"BUILD={BUILD}"] if "PWFS_BUILD" in os.environ else []
+    r = subprocess.run(["make", "--no-print-directory", "-C", ROOT, "bench-smoke", *build, f"BENCH_SMOKE_OUT={OUT}"],
                        capture_output=True, text=True, env=env, timeout=1800)
     assert r.returncode == 0, f"make bench-smoke failed:\n{r.stdout[-3000:]}\n{r.stderr[-6000:]}"
     with open(os.path.join(OUT, "latency.json")) as f:
@@ -29,7 +34,7 @@ def test_json_has_the_issue_5_schema(smoke):
     assert smoke["machine"]["cpus_online"] >= 1 and "openblas_corenames" in smoke["machine"]
     assert "steal_whole_run" in smoke["machine"]
     families = {k["kernel"] for k in smoke["kernels"].values()}
-    assert families == {"cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame"}
+    assert families == {"cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame", "shipped"}
     for name, k in smoke["kernels"].items():
         for key in KERNEL_KEYS:
             assert key in k, f"{name} lacks {key}"
@@ -59,7 +64,7 @@ def test_peers_and_histograms(smoke):
 def test_report_and_plots_exist(smoke):
     md = open(os.path.join(OUT, "latency.md")).read()
     assert "## Targets" in md and "## Kernels" in md
-    for fam in ("cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame"):
+    for fam in ("cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame", "shipped"):
         p = os.path.join(OUT, f"hist_{fam}.png")
         assert os.path.getsize(p) > 1000
         with open(p, "rb") as f:
@@ -98,3 +103,53 @@ def test_unpreempted_tails_partition_the_calls(smoke):
             assert u["calls"] + u["calls_preempted"] == e["calls"]
             assert u["max_us"] <= e["max_us"] and u["p50_us"] <= u["p999_us"] <= u["max_us"]
     assert "## Tails with and without preemption" in open(os.path.join(OUT, "latency.md")).read()
+
+
+def test_shipped_entry(smoke):
+    """kernels["shipped"]: the smoke's default model is a residual model with a linear base, so the
+    hybrid path ran, on 2 threads, the requested calls; its statistics, preemption counts and floor
+    hold together (the floor is the convs' compute floor plus the weights' bandwidth floor, the
+    weights counting the slopes rows the hybrid reads)."""
+    e = smoke["kernels"]["shipped"]
+    assert e["path"] == "hybrid" and e["kernel"] == "shipped" and e["threads"] == 2
+    assert e["cnn_output"] == "residual" and e["input_layout"] == "quadrants"
+    assert e["linear_base"] == {"n_modes": 400, "gain_tables": 4}
+    assert e["calls"] == smoke["run"]["calls_shipped"] == 300 and e["failed_calls"] == 0
+    assert e["min_us"] <= e["p50_us"] <= e["p999_us"] <= e["max_us"]
+    u = e["unpreempted"]
+    assert 0 <= u["calls_preempted"] <= e["calls"]
+    assert e["preempted_fraction"] == pytest.approx(u["calls_preempted"] / e["calls"], abs=1e-6)
+    if u["calls_preempted"] < e["calls"]:
+        assert e["p999_unpreempted_us"] == u["p999_us"]
+        assert u["p50_us"] <= e["p999_unpreempted_us"] <= e["max_us"]
+    assert 0 < e["floor_convs_compute_us"] and 0 < e["floor_weights_bandwidth_us"]
+    assert e["floor_us"] == pytest.approx(e["floor_convs_compute_us"] + e["floor_weights_bandwidth_us"], abs=2e-3)
+    assert e["p50_over_floor"] == pytest.approx(e["p50_us"] / e["floor_us"], rel=1e-2)
+    # weights: the quadrant CNN's (4 x 16 x 25 + 2 x 16 x 16 x 25 + 16 x 25 conv weights, biases, the fc)
+    # plus 400 rows of the 5616 slopes, plus one gain table and the three edges
+    cnn = smoke["kernels"]["cnn_quadrant_fp32_2t"]
+    assert e["bytes"] == cnn["bytes"] + 4 * (400 * 5616 + 400 + 3)
+    # FLOPs: the same convs (same architecture and mask, so the same support), the slopes (4 per valid
+    # pixel), the MVM, the gain schedule (3 per mode) and the add
+    assert e["flops_conv"] == cnn["flops_conv"] > 0
+    assert e["flops"] == cnn["flops"] + 4 * 2808 + 2 * 400 * 5616 + 3 * 400 + 400
+    peak = smoke["machine"]["fma_peak_gflops_per_core"]
+    assert e["floor_convs_compute_us"] == pytest.approx(e["flops_conv"] / (2 * peak) * 1e-3, rel=1e-3)
+    assert sum(smoke["histograms"]["series"]["shipped"]["counts"]) == e["calls"]
+
+
+def test_shipped_onnxruntime_peer(smoke):
+    """peers["onnxruntime_shipped"]: one ONNX graph from the raw frame to the modes (preprocessing,
+    network, slopes MVM, gain schedule, add) gives the C hybrid's modes to float32 rounding, and the
+    entry carries the C / ORT ratio of the medians."""
+    e, p = smoke["kernels"]["shipped"], smoke["peers"]["onnxruntime_shipped"]
+    assert p["path"] == "hybrid" and p["threads"] == 2 and p["calls"] == 10
+    assert "write_onnx" in p["onnx"] and "gain schedule" in p["onnx"]
+    assert p["min_us"] <= p["p50_us"] <= p["max_us"]
+    assert p["c_over_ort_p50"] == pytest.approx(e["p50_us"] / p["p50_us"], rel=1e-3)
+    assert e["c_over_onnxruntime_p50"] == p["c_over_ort_p50"]
+    assert p["max_abs_c_nm"] > 1.0
+    assert p["max_abs_diff_vs_c_nm"] <= 1e-4 * p["max_abs_c_nm"]
+    assert 0 < p["session_run_overhead"]["p50_us"] < p["p50_us"]
+    md = open(os.path.join(OUT, "latency.md")).read()
+    assert "## The shipped reconstructor" in md and "| hybrid | 300 |" in md
