@@ -21,7 +21,7 @@
 #include <cblas.h>
 
 #include "bench_util.h"
-#include "npy_io.h"
+#include "pwfsrec_npy.h"
 
 char *openblas_get_corename(void);
 char *openblas_get_config(void);
@@ -84,8 +84,8 @@ int main(int argc, char **argv)
         return 2;
     }
     char err[512];
-    npy_array a;
-    if (npy_read(mat, &a, err, sizeof err) != 0) { fprintf(stderr, "pwfs-bench-openblas: %s\n", err); return 2; }
+    pwfsrec_npy_array a;
+    if (pwfsrec_npy_read(mat, &a, err, sizeof err) != 0) { fprintf(stderr, "pwfs-bench-openblas: %s\n", err); return 2; }
     if (strcmp(a.dtype, "<f4") || a.ndim != 2) { fprintf(stderr, "pwfs-bench-openblas: want float32 [m, n]\n"); return 2; }
     const int m = (int)a.shape[0], n = (int)a.shape[1];
     float *A = NULL, *x = NULL, *y = NULL;

@@ -25,7 +25,7 @@
 
 #include "bench_floor.h"
 #include "bench_util.h"
-#include "npy_io.h"
+#include "pwfsrec_npy.h"
 #include "pwfsrec.h"
 #include "pwfsrec_kernels.h"
 
@@ -194,7 +194,7 @@ static int cmd_list(int argc, char **argv)
 
 /* --model ID --path P --frames RING.npy: the linked model, the path index, the ring (uint16
  * [n, frame_h, frame_w]); dies with one line on anything else. */
-static const pwfsrec_model *model_path_ring(int argc, char **argv, int *path, npy_array *ring)
+static const pwfsrec_model *model_path_ring(int argc, char **argv, int *path, pwfsrec_npy_array *ring)
 {
     const char *id = opt_str(argc, argv, "--model", NULL);
     const char *path_s = opt_str(argc, argv, "--path", "cnn");
@@ -210,7 +210,7 @@ static const pwfsrec_model *model_path_ring(int argc, char **argv, int *path, np
     if (*path < 0) die("--path: cnn, slopes, frame, slopes_gc or hybrid");
     if (pwfsrec_n_modes(m, (pwfsrec_path)*path) <= 0) die("this model was generated without that path");
     char err[512];
-    if (npy_read(frames_p, ring, err, sizeof err) != 0) die(err);
+    if (pwfsrec_npy_read(frames_p, ring, err, sizeof err) != 0) die(err);
     if (strcmp(ring->dtype, "<u2") || ring->ndim != 3 || ring->shape[1] != m->frame_h || ring->shape[2] != m->frame_w)
         die("--frames: want uint16 [n, frame_h, frame_w] for this model");
     return m;
@@ -232,7 +232,7 @@ static int cmd_run(int argc, char **argv)
     const long check_frames = (long)opt_num(argc, argv, "--check-frames", 4);
     if (calls < 1 || warmup < 1) die("--calls and --warmup must be >= 1");
     int path;
-    npy_array ring;
+    pwfsrec_npy_array ring;
     const pwfsrec_model *m = model_path_ring(argc, argv, &path, &ring);
     const char *id = opt_str(argc, argv, "--model", NULL);
     const int n_modes = pwfsrec_n_modes(m, (pwfsrec_path)path);
@@ -322,7 +322,7 @@ static int cmd_run(int argc, char **argv)
             memcpy(modes + (size_t)i * n_modes, out, (size_t)n_modes * sizeof(float));
         }
         const int64_t shape[2] = {k, n_modes};
-        if (npy_write(check_out, "<f4", 2, shape, modes, sizeof(float), err, sizeof err) != 0) die(err);
+        if (pwfsrec_npy_write(check_out, "<f4", 2, shape, modes, sizeof(float), err, sizeof err) != 0) die(err);
         free(modes);
     }
     const unsigned info = ctx->info;
@@ -367,7 +367,7 @@ static int cmd_layers(int argc, char **argv)
     const long rounds = (long)opt_num(argc, argv, "--calls", 300);
     if (rounds < 1) die("layers: --calls must be >= 1");
     int path;
-    npy_array ring;
+    pwfsrec_npy_array ring;
     const pwfsrec_model *m = model_path_ring(argc, argv, &path, &ring);
     const char *id = opt_str(argc, argv, "--model", NULL);
     const pwfsrec_program *progs[PWFSREC_N_PATHS] = {&m->cnn, &m->slopes, &m->frame, &m->slopes_gc, &m->hybrid};

@@ -54,11 +54,11 @@ $(RT_PC): runtime_c/pwfsrec.pc.in runtime_c/runtime.mk
 	sed -e 's|@PREFIX@|$(abspath $(BUILD))|' -e 's|@VERSION@|$(RT_VERSION)|' -e 's|@MODEL@|$(GEN_PREFIX)|' $< > $@
 
 # Tools (not part of the library; they may allocate): the CLI and the golden harness.
-RT_TOOL_SRC := runtime_c/tools/npy_io.c
-$(BUILD)/bin/pwfs-reconstruct: runtime_c/tools/pwfs_reconstruct.c $(RT_TOOL_SRC) runtime_c/tools/npy_io.h $(RT_LIB)
+RT_TOOL_SRC := runtime_c/tools/pwfsrec_npy.c
+$(BUILD)/bin/pwfs-reconstruct: runtime_c/tools/pwfs_reconstruct.c $(RT_TOOL_SRC) runtime_c/tools/pwfsrec_npy.h $(RT_LIB)
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) -Iruntime_c/tools -I$(RT_INC_DIR) -DPWFS_MODEL=$(GEN_PREFIX)_model $< $(RT_TOOL_SRC) -o $@ $(RT_LIB) $(RT_LIBS)
-$(BUILD)/bin/pwfs-golden: tests/c/golden/pwfs_golden.c $(RT_TOOL_SRC) runtime_c/tools/npy_io.h $(RT_LIB)
+$(BUILD)/bin/pwfs-golden: tests/c/golden/pwfs_golden.c $(RT_TOOL_SRC) runtime_c/tools/pwfsrec_npy.h $(RT_LIB)
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) -Iruntime_c/tools -I$(RT_INC_DIR) -DPWFS_MODEL=$(GEN_PREFIX)_model $< $(RT_TOOL_SRC) -o $@ $(RT_LIB) $(CMOCKA_LIBS) $(RT_LIBS)
 

@@ -10,7 +10,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "npy_io.h"
+#include "pwfsrec_npy.h"
 #include "pwfsrec.h"
 
 extern const pwfsrec_model PWFS_MODEL;
@@ -70,8 +70,8 @@ int main(int argc, char **argv)
         return 2;
     }
     char err[512];
-    npy_array fr;
-    if (npy_read(frames_path, &fr, err, sizeof err) != 0) { fprintf(stderr, "pwfs-reconstruct: %s\n", err); return 2; }
+    pwfsrec_npy_array fr;
+    if (pwfsrec_npy_read(frames_path, &fr, err, sizeof err) != 0) { fprintf(stderr, "pwfs-reconstruct: %s\n", err); return 2; }
     const int is_f32 = !strcmp(fr.dtype, "<f4");
     if ((!is_f32 && strcmp(fr.dtype, "<u2")) || fr.ndim != 3 || fr.shape[1] != m->frame_h || fr.shape[2] != m->frame_w) {
         fprintf(stderr, "pwfs-reconstruct: %s: expected uint16 or float32 [N, %d, %d], got %s with %d dims\n",
@@ -105,8 +105,8 @@ int main(int argc, char **argv)
     pwfsrec_shutdown(ctx);
     if (rc == 0) {
         const int64_t shape[2] = {n, n_modes};
-        if (npy_write(out_path, "<f4", 2, shape, modes, 4, err, sizeof err) != 0 ||
-            (status_path && npy_write(status_path, "<i4", 1, shape, status, 4, err, sizeof err) != 0)) {
+        if (pwfsrec_npy_write(out_path, "<f4", 2, shape, modes, 4, err, sizeof err) != 0 ||
+            (status_path && pwfsrec_npy_write(status_path, "<i4", 1, shape, status, 4, err, sizeof err) != 0)) {
             fprintf(stderr, "pwfs-reconstruct: %s\n", err);
             rc = 2;
         }

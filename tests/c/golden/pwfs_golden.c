@@ -25,7 +25,7 @@
 
 #include <cmocka.h>
 
-#include "npy_io.h"
+#include "pwfsrec_npy.h"
 #include "pwfsrec.h"
 #include "pwfsrec_kernels.h"
 
@@ -55,11 +55,11 @@ static int supported(int kernels)
          : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_cpu_has_avx2() : 1;
 }
 
-static int load(const char *name, npy_array *a)
+static int load(const char *name, pwfsrec_npy_array *a)
 {
     char path[4096], err[512];
     snprintf(path, sizeof path, "%s/%s", g_dir, name);
-    if (npy_read(path, a, err, sizeof err) != 0) {
+    if (pwfsrec_npy_read(path, a, err, sizeof err) != 0) {
         print_error("%s\n", err);
         return -1;
     }
@@ -90,7 +90,7 @@ static void check_path(pwfsrec_path path, int is_f32)
 {
     if (pwfsrec_n_modes(MODEL, path) == 0) { print_message("  %s: not generated, skipped\n", PATH_NAMES[path]); return; }
     char name[256];
-    npy_array fr, ex, stx;
+    pwfsrec_npy_array fr, ex, stx;
     snprintf(name, sizeof name, "frames_%s.npy", is_f32 ? "f32" : "u16");
     assert_int_equal(load(name, &fr), 0);
     snprintf(name, sizeof name, "expected_%s_%s.npy", PATH_NAMES[path], is_f32 ? "f32" : "u16");
@@ -201,7 +201,7 @@ static void test_gain_op(void **s)
     const pwfsrec_op *op = NULL;
     for (int32_t k = 0; k < g->n_ops; k++) if (g->ops[k].type == PWFSREC_OP_GAIN) op = &g->ops[k];
     assert_non_null(op);
-    npy_array fr, stx;
+    pwfsrec_npy_array fr, stx;
     assert_int_equal(load("frames_u16.npy", &fr), 0);
     assert_int_equal(load("status_slopes_gc_u16.npy", &stx), 0);
     int64_t i = 0;
@@ -242,7 +242,7 @@ static void test_mixed_paths(void **s)
     (void)s;
     const pwfsrec_path paths[PWFSREC_N_PATHS] = {PWFSREC_PATH_CNN, PWFSREC_PATH_SLOPES, PWFSREC_PATH_FRAME,
                                                  PWFSREC_PATH_SLOPES_GC, PWFSREC_PATH_HYBRID};
-    npy_array fr, ex[PWFSREC_N_PATHS], stx[PWFSREC_N_PATHS];
+    pwfsrec_npy_array fr, ex[PWFSREC_N_PATHS], stx[PWFSREC_N_PATHS];
     char name[256];
     assert_int_equal(load("frames_u16.npy", &fr), 0);
     int present[PWFSREC_N_PATHS] = {0, 0, 0, 0, 0}, max_modes = 1;
@@ -332,7 +332,7 @@ static size_t op_extent(const pwfsrec_op *op)
 static void test_layers_all_variants(void **s)
 {
     (void)s;
-    npy_array fr;
+    pwfsrec_npy_array fr;
     assert_int_equal(load("frames_u16.npy", &fr), 0);
     pwfsrec_status st;
     int n_compared = 0;
@@ -387,7 +387,7 @@ static void test_layers_all_variants(void **s)
 static void test_debug_run_ops_in_steps(void **s)
 {
     (void)s;
-    npy_array fr;
+    pwfsrec_npy_array fr;
     assert_int_equal(load("frames_u16.npy", &fr), 0);
     pwfsrec_status st;
     pwfsrec_ctx *a = new_ctx(1, PWFSREC_KERNELS_AUTO, &st), *b = new_ctx(1, PWFSREC_KERNELS_AUTO, &st);
@@ -571,7 +571,7 @@ static void test_tile_checks(void **s)
 static void test_bad_arguments(void **s)
 {
     (void)s;
-    npy_array fr;
+    pwfsrec_npy_array fr;
     assert_int_equal(load("frames_u16.npy", &fr), 0);
     const int n_modes = pwfsrec_n_modes(MODEL, PWFSREC_PATH_CNN);
     float *out = malloc((size_t)n_modes * sizeof(float));
@@ -635,7 +635,7 @@ static void test_latency(void **s)
 {
     (void)s;
     if (g_latency_frames <= 0) { skip(); return; }
-    npy_array fr;
+    pwfsrec_npy_array fr;
     assert_int_equal(load("frames_u16.npy", &fr), 0);
     const size_t npx = (size_t)MODEL->frame_h * MODEL->frame_w;
     double *t = malloc((size_t)g_latency_frames * sizeof(double));
@@ -643,7 +643,7 @@ static void test_latency(void **s)
     for (int p = 0; p < PWFSREC_N_PATHS; p++) {
         if (pwfsrec_n_modes(MODEL, (pwfsrec_path)p) == 0) continue;
         char name[64];
-        npy_array stx;
+        pwfsrec_npy_array stx;
         snprintf(name, sizeof name, "status_%s_u16.npy", PATH_NAMES[p]);
         assert_int_equal(load(name, &stx), 0);
         int64_t good[4096];

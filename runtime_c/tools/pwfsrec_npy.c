@@ -1,5 +1,5 @@
-/* .npy reading/writing for the tools (see npy_io.h). */
-#include "npy_io.h"
+/* .npy reading/writing for the runtime's tools (see pwfsrec_npy.h). */
+#include "pwfsrec_npy.h"
 
 #include <stdio.h>
 #include <stdlib.h>
@@ -12,7 +12,7 @@ static size_t dtype_size(const char *d)
     return 0;
 }
 
-int npy_read(const char *path, npy_array *a, char *err, size_t errlen)
+int pwfsrec_npy_read(const char *path, pwfsrec_npy_array *a, char *err, size_t errlen)
 {
     memset(a, 0, sizeof *a);
     FILE *f = fopen(path, "rb");
@@ -61,8 +61,8 @@ int npy_read(const char *path, npy_array *a, char *err, size_t errlen)
     return 0;
 }
 
-int npy_write(const char *path, const char *dtype, int ndim, const int64_t *shape, const void *data,
-              size_t elem_size, char *err, size_t errlen)
+int pwfsrec_npy_write(const char *path, const char *dtype, int ndim, const int64_t *shape, const void *data,
+                      size_t elem_size, char *err, size_t errlen)
 {
     char hdr[256], shp[128] = "";
     size_t count = 1;
