@@ -525,7 +525,8 @@ def evaluate_all(args):
     ck = None
     if args.run:
         main_cnn, ck = load_run(args.run, "CNN")
-        export_model(os.path.join(args.run, "best.pt"), os.path.join(work, "model"), onnx=False)
+        export_model(os.path.join(args.run, "best.pt"), os.path.join(work, "model"), name=manifest.get("name"),
+                     onnx=False, calib_dir=args.calib)
         if model_hash(os.path.join(work, "model")) != mhash:
             raise InputError(f"{args.run}/best.pt does not export to {args.model} (another run, or "
                              f"re-trained since the export: make export-model)")
