@@ -83,8 +83,8 @@ typedef struct { double flops, flops_dense, flops_conv, bytes, bytes_stored; int
 static double support_pixels(const pwfsrec_op *op)
 {
     double n = 0.0;
-    for (int32_t t = 0; t < op->n_tiles; t++)
-        for (unsigned m = op->tile_mask[t]; m; m &= m - 1u) n += 1.0;
+    for (int32_t t = 0; t < op->u.conv.n_tiles; t++)
+        for (unsigned m = op->u.conv.tile_mask[t]; m; m &= m - 1u) n += 1.0;
     return n;
 }
 
@@ -99,32 +99,34 @@ static op_cost cost_of_op(const pwfsrec_op *op)
     switch (op->type) {
     case PWFSREC_OP_PRE_CNN:
     case PWFSREC_OP_PRE_FRAME:
-        c.flops = 2.0 * op->geom.h * op->geom.w;                /* one fma per pixel */
+        c.flops = 2.0 * op->u.pre.geom.h * op->u.pre.geom.w;    /* one fma per pixel */
         break;
     case PWFSREC_OP_PRE_SLOPES:
-        c.flops = 4.0 * op->n_valid;                            /* one fma per slope */
+        c.flops = 4.0 * op->u.pre.n_valid;                      /* one fma per slope */
         break;
     case PWFSREC_OP_CONV2D: {
-        const double w = (double)op->cout * op->cin * op->kernel * op->kernel;
+        const pwfsrec_conv_args *a = &op->u.conv;
+        const double w = (double)a->cout * a->cin * a->kernel * a->kernel;
         c.flops = 2.0 * w * support_pixels(op);
-        c.flops_dense = 2.0 * w * op->geom.h * op->geom.w;
-        c.bytes = c.bytes_stored = (w + (op->bias ? op->cout : 0)) * 4.0;
+        c.flops_dense = 2.0 * w * a->geom.h * a->geom.w;
+        c.bytes = c.bytes_stored = (w + (a->bias ? a->cout : 0)) * 4.0;
         break;
     }
     case PWFSREC_OP_LINEAR: {
-        const double el = op->wtype == PWFSREC_W_F32 ? 4.0 : 2.0;
-        c.flops = 2.0 * (double)op->n_out * op->n_in;
-        c.bytes = (double)op->n_out * op->n_in * el + (op->lin_bias ? 4.0 * op->n_out : 0.0);
-        c.bytes_stored = (double)op->n_blocks * 16.0 * op->n_in * el + (op->lin_bias ? 4.0 * op->n_out : 0.0);
+        const pwfsrec_linear_args *a = &op->u.linear;
+        const double el = a->wtype == PWFSREC_W_F32 ? 4.0 : 2.0;
+        c.flops = 2.0 * (double)a->n_out * a->n_in;
+        c.bytes = (double)a->n_out * a->n_in * el + (a->bias ? 4.0 * a->n_out : 0.0);
+        c.bytes_stored = (double)a->n_blocks * 16.0 * a->n_in * el + (a->bias ? 4.0 * a->n_out : 0.0);
         break;
     }
     case PWFSREC_OP_GAIN:
         /* the rss2 fma chain and one multiply per value; reads the edges and one gain table */
-        c.flops = 3.0 * op->n_values;
-        c.bytes = c.bytes_stored = 4.0 * ((double)op->n_values + (op->n_bins - 1));
+        c.flops = 3.0 * op->u.gain.n_values;
+        c.bytes = c.bytes_stored = 4.0 * ((double)op->u.gain.n_values + (op->u.gain.n_bins - 1));
         break;
     case PWFSREC_OP_ADD:
-        c.flops = (double)op->n_values;
+        c.flops = (double)op->u.add.n_values;
         break;
     default:
         break;
@@ -146,7 +148,7 @@ static prog_cost cost_of(const pwfsrec_program *g)
         if (g->ops[k].type == PWFSREC_OP_CONV2D) c.flops_conv += o.flops;
         c.bytes += o.bytes;
         c.bytes_stored += o.bytes_stored;
-        if (g->ops[k].type == PWFSREC_OP_LINEAR) c.wtype = g->ops[k].wtype;
+        if (g->ops[k].type == PWFSREC_OP_LINEAR) c.wtype = g->ops[k].u.linear.wtype;
     }
     return c;
 }
@@ -181,7 +183,7 @@ static int cmd_list(int argc, char **argv)
                        "\"input\": \"%s\"}",
                     first ? "" : ", ", PATH_NAMES[p], (int)progs[p]->n_out, c.n_ops, c.flops, c.flops_dense,
                     c.flops_conv, c.bytes, c.bytes_stored, c.wtype >= 0 ? WT[c.wtype] : "none",
-                    op0->type == PWFSREC_OP_PRE_CNN ? (op0->layout == PWFSREC_LAYOUT_QUADRANTS ? "quadrants" : "full")
+                    op0->type == PWFSREC_OP_PRE_CNN ? (op0->u.pre.layout == PWFSREC_LAYOUT_QUADRANTS ? "quadrants" : "full")
                     : op0->type == PWFSREC_OP_PRE_SLOPES ? "slopes" : "frame");
             first = 0;
         }

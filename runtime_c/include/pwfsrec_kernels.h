@@ -1,8 +1,9 @@
 /* pwfsrec_kernels.h: the kernels behind the runtime, public so tests (and integrators who drive
  * ops themselves) can call each variant directly and compare them bit for bit.
  *
- * Every kernel takes the op descriptor (shapes, weights), raw input/output pointers into the
- * workspace, and (part, n_parts): it computes only its share of the outputs,
+ * Every kernel takes the op descriptor (its arguments in the union member of its type,
+ * pwfsrec_model.h: op->u.conv, op->u.linear, ...), raw input/output pointers into the workspace,
+ * and (part, n_parts): it computes only its share of the outputs,
  * outputs [n * part / n_parts, n * (part + 1) / n_parts) of its own unit (rows, tiles, blocks,
  * values). Shares never overlap and no output's fma chain is ever split, so any n_parts gives the
  * same bits (docs/arithmetic.md). Kernels return PWFSREC_E_ARG on a bad argument and never allocate.
@@ -76,12 +77,12 @@ pwfsrec_status pwfsrec_mvm_f16_avx2(const pwfsrec_op *op, const float *x, float 
 pwfsrec_status pwfsrec_mvm_bf16_avx2(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
 
 /* GAIN (gain-scheduled modal gains, pwfsrec_model.h): every part computes rss2 over all
- * op->n_values inputs and the bin, then writes its share of out = gains[bin] * in (unit = values).
+ * op->u.gain.n_values inputs and the bin, then writes its share of out = gains[bin] * in (unit = values).
  * `bin_out` (may be NULL) receives the bin, 0 .. n_bins-1. Portable C99 only: one 400-step chain
  * and 400 multiplies, nothing to vectorise differently. out must not overlap in. */
 pwfsrec_status pwfsrec_gain_f32(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts,
                                 int32_t *bin_out);
-/* ADD: out[i] = a[i] + b[i] for this part's share of op->n_values (unit = values). */
+/* ADD: out[i] = a[i] + b[i] for this part's share of op->u.add.n_values (unit = values). */
 pwfsrec_status pwfsrec_add_f32(const pwfsrec_op *op, const float *a, const float *b, float *out, int part,
                                int n_parts);
 

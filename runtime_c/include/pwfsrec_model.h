@@ -9,6 +9,7 @@
  * A conv computes only its support (docs/arithmetic.md section 4): the pixels the model's output
  * depends on, listed as 16-pixel tiles with masks; its other pixels keep whatever the buffer held,
  * which no computed output ever reads (the argument: codegen/layout.py, conv_supports).
+ * Each op is a common header (type, name, in, out) and a union of per-op argument structs.
  * The generator plans the offsets; pwfsrec_init checks every one against workspace_bytes. */
 #ifndef PWFSREC_MODEL_H
 #define PWFSREC_MODEL_H
@@ -16,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 3u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 4u      /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
 #define PWFSREC_MAX_PRE_OPS 2     /* preprocessing ops per program: the hybrid has PRE_SLOPES and PRE_CNN */
@@ -44,68 +45,115 @@ typedef struct {
     int32_t plane_stride;     /* floats between channels: >= (h + 2 halo) row_stride + 16, multiple of 16 */
 } pwfsrec_geom;
 
+/* Per-op arguments (one struct per op kind, the union member of pwfsrec_op named below). Offsets
+ * are in floats from the workspace base; counts are elements; pointers are const model data that
+ * outlive every context, 64-byte aligned where a kernel loads them as vectors. pwfsrec_init checks
+ * once what the kernels rely on (offsets and extents against the workspace, weight pointers,
+ * shapes, conv tiles, gain edges), so the hot path does not. */
+
+/* PRE_CNN, PRE_FRAME, PRE_SLOPES (u.pre; docs/arithmetic.md sections 3 and 5): the raw frame
+ * (uint16 or float, H x W row-major) scaled by the frame's flux, minus a reference.
+ *   PRE_CNN:    out = padded input tensor (geom: 1 plane [FULL] or 4 quadrant planes, planar padded
+ *               layout of the conv tensors; geom.h x geom.w is the frame, or one quadrant of it),
+ *               x = fma(I, scale / total, -ref[p]), ref [H*W] row-major, scale = 1000.
+ *   PRE_FRAME:  out = dI vector [geom.h * geom.w] (= H*W, row-major, no halo), scale = 1.
+ *   PRE_SLOPES: out = slopes [2 n_valid] (x slopes then y slopes), from the four pupils' valid
+ *               pixels; ref [2 n_valid]; scale unused (the flux is the valid pixels' sum). */
 typedef struct {
-    int32_t type;             /* pwfsrec_op_type */
-    const char *name;         /* layer name in manifest.json (for layer-by-layer debugging) */
-    int32_t in, out;          /* workspace offsets, floats */
-
-    /* PRE_*: the reference subtracted after scaling (section 2), n_pixels = frame H*W */
-    const float *ref;         /* CNN/FRAME: [H*W] row-major; SLOPES: [2 n_valid] */
-    float scale;              /* 1000 (CNN) or 1 (FRAME) */
+    const float *ref;         /* CNN/FRAME: [H*W] row-major; SLOPES: [2 n_valid]; never NULL */
+    float scale;              /* CNN: 1000, FRAME: 1 (dimensionless) */
     int32_t layout;           /* PRE_CNN: pwfsrec_layout */
+    pwfsrec_geom geom;        /* PRE_CNN: the input tensor's geometry; PRE_FRAME: h, w of the frame */
     const int32_t *valid;     /* PRE_SLOPES: [4][n_valid] flat frame indices, pupils I1..I4 */
-    int32_t n_valid;
+    int32_t n_valid;          /* PRE_SLOPES: valid pixels per pupil, >= 1 */
+} pwfsrec_pre_args;
 
-    /* CONV2D (in/out share geom) */
-    pwfsrec_geom geom;
-    int32_t cin, cout, kernel, pad, relu;
+/* CONV2D (u.conv): stride 1, 'same' zero padding (kernel = 2 pad + 1, pad <= geom.halo), optional
+ * fused ReLU; in and out share geom (planar C x (H + 2 halo) x row_stride, zero halos).
+ *   out[co][p] = relu?(fma chain from bias[co] or +0 over ci, ky, kx of w[co][ci][ky][kx] in[ci][p + tap])
+ * computed only on the support: n_tiles 16-pixel tiles of the flattened plane, in increasing offset
+ * order. Tile t covers plane offsets tile_offset[t] + [0, 16), and bit l of tile_mask[t] is set when
+ * pixel tile_offset[t] + l is computed (a real pixel of the support; halo bits are 0). Kernels split
+ * the tiles between parts. Every tile starts between the plane's first and last real pixel and past
+ * the previous tile's 16 lanes, so all its taps stay inside the plane and no pixel is written twice
+ * (pwfsrec_init checks this and every mask bit). */
+typedef struct {
+    pwfsrec_geom geom;        /* of in and out; c is informative (cin planes in, cout out) */
+    int32_t cin, cout;        /* channels in and out, >= 1 */
+    int32_t kernel, pad;      /* kernel = 2 pad + 1, pad <= geom.halo */
+    int32_t relu;             /* 1: ReLU fused after the chain, (v > 0 ? v : +0) */
     const float *w_oihw;      /* [cout][cin][k][k]: the reference kernel's plain layout */
     const float *w_blocked;   /* per channel group (8,4,2,1 greedy): [cin][k][k][group], optimised */
     const float *bias;        /* [cout] or NULL */
-    /* The support as n_tiles 16-pixel tiles of the flattened plane, in increasing offset order:
-     * tile t covers plane offsets tile_offset[t] + [0, 16), and bit l of tile_mask[t] is set when
-     * pixel tile_offset[t] + l is computed (a real pixel of the support; halo bits are 0). Kernels
-     * split the tiles between parts. Every tile starts between the plane's first and last real
-     * pixel, so all its taps stay inside the plane (pwfsrec_init checks this and every mask bit). */
-    const int32_t *tile_offset;
-    const uint16_t *tile_mask;
-    int32_t n_tiles;
+    const int32_t *tile_offset;   /* [n_tiles] plane offsets, strictly increasing by >= 16 */
+    const uint16_t *tile_mask;    /* [n_tiles] nonzero lane masks */
+    int32_t n_tiles;          /* >= 0 */
+} pwfsrec_conv_args;
 
-    /* RELU */
-    int32_t count;
+/* RELU (u.relu): standalone, in place over count floats at `in` (= out): v > 0 ? v : +0. */
+typedef struct {
+    int32_t count;            /* floats, >= 0 */
+} pwfsrec_relu_args;
 
-    /* GATHER: n entries, offsets into `in` */
-    const int32_t *index;
-    int32_t n;
+/* GATHER (u.gather): out[j] = in[index[j]], j < n (the pupil pixels of a padded tensor). */
+typedef struct {
+    const int32_t *index;     /* [n] offsets into `in`, floats */
+    int32_t n;                /* gathered values, >= 1 */
+} pwfsrec_gather_args;
 
-    /* LINEAR: y[o] = fma chain over i < n_in of W[o][i] x[i], from bias[o] or +0 */
-    int32_t n_in, n_out, n_blocks;   /* n_blocks = ceil(n_out / 16); rows n_out .. 16 n_blocks - 1
-                                      * are padding: zero, or (slopes_gc, which reads the first rows
-                                      * of the slopes path's table) that table's next rows. Either
-                                      * way they are computed into y's padding and never read. */
-    int32_t wtype;            /* pwfsrec_wtype */
+/* LINEAR (u.linear; docs/arithmetic.md section 4): y[o] = fma chain over i < n_in of W[o][i] x[i],
+ * from bias[o] or +0, in index order. W is stored in 16-row blocks: row o is lane o % 16 of block
+ * o / 16. n_blocks = ceil(n_out / 16); rows n_out .. 16 n_blocks - 1 are padding: zero, or
+ * (slopes_gc, which reads the first rows of the slopes path's table) that table's next rows. Either
+ * way they are computed into y's padding (out holds 16 n_blocks floats) and never read. */
+typedef struct {
+    int32_t n_in, n_out;      /* >= 1 */
+    int32_t n_blocks;         /* ceil(n_out / 16) */
+    int32_t wtype;            /* pwfsrec_wtype: storage of w_rows16 */
     const void *w_rows16;     /* [n_blocks][n_in][16] of float or uint16 (fp16 / bf16 bits) */
-    const float *lin_bias;    /* [n_out] or NULL */
+    const float *bias;        /* [n_out] or NULL */
+} pwfsrec_linear_args;
 
-    /* GAIN (docs/arithmetic.md section 6): the modal optical-gain compensation of a linear
-     * estimate, scheduled on its size. Why: a PWFS's optical gain falls as the wavefront grows, so
-     * a linear reconstructor under-estimates large aberrations by a mode-dependent factor; one gain
-     * table per band of the estimate's RSS undoes most of it. v = in[0 .. n_values-1], modes in nm.
-     *   rss2 = fma chain from +0 over i = 0 .. n_values-1 of v[i] * v[i]    (nm^2; one chain, never
-     *          split: with two parts each computes the whole chain, same bits)
-     *   bin  = number of k in 0 .. n_bins-2 with rss2 >= edge2[k]           (0 .. n_bins-1)
-     *   out[i] = gains[bin * n_values + i] * v[i]                           (one f32 multiply)
-     * edge2[k] = RN32(rss_edges_nm[k]^2) of the manifest, nm^2, strictly ascending, finite, > 0;
-     * NULL when n_bins == 1 (a plain per-mode gain). gains: [n_bins][n_values], finite. `out` must
-     * not overlap `in` (the other part still reads all of `in` for rss2). Unit = values. */
-    int32_t n_values;         /* GAIN, ADD: values in and out, >= 1 */
-    int32_t n_bins;           /* GAIN: gain tables, >= 1 */
-    const float *edge2;       /* GAIN: [n_bins - 1] squared RSS bin edges, nm^2, or NULL */
-    const float *gains;       /* GAIN: [n_bins][n_values], dimensionless */
+/* GAIN (u.gain; docs/arithmetic.md section 6): the modal optical-gain compensation of a linear
+ * estimate, scheduled on its size. Why: a PWFS's optical gain falls as the wavefront grows, so a
+ * linear reconstructor under-estimates large aberrations by a mode-dependent factor; one gain table
+ * per band of the estimate's RSS undoes most of it. v = in[0 .. n_values-1], modes in nm.
+ *   rss2 = fma chain from +0 over i = 0 .. n_values-1 of v[i] * v[i]    (nm^2; one chain, never
+ *          split: with two parts each computes the whole chain, same bits)
+ *   bin  = number of k in 0 .. n_bins-2 with rss2 >= edge2[k]           (0 .. n_bins-1)
+ *   out[i] = gains[bin * n_values + i] * v[i]                           (one f32 multiply)
+ * `out` must not overlap `in` (the other part still reads all of `in` for rss2). Unit = values. */
+typedef struct {
+    int32_t n_values;         /* values in and out, >= 1 */
+    int32_t n_bins;           /* gain tables, >= 1 */
+    const float *edge2;       /* [n_bins - 1] RN32(rss_edges_nm[k]^2), nm^2, strictly ascending,
+                               * finite, > 0; NULL when n_bins == 1 (a plain per-mode gain) */
+    const float *gains;       /* [n_bins][n_values], finite, dimensionless */
+} pwfsrec_gain_args;
 
-    /* ADD: out[i] = in[i] + in2[i] (one f32 add), i < n_values; the hybrid's linear estimate plus
-     * the network's correction, nm. Unit = values. */
+/* ADD (u.add): out[i] = in[i] + in2[i] (one f32 add), i < n_values; the hybrid's linear estimate
+ * plus the network's correction, nm. Unit = values. */
+typedef struct {
     int32_t in2;              /* workspace offset of the second operand, floats */
+    int32_t n_values;         /* >= 1 */
+} pwfsrec_add_args;
+
+/* One op: a common header, then the arguments of its type in the union member named by the type
+ * (PRE_* -> pre, CONV2D -> conv, RELU -> relu, GATHER -> gather, LINEAR -> linear, GAIN -> gain,
+ * ADD -> add). Only that member is meaningful; generated code initialises only it. */
+typedef struct {
+    int32_t type;             /* pwfsrec_op_type */
+    const char *name;         /* layer name in manifest.json (for layer-by-layer debugging) */
+    int32_t in, out;          /* workspace offsets, floats (PRE_*: in unused, the frame is an argument) */
+    union {
+        pwfsrec_pre_args pre;
+        pwfsrec_conv_args conv;
+        pwfsrec_relu_args relu;
+        pwfsrec_gather_args gather;
+        pwfsrec_linear_args linear;
+        pwfsrec_gain_args gain;
+        pwfsrec_add_args add;
+    } u;
 } pwfsrec_op;
 
 typedef struct {

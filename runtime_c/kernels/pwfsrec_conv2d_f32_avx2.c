@@ -23,19 +23,19 @@ static inline __m256i half_mask(uint16_t tile_mask, int h)
 }
 
 #define CONV_TILES(NC, NT)                                                                          \
-static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float *out,               \
+static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, float *out,        \
                                    const float *wg, int32_t ws, int32_t c0, int32_t t0, int32_t t1) \
 {                                                                                                    \
-    const int32_t cin = op->cin, k = op->kernel, pad = op->pad;                                      \
-    const int32_t rs = op->geom.row_stride, ps = op->geom.plane_stride;                              \
+    const int32_t cin = a->cin, k = a->kernel, pad = a->pad;                                      \
+    const int32_t rs = a->geom.row_stride, ps = a->geom.plane_stride;                              \
     const __m256 zero = _mm256_setzero_ps();                                                         \
     const int32_t tap0 = pad * rs + pad;            /* tap (0, 0) sits tap0 floats before the pixel */ \
     for (int32_t t = t0; t + NT <= t1; t += NT) {                                                    \
         int32_t d[NT];                                                                               \
-        for (int j = 0; j < NT; j++) d[j] = op->tile_offset[t + j] - tap0;                           \
+        for (int j = 0; j < NT; j++) d[j] = a->tile_offset[t + j] - tap0;                           \
         __m256 acc[2 * NT][NC];                                                                      \
         for (int c = 0; c < NC; c++) {                                                               \
-            const __m256 b = op->bias ? _mm256_set1_ps(op->bias[c0 + c]) : zero;                     \
+            const __m256 b = a->bias ? _mm256_set1_ps(a->bias[c0 + c]) : zero;                     \
             for (int j = 0; j < 2 * NT; j++) acc[j][c] = b;                                          \
         }                                                                                            \
         const float *wp = wg;                                                                        \
@@ -53,11 +53,11 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_op *op, const float *in, float 
             }                                                                                        \
         }                                                                                            \
         for (int j = 0; j < 2 * NT; j++) {                                                           \
-            const __m256i m = half_mask(op->tile_mask[t + j / 2], j % 2);                            \
+            const __m256i m = half_mask(a->tile_mask[t + j / 2], j % 2);                            \
             for (int c = 0; c < NC; c++) {                                                           \
                 __m256 v = acc[j][c];                                                                \
                 /* (v > 0 ? v : +0): compare-and-zero, not max, so -0 and NaN give +0 */             \
-                if (op->relu) v = _mm256_and_ps(v, _mm256_cmp_ps(v, zero, _CMP_GT_OQ));              \
+                if (a->relu) v = _mm256_and_ps(v, _mm256_cmp_ps(v, zero, _CMP_GT_OQ));              \
                 _mm256_maskstore_ps(out + (size_t)(c0 + c) * ps + d[j / 2] + 8 * (j % 2) + tap0, m, v); \
             }                                                                                        \
         }                                                                                            \
@@ -72,28 +72,28 @@ CONV_TILES(1, 1)
 
 pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts)
 {
-    if (op == NULL || in == NULL || out == NULL || op->w_blocked == NULL || op->tile_offset == NULL ||
-        op->tile_mask == NULL)
-        return PWFSREC_E_ARG;
-    if (op->pad > op->geom.halo || op->kernel != 2 * op->pad + 1) return PWFSREC_E_ARG;
+    if (op == NULL || in == NULL || out == NULL) return PWFSREC_E_ARG;
+    const pwfsrec_conv_args *a = &op->u.conv;
+    if (a->w_blocked == NULL || a->tile_offset == NULL || a->tile_mask == NULL) return PWFSREC_E_ARG;
+    if (a->pad > a->geom.halo || a->kernel != 2 * a->pad + 1) return PWFSREC_E_ARG;
     int32_t t0, t1;
-    pwfsrec_share(op->n_tiles, part, n_parts, &t0, &t1);
-    const int32_t taps = op->cin * op->kernel * op->kernel;
-    const float *wg = op->w_blocked;
-    int32_t c0 = 0, left = op->cout;
+    pwfsrec_share(a->n_tiles, part, n_parts, &t0, &t1);
+    const int32_t taps = a->cin * a->kernel * a->kernel;
+    const float *wg = a->w_blocked;
+    int32_t c0 = 0, left = a->cout;
     /* channel groups 8, 4, 2, 1 in the generator's greedy order (codegen/layout.py) */
     for (int32_t g = 8; g >= 1; g /= 2) {
         while (left >= g) {
             int32_t t = t0;
             switch (g) {   /* multi-tile blocks first, then the left-over tiles one by one */
-            case 8:  conv_tiles_4_1(op, in, out, wg, 8, c0, t0, t1);          /* channels 0..3 */
-                     conv_tiles_4_1(op, in, out, wg + 4, 8, c0 + 4, t0, t1);  /* channels 4..7 */
+            case 8:  conv_tiles_4_1(a, in, out, wg, 8, c0, t0, t1);          /* channels 0..3 */
+                     conv_tiles_4_1(a, in, out, wg + 4, 8, c0 + 4, t0, t1);  /* channels 4..7 */
                      break;
-            case 4:  conv_tiles_4_1(op, in, out, wg, 4, c0, t0, t1); break;
-            case 2:  conv_tiles_2_2(op, in, out, wg, 2, c0, t, t1); t = t0 + (t1 - t0) / 2 * 2;
-                     conv_tiles_2_1(op, in, out, wg, 2, c0, t, t1); break;
-            default: conv_tiles_1_4(op, in, out, wg, 1, c0, t, t1); t = t0 + (t1 - t0) / 4 * 4;
-                     conv_tiles_1_1(op, in, out, wg, 1, c0, t, t1); break;
+            case 4:  conv_tiles_4_1(a, in, out, wg, 4, c0, t0, t1); break;
+            case 2:  conv_tiles_2_2(a, in, out, wg, 2, c0, t, t1); t = t0 + (t1 - t0) / 2 * 2;
+                     conv_tiles_2_1(a, in, out, wg, 2, c0, t, t1); break;
+            default: conv_tiles_1_4(a, in, out, wg, 1, c0, t, t1); t = t0 + (t1 - t0) / 4 * 4;
+                     conv_tiles_1_1(a, in, out, wg, 1, c0, t, t1); break;
             }
             wg += (size_t)taps * g;
             c0 += g;

@@ -11,31 +11,31 @@
 
 pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts)
 {
-    if (op == NULL || in == NULL || out == NULL || op->w_oihw == NULL || op->tile_offset == NULL ||
-        op->tile_mask == NULL)
-        return PWFSREC_E_ARG;
-    const int32_t cin = op->cin, cout = op->cout, k = op->kernel, pad = op->pad;
-    const int32_t h = op->geom.h, w = op->geom.w, halo = op->geom.halo;
-    const int32_t rs = op->geom.row_stride, ps = op->geom.plane_stride;
+    if (op == NULL || in == NULL || out == NULL) return PWFSREC_E_ARG;
+    const pwfsrec_conv_args *a = &op->u.conv;
+    if (a->w_oihw == NULL || a->tile_offset == NULL || a->tile_mask == NULL) return PWFSREC_E_ARG;
+    const int32_t cin = a->cin, cout = a->cout, k = a->kernel, pad = a->pad;
+    const int32_t h = a->geom.h, w = a->geom.w, halo = a->geom.halo;
+    const int32_t rs = a->geom.row_stride, ps = a->geom.plane_stride;
     if (pad > halo || k != 2 * pad + 1) return PWFSREC_E_ARG;
     int32_t t0, t1;
-    pwfsrec_share(op->n_tiles, part, n_parts, &t0, &t1);
+    pwfsrec_share(a->n_tiles, part, n_parts, &t0, &t1);
     for (int32_t t = t0; t < t1; t++) {
         for (int32_t lane = 0; lane < PWFSREC_LANES; lane++) {
-            if (!((op->tile_mask[t] >> lane) & 1u)) continue;
-            const int32_t q = op->tile_offset[t] + lane;      /* flat plane offset of the pixel */
+            if (!((a->tile_mask[t] >> lane) & 1u)) continue;
+            const int32_t q = a->tile_offset[t] + lane;      /* flat plane offset of the pixel */
             const int32_t y = q / rs - halo, x = q % rs - halo;
             if (y < 0 || y >= h || x < 0 || x >= w) return PWFSREC_E_ARG;   /* a bit on the halo */
             for (int32_t co = 0; co < cout; co++) {
-                const float *wc = op->w_oihw + (size_t)co * cin * k * k;
-                float acc = op->bias ? op->bias[co] : 0.0f;
+                const float *wc = a->w_oihw + (size_t)co * cin * k * k;
+                float acc = a->bias ? a->bias[co] : 0.0f;
                 for (int32_t ci = 0; ci < cin; ci++) {
                     const float *src = in + (size_t)ci * ps + (size_t)(y + halo - pad) * rs + (x + halo - pad);
                     for (int32_t ky = 0; ky < k; ky++)
                         for (int32_t kx = 0; kx < k; kx++)
                             acc = fmaf(wc[(ci * k + ky) * k + kx], src[ky * rs + kx], acc);
                 }
-                if (op->relu) acc = (acc > 0.0f) ? acc : 0.0f;
+                if (a->relu) acc = (acc > 0.0f) ? acc : 0.0f;
                 out[(size_t)co * ps + (size_t)(y + halo) * rs + (x + halo)] = acc;
             }
         }

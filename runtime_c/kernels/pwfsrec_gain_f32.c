@@ -13,16 +13,17 @@
 pwfsrec_status pwfsrec_gain_f32(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts,
                                 int32_t *bin_out)
 {
-    if (op == NULL || in == NULL || out == NULL || op->gains == NULL || op->n_values <= 0 || op->n_bins < 1 ||
-        (op->n_bins > 1 && op->edge2 == NULL))
+    if (op == NULL || in == NULL || out == NULL) return PWFSREC_E_ARG;
+    const pwfsrec_gain_args *a = &op->u.gain;
+    if (a->gains == NULL || a->n_values <= 0 || a->n_bins < 1 || (a->n_bins > 1 && a->edge2 == NULL))
         return PWFSREC_E_ARG;
-    const int32_t n = op->n_values;
+    const int32_t n = a->n_values;
     float rss2 = 0.0f;
     for (int32_t i = 0; i < n; i++) rss2 = fmaf(in[i], in[i], rss2);
     int32_t bin = 0;
-    for (int32_t k = 0; k < op->n_bins - 1; k++) bin += (rss2 >= op->edge2[k]);
+    for (int32_t k = 0; k < a->n_bins - 1; k++) bin += (rss2 >= a->edge2[k]);
     if (bin_out) *bin_out = bin;
-    const float *g = op->gains + (size_t)bin * (size_t)n;
+    const float *g = a->gains + (size_t)bin * (size_t)n;
     int32_t i0, i1;
     pwfsrec_share(n, part, n_parts, &i0, &i1);
     for (int32_t i = i0; i < i1; i++) out[i] = g[i] * in[i];

@@ -37,23 +37,25 @@ static inline pwfsrec_status pwfsrec_mvm_body_avx2(const pwfsrec_op *op, const f
                                                    int n_parts, int wtype)
 {
     enum { GROUP = PWFSREC_MVM_AVX2_GROUP };
-    if (op == NULL || x == NULL || y == NULL || op->w_rows16 == NULL) return PWFSREC_E_ARG;
-    const int32_t n_in = op->n_in, n_out = op->n_out;
-    const void *wt = op->w_rows16;
+    if (op == NULL || x == NULL || y == NULL) return PWFSREC_E_ARG;
+    const pwfsrec_linear_args *a = &op->u.linear;
+    if (a->w_rows16 == NULL) return PWFSREC_E_ARG;
+    const int32_t n_in = a->n_in, n_out = a->n_out;
+    const void *wt = a->w_rows16;
     int32_t b0, b1;
-    pwfsrec_share(op->n_blocks, part, n_parts, &b0, &b1);
+    pwfsrec_share(a->n_blocks, part, n_parts, &b0, &b1);
     const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     for (int32_t bg = b0; bg < b1; bg += GROUP) {
         const int32_t ng = (b1 - bg < GROUP) ? b1 - bg : GROUP;
         const size_t w0 = (size_t)bg * n_in * 16;     /* element offset of the group's first block */
         __m256 acc[2 * GROUP];
         for (int32_t j = 0; j < 2 * ng; j++) {
-            if (op->lin_bias) {
+            if (a->bias) {
                 /* bias rows beyond n_out are padding: start them at +0 */
                 const int32_t o0 = bg * 16 + 8 * j;
                 const int32_t nv = (n_out - o0 >= 8) ? 8 : (n_out - o0 > 0 ? n_out - o0 : 0);
                 const __m256i m = _mm256_cmpgt_epi32(_mm256_set1_epi32(nv), lane);
-                acc[j] = _mm256_maskload_ps(op->lin_bias + (nv > 0 ? o0 : 0), m);
+                acc[j] = _mm256_maskload_ps(a->bias + (nv > 0 ? o0 : 0), m);
             } else {
                 acc[j] = _mm256_setzero_ps();
             }

@@ -35,21 +35,23 @@ static inline pwfsrec_status pwfsrec_mvm_body_avx512(const pwfsrec_op *op, const
                                                      int n_parts, int wtype)
 {
     enum { GROUP = PWFSREC_MVM_AVX512_GROUP };
-    if (op == NULL || x == NULL || y == NULL || op->w_rows16 == NULL) return PWFSREC_E_ARG;
-    const int32_t n_in = op->n_in, n_out = op->n_out;
-    const void *wt = op->w_rows16;
+    if (op == NULL || x == NULL || y == NULL) return PWFSREC_E_ARG;
+    const pwfsrec_linear_args *a = &op->u.linear;
+    if (a->w_rows16 == NULL) return PWFSREC_E_ARG;
+    const int32_t n_in = a->n_in, n_out = a->n_out;
+    const void *wt = a->w_rows16;
     int32_t b0, b1;
-    pwfsrec_share(op->n_blocks, part, n_parts, &b0, &b1);
+    pwfsrec_share(a->n_blocks, part, n_parts, &b0, &b1);
     for (int32_t bg = b0; bg < b1; bg += GROUP) {
         const int32_t ng = (b1 - bg < GROUP) ? b1 - bg : GROUP;
         const size_t w0 = (size_t)bg * n_in * 16;     /* element offset of the group's first block */
         __m512 acc[GROUP];
         for (int32_t g = 0; g < ng; g++) {
-            if (op->lin_bias) {
+            if (a->bias) {
                 /* bias rows beyond n_out are padding: start them at +0 */
                 const int32_t o0 = (bg + g) * 16;
                 const int32_t nv = (n_out - o0 >= 16) ? 16 : n_out - o0;
-                acc[g] = _mm512_maskz_loadu_ps((__mmask16)((1u << nv) - 1u), op->lin_bias + o0);
+                acc[g] = _mm512_maskz_loadu_ps((__mmask16)((1u << nv) - 1u), a->bias + o0);
             } else {
                 acc[g] = _mm512_setzero_ps();
             }

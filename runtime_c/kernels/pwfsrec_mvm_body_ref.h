@@ -25,17 +25,19 @@ static inline float pwfsrec_mvm_weight_ref(const void *w_rows16, size_t k, int w
 static inline pwfsrec_status pwfsrec_mvm_body_ref(const pwfsrec_op *op, const float *x, float *y, int part,
                                                   int n_parts, int wtype)
 {
-    if (op == NULL || x == NULL || y == NULL || op->w_rows16 == NULL) return PWFSREC_E_ARG;
-    const int32_t n_in = op->n_in, n_out = op->n_out;
+    if (op == NULL || x == NULL || y == NULL) return PWFSREC_E_ARG;
+    const pwfsrec_linear_args *a = &op->u.linear;
+    if (a->w_rows16 == NULL) return PWFSREC_E_ARG;
+    const int32_t n_in = a->n_in, n_out = a->n_out;
     int32_t b0, b1;
-    pwfsrec_share(op->n_blocks, part, n_parts, &b0, &b1);
+    pwfsrec_share(a->n_blocks, part, n_parts, &b0, &b1);
     for (int32_t b = b0; b < b1; b++) {
         const size_t w0 = (size_t)b * n_in * 16;
         for (int32_t r = 0; r < 16; r++) {
             const int32_t o = b * 16 + r;
-            float acc = (op->lin_bias && o < n_out) ? op->lin_bias[o] : 0.0f;
+            float acc = (a->bias && o < n_out) ? a->bias[o] : 0.0f;
             for (int32_t i = 0; i < n_in; i++)
-                acc = fmaf(pwfsrec_mvm_weight_ref(op->w_rows16, w0 + (size_t)i * 16 + r, wtype), x[i], acc);
+                acc = fmaf(pwfsrec_mvm_weight_ref(a->w_rows16, w0 + (size_t)i * 16 + r, wtype), x[i], acc);
             y[o] = acc;
         }
     }

@@ -16,7 +16,7 @@ pwfsrec_status pwfsrec_preprocess_f32_ref(const pwfsrec_op *op, const float *fra
             const int32_t src = r * map.frame_w + s * map.seg_w;
             float *dst = out + pwfsrec_pre_map_dst(&map, r, s);
             for (int32_t c = 0; c < map.seg_w; c++)
-                dst[c] = fmaf(frame[src + c], scale, -op->ref[src + c]);
+                dst[c] = fmaf(frame[src + c], scale, -op->u.pre.ref[src + c]);
         }
     }
     return PWFSREC_OK;

@@ -12,21 +12,22 @@ typedef struct {
 
 static inline int pwfsrec_pre_map_init(const pwfsrec_op *op, pwfsrec_pre_map *m)
 {
-    if (op->ref == NULL) return -1;
+    const pwfsrec_pre_args *a = &op->u.pre;
+    if (a->ref == NULL) return -1;
     if (op->type == PWFSREC_OP_PRE_FRAME) {
         /* the frame path has no tensor geometry: geom.h/w of the frame are given by the op's geom */
-        m->frame_h = op->geom.h; m->frame_w = op->geom.w; m->n_seg = 1; m->seg_w = op->geom.w;
-        m->tile_h = op->geom.h; m->halo = 0; m->row_stride = op->geom.w; m->plane_stride = 0; m->padded = 0;
+        m->frame_h = a->geom.h; m->frame_w = a->geom.w; m->n_seg = 1; m->seg_w = a->geom.w;
+        m->tile_h = a->geom.h; m->halo = 0; m->row_stride = a->geom.w; m->plane_stride = 0; m->padded = 0;
         return (m->frame_h > 0 && m->frame_w > 0) ? 0 : -1;
     }
-    if (op->type != PWFSREC_OP_PRE_CNN || op->geom.h <= 0 || op->geom.w <= 0) return -1;
-    const int quad = op->layout == PWFSREC_LAYOUT_QUADRANTS;
-    m->frame_h = quad ? 2 * op->geom.h : op->geom.h;
-    m->frame_w = quad ? 2 * op->geom.w : op->geom.w;
+    if (op->type != PWFSREC_OP_PRE_CNN || a->geom.h <= 0 || a->geom.w <= 0) return -1;
+    const int quad = a->layout == PWFSREC_LAYOUT_QUADRANTS;
+    m->frame_h = quad ? 2 * a->geom.h : a->geom.h;
+    m->frame_w = quad ? 2 * a->geom.w : a->geom.w;
     m->n_seg = quad ? 2 : 1;
-    m->seg_w = op->geom.w;
-    m->tile_h = op->geom.h;
-    m->halo = op->geom.halo; m->row_stride = op->geom.row_stride; m->plane_stride = op->geom.plane_stride;
+    m->seg_w = a->geom.w;
+    m->tile_h = a->geom.h;
+    m->halo = a->geom.halo; m->row_stride = a->geom.row_stride; m->plane_stride = a->geom.plane_stride;
     m->padded = 1;
     return 0;
 }

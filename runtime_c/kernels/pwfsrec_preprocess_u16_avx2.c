@@ -24,10 +24,10 @@ pwfsrec_status pwfsrec_preprocess_u16_avx2(const pwfsrec_op *op, const uint16_t 
             for (; c + 8 <= map.seg_w; c += 8) {
                 const __m128i raw = _mm_loadu_si128((const __m128i *)(frame + src + c));
                 const __m256 iv = _mm256_cvtepi32_ps(_mm256_cvtepu16_epi32(raw));
-                const __m256 ref = _mm256_loadu_ps(op->ref + src + c);
+                const __m256 ref = _mm256_loadu_ps(op->u.pre.ref + src + c);
                 _mm256_storeu_ps(dst + c, _mm256_fmsub_ps(iv, sv, ref));
             }
-            for (; c < map.seg_w; c++) dst[c] = fmaf((float)frame[src + c], scale, -op->ref[src + c]);
+            for (; c < map.seg_w; c++) dst[c] = fmaf((float)frame[src + c], scale, -op->u.pre.ref[src + c]);
         }
     }
     return PWFSREC_OK;

@@ -22,7 +22,7 @@ pwfsrec_status pwfsrec_preprocess_u16_avx512(const pwfsrec_op *op, const uint16_
                 const __mmask16 m = (__mmask16)((1u << nv) - 1u);
                 const __m256i raw = _mm256_maskz_loadu_epi16(m, frame + src + c);
                 const __m512 iv = _mm512_cvtepi32_ps(_mm512_cvtepu16_epi32(raw));
-                const __m512 ref = _mm512_maskz_loadu_ps(m, op->ref + src + c);
+                const __m512 ref = _mm512_maskz_loadu_ps(m, op->u.pre.ref + src + c);
                 const __m512 v = _mm512_fmsub_ps(iv, sv, ref);   /* RN(I*scale - ref) = fma(I, scale, -ref) */
                 _mm512_mask_storeu_ps(dst + c, m, v);
             }

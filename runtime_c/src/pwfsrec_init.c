@@ -36,82 +36,96 @@ size_t pwfsrec_ctx_bytes(const pwfsrec_model *model)
  * at most pad rows and columns away, stay inside the plane) and after the previous one ends (no
  * pixel is computed twice, so the parts never write the same float), and each mask bit names a real
  * pixel (so no kernel ever writes the zero halo). */
-static int tiles_ok(const pwfsrec_op *op)
+static int tiles_ok(const pwfsrec_conv_args *a)
 {
-    const int64_t rs = op->geom.row_stride, halo = op->geom.halo;
-    const int64_t first = halo * rs + halo, last = (halo + op->geom.h - 1) * rs + halo + op->geom.w - 1;
+    const int64_t rs = a->geom.row_stride, halo = a->geom.halo;
+    const int64_t first = halo * rs + halo, last = (halo + a->geom.h - 1) * rs + halo + a->geom.w - 1;
     int64_t next = first;
-    for (int32_t t = 0; t < op->n_tiles; t++) {
-        const int64_t q0 = op->tile_offset[t];
-        if (q0 < next || q0 > last || op->tile_mask[t] == 0) return 0;
+    for (int32_t t = 0; t < a->n_tiles; t++) {
+        const int64_t q0 = a->tile_offset[t];
+        if (q0 < next || q0 > last || a->tile_mask[t] == 0) return 0;
         for (int l = 0; l < PWFSREC_LANES; l++) {
             const int64_t y = (q0 + l) / rs - halo, x = (q0 + l) % rs - halo;
-            if (((op->tile_mask[t] >> l) & 1u) && (y >= op->geom.h || x < 0 || x >= op->geom.w)) return 0;
+            if (((a->tile_mask[t] >> l) & 1u) && (y >= a->geom.h || x < 0 || x >= a->geom.w)) return 0;
         }
         next = q0 + PWFSREC_LANES;
     }
     return 1;
 }
 
-/* The last float an op touches, to check the generator's plan against workspace_bytes. */
+/* The last float an op touches, to check the generator's plan against workspace_bytes; and every
+ * range its argument struct documents (pwfsrec_model.h), so the kernels need no checks. */
 static int op_fits(const pwfsrec_op *op, size_t ws_floats)
 {
     int64_t in_end = 0, out_end = 0;
-    const int64_t planes = (int64_t)op->geom.plane_stride;
     switch (op->type) {
-    case PWFSREC_OP_PRE_CNN:
-        if (op->ref == NULL || op->geom.h <= 0 || op->geom.w <= 0 || op->geom.halo < 0) return 0;
-        out_end = op->out + (op->layout == PWFSREC_LAYOUT_QUADRANTS ? 4 : 1) * planes;
+    case PWFSREC_OP_PRE_CNN: {
+        const pwfsrec_pre_args *a = &op->u.pre;
+        if (a->ref == NULL || a->geom.h <= 0 || a->geom.w <= 0 || a->geom.halo < 0) return 0;
+        out_end = op->out + (a->layout == PWFSREC_LAYOUT_QUADRANTS ? 4 : 1) * (int64_t)a->geom.plane_stride;
         break;
-    case PWFSREC_OP_PRE_FRAME:
-        if (op->ref == NULL || op->geom.h <= 0 || op->geom.w <= 0) return 0;
-        out_end = op->out + (int64_t)op->geom.h * op->geom.w;
+    }
+    case PWFSREC_OP_PRE_FRAME: {
+        const pwfsrec_pre_args *a = &op->u.pre;
+        if (a->ref == NULL || a->geom.h <= 0 || a->geom.w <= 0) return 0;
+        out_end = op->out + (int64_t)a->geom.h * a->geom.w;
         break;
-    case PWFSREC_OP_PRE_SLOPES:
-        if (op->ref == NULL || op->valid == NULL || op->n_valid <= 0) return 0;
-        out_end = op->out + 2 * (int64_t)op->n_valid;
+    }
+    case PWFSREC_OP_PRE_SLOPES: {
+        const pwfsrec_pre_args *a = &op->u.pre;
+        if (a->ref == NULL || a->valid == NULL || a->n_valid <= 0) return 0;
+        out_end = op->out + 2 * (int64_t)a->n_valid;
         break;
-    case PWFSREC_OP_CONV2D:
-        if (op->w_oihw == NULL || op->w_blocked == NULL || op->tile_offset == NULL || op->tile_mask == NULL ||
-            op->cin <= 0 || op->cout <= 0 || op->kernel != 2 * op->pad + 1 || op->pad > op->geom.halo ||
-            op->geom.h <= 0 || op->geom.w <= 0 || op->geom.row_stride != op->geom.w + 2 * op->geom.halo ||
-            planes < (int64_t)(op->geom.h + 2 * op->geom.halo) * op->geom.row_stride + 16 || op->n_tiles < 0 ||
-            !tiles_ok(op))
+    }
+    case PWFSREC_OP_CONV2D: {
+        const pwfsrec_conv_args *a = &op->u.conv;
+        const int64_t planes = (int64_t)a->geom.plane_stride;
+        if (a->w_oihw == NULL || a->w_blocked == NULL || a->tile_offset == NULL || a->tile_mask == NULL ||
+            a->cin <= 0 || a->cout <= 0 || a->kernel != 2 * a->pad + 1 || a->pad > a->geom.halo ||
+            a->geom.h <= 0 || a->geom.w <= 0 || a->geom.row_stride != a->geom.w + 2 * a->geom.halo ||
+            planes < (int64_t)(a->geom.h + 2 * a->geom.halo) * a->geom.row_stride + 16 || a->n_tiles < 0 ||
+            !tiles_ok(a))
             return 0;
-        in_end = op->in + op->cin * planes;
-        out_end = op->out + op->cout * planes;
+        in_end = op->in + a->cin * planes;
+        out_end = op->out + a->cout * planes;
         break;
+    }
     case PWFSREC_OP_RELU:
-        in_end = out_end = op->in + (int64_t)op->count;
+        in_end = out_end = op->in + (int64_t)op->u.relu.count;
         break;
     case PWFSREC_OP_GATHER:
-        if (op->index == NULL || op->n <= 0) return 0;
-        out_end = op->out + (int64_t)op->n;
+        if (op->u.gather.index == NULL || op->u.gather.n <= 0) return 0;
+        out_end = op->out + (int64_t)op->u.gather.n;
         break;
-    case PWFSREC_OP_LINEAR:
-        if (op->w_rows16 == NULL || op->n_in <= 0 || op->n_out <= 0 ||
-            op->n_blocks != (op->n_out + 15) / 16 || op->wtype < PWFSREC_W_F32 || op->wtype > PWFSREC_W_BF16)
+    case PWFSREC_OP_LINEAR: {
+        const pwfsrec_linear_args *a = &op->u.linear;
+        if (a->w_rows16 == NULL || a->n_in <= 0 || a->n_out <= 0 || a->n_blocks != (a->n_out + 15) / 16 ||
+            a->wtype < PWFSREC_W_F32 || a->wtype > PWFSREC_W_BF16)
             return 0;
-        in_end = op->in + (int64_t)op->n_in;
-        out_end = op->out + 16 * (int64_t)op->n_blocks;
+        in_end = op->in + (int64_t)a->n_in;
+        out_end = op->out + 16 * (int64_t)a->n_blocks;
         break;
-    case PWFSREC_OP_GAIN:
-        if (op->gains == NULL || op->n_values <= 0 || op->n_bins < 1 || (op->n_bins > 1 && op->edge2 == NULL))
+    }
+    case PWFSREC_OP_GAIN: {
+        const pwfsrec_gain_args *a = &op->u.gain;
+        if (a->gains == NULL || a->n_values <= 0 || a->n_bins < 1 || (a->n_bins > 1 && a->edge2 == NULL))
             return 0;
-        for (int32_t k = 0; k + 1 < op->n_bins; k++)     /* finite, > 0, strictly ascending */
-            if (!(op->edge2[k] > 0.0f) || !isfinite(op->edge2[k]) ||
-                (k > 0 && !(op->edge2[k] > op->edge2[k - 1])))
+        for (int32_t k = 0; k + 1 < a->n_bins; k++)     /* finite, > 0, strictly ascending */
+            if (!(a->edge2[k] > 0.0f) || !isfinite(a->edge2[k]) || (k > 0 && !(a->edge2[k] > a->edge2[k - 1])))
                 return 0;
-        in_end = op->in + (int64_t)op->n_values;
-        out_end = op->out + (int64_t)op->n_values;
+        in_end = op->in + (int64_t)a->n_values;
+        out_end = op->out + (int64_t)a->n_values;
         /* out must not overlap in: the other part reads all of in for rss2 while this one writes */
         if (op->out < in_end && op->in < out_end) return 0;
         break;
-    case PWFSREC_OP_ADD:
-        if (op->n_values <= 0 || op->in2 < 0 || op->in2 + (int64_t)op->n_values > (int64_t)ws_floats) return 0;
-        in_end = op->in + (int64_t)op->n_values;
-        out_end = op->out + (int64_t)op->n_values;
+    }
+    case PWFSREC_OP_ADD: {
+        const pwfsrec_add_args *a = &op->u.add;
+        if (a->n_values <= 0 || a->in2 < 0 || a->in2 + (int64_t)a->n_values > (int64_t)ws_floats) return 0;
+        in_end = op->in + (int64_t)a->n_values;
+        out_end = op->out + (int64_t)a->n_values;
         break;
+    }
     default:
         return 0;
     }
@@ -155,16 +169,18 @@ static void prefault_model(const pwfsrec_model *m)
         for (int32_t k = 0; k < g->n_ops; k++) {
             const pwfsrec_op *op = &g->ops[k];
             if (op->type == PWFSREC_OP_LINEAR) {
-                const size_t el = op->wtype == PWFSREC_W_F32 ? 4 : 2;
-                prefault(op->w_rows16, (size_t)op->n_blocks * 16 * (size_t)op->n_in * el);
+                const pwfsrec_linear_args *a = &op->u.linear;
+                const size_t el = a->wtype == PWFSREC_W_F32 ? 4 : 2;
+                prefault(a->w_rows16, (size_t)a->n_blocks * 16 * (size_t)a->n_in * el);
             } else if (op->type == PWFSREC_OP_GATHER) {
-                prefault(op->index, (size_t)op->n * sizeof(int32_t));
+                prefault(op->u.gather.index, (size_t)op->u.gather.n * sizeof(int32_t));
             } else if (op->type == PWFSREC_OP_CONV2D) {
-                const size_t nw = (size_t)op->cout * op->cin * op->kernel * op->kernel * sizeof(float);
-                prefault(op->w_oihw, nw);
-                prefault(op->w_blocked, nw);
+                const pwfsrec_conv_args *a = &op->u.conv;
+                const size_t nw = (size_t)a->cout * a->cin * a->kernel * a->kernel * sizeof(float);
+                prefault(a->w_oihw, nw);
+                prefault(a->w_blocked, nw);
             } else if (op->type == PWFSREC_OP_GAIN) {
-                prefault(op->gains, (size_t)op->n_bins * (size_t)op->n_values * sizeof(float));
+                prefault(op->u.gain.gains, (size_t)op->u.gain.n_bins * (size_t)op->u.gain.n_values * sizeof(float));
             }
         }
     }

@@ -82,18 +82,18 @@ static pwfsrec_status pre_scale(const pwfsrec_op *pre, const void *frame, int is
             const pwfsrec_status st = pwfsrec_slopes_sum_u16(pre, (const uint16_t *)frame, &total);
             if (st != PWFSREC_OK) return st;
             if (total == 0) return PWFSREC_E_NO_FLUX;
-            *scale = (float)pre->n_valid / (float)total;
+            *scale = (float)pre->u.pre.n_valid / (float)total;
         } else {
-            *scale = pre->scale / (float)t->total_u16;
+            *scale = pre->u.pre.scale / (float)t->total_u16;
         }
         return PWFSREC_OK;
     }
     double total = t->total_f32;
-    if (pre->type == PWFSREC_OP_PRE_SLOPES) total = pwfsrec_lane_sum_f64((const float *)frame, pre->valid,
-                                                                          4 * pre->n_valid);
+    if (pre->type == PWFSREC_OP_PRE_SLOPES) total = pwfsrec_lane_sum_f64((const float *)frame, pre->u.pre.valid,
+                                                                          4 * pre->u.pre.n_valid);
     const float ftotal = (float)total;
     if (!isfinite(ftotal) || !(ftotal > 0.0f)) return PWFSREC_E_NO_FLUX;
-    const float s = (pre->type == PWFSREC_OP_PRE_SLOPES) ? (float)pre->n_valid / ftotal : pre->scale / ftotal;
+    const float s = (pre->type == PWFSREC_OP_PRE_SLOPES) ? (float)pre->u.pre.n_valid / ftotal : pre->u.pre.scale / ftotal;
     if (!isfinite(s)) return PWFSREC_E_NO_FLUX;
     *scale = s;
     return PWFSREC_OK;
@@ -142,9 +142,9 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
     case PWFSREC_OP_GAIN:
         return pwfsrec_gain_f32(op, ws + op->in, ws + op->out, part, n_parts, NULL);
     case PWFSREC_OP_ADD:
-        return pwfsrec_add_f32(op, ws + op->in, ws + op->in2, ws + op->out, part, n_parts);
+        return pwfsrec_add_f32(op, ws + op->in, ws + op->u.add.in2, ws + op->out, part, n_parts);
     case PWFSREC_OP_LINEAR:
-        switch (op->wtype) {
+        switch (op->u.linear.wtype) {
         case PWFSREC_W_F32:
             return PICK(k, pwfsrec_mvm_f32, op, ws + op->in, ws + op->out, part, n_parts);
         case PWFSREC_W_F16:

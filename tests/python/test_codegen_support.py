@@ -93,7 +93,7 @@ def _tables(gen_dir, prefix):
     tile's 16 lanes (so no pixel is written twice), and mask bits name real pixels only."""
     c = open(os.path.join(gen_dir, f"{prefix}.c")).read()
     out = {}
-    for m in re.finditer(r'\.name = "(\w+)", [^\n]*\n\s*\.geom = \{ (\d+), (\d+), (\d+), (\d+), (\d+), (\d+) \}', c):
+    for m in re.finditer(r'\.name = "(\w+)", [^\n]*\n\s*\.u\.conv = \{\n\s*\.geom = \{ (\d+), (\d+), (\d+), (\d+), (\d+), (\d+) \}', c):
         name, (_, h, w, halo, rs, ps) = m.group(1), map(int, m.groups()[1:])
         arrays = {}
         for kind, ctype in (("offset", "int32_t"), ("mask", "uint16_t")):

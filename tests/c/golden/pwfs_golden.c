@@ -168,8 +168,8 @@ static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off
         memcpy(ops[p], progs[p]->ops, (size_t)progs[p]->n_ops * sizeof(pwfsrec_op));
         for (int32_t k = 0; k < progs[p]->n_ops; k++)
             if (ops[p][k].type == PWFSREC_OP_GAIN) {
-                if (gains) ops[p][k].gains = gains;
-                if (edge2) ops[p][k].edge2 = edge2;
+                if (gains) ops[p][k].u.gain.gains = gains;
+                if (edge2) ops[p][k].u.gain.edge2 = edge2;
                 if (out_off >= 0) ops[p][k].out = out_off;
             }
         progs[p]->ops = ops[p];
@@ -208,10 +208,10 @@ static void test_gain_op(void **s)
     while (i < fr.shape[0] && ((const int32_t *)stx.data)[i] != 0) i++;
     assert_true(i < fr.shape[0]);
     const uint16_t *frame = (const uint16_t *)fr.data + (size_t)i * MODEL->frame_h * MODEL->frame_w;
-    const int n = op->n_values, nb = op->n_bins;
+    const int n = op->u.gain.n_values, nb = op->u.gain.n_bins;
     float *out = malloc((size_t)n * sizeof *out);
     float *gains = malloc((size_t)nb * n * sizeof *gains);
-    memcpy(gains, op->gains, (size_t)nb * n * sizeof *gains);
+    memcpy(gains, op->u.gain.gains, (size_t)nb * n * sizeof *gains);
     assert_int_equal(gain_edit_run(gains, NULL, -1, 1, frame, out, n), PWFSREC_OK);
     /* a gain table the generator would refuse: Inf times any nonzero mode is not finite */
     for (size_t k = 0; k < (size_t)nb * n; k++) gains[k] = INFINITY;
@@ -221,10 +221,10 @@ static void test_gain_op(void **s)
     }
     if (nb >= 3) {
         float *e2 = malloc((size_t)(nb - 1) * sizeof *e2);
-        memcpy(e2, op->edge2, (size_t)(nb - 1) * sizeof *e2);
+        memcpy(e2, op->u.gain.edge2, (size_t)(nb - 1) * sizeof *e2);
         e2[1] = e2[0];                                                /* not strictly ascending */
         assert_int_equal(gain_edit_run(NULL, e2, -1, 1, frame, out, n), PWFSREC_E_MODEL);
-        memcpy(e2, op->edge2, (size_t)(nb - 1) * sizeof *e2);
+        memcpy(e2, op->u.gain.edge2, (size_t)(nb - 1) * sizeof *e2);
         e2[0] = 0.0f;                                                 /* not > 0 */
         assert_int_equal(gain_edit_run(NULL, e2, -1, 1, frame, out, n), PWFSREC_E_MODEL);
         free(e2);
@@ -305,23 +305,25 @@ static void test_hybrid_f32(void **s) { (void)s; check_path(PWFSREC_PATH_HYBRID,
 /* map[q] = 1 where the conv computes plane offset q (its support, from its tile list), else 0. */
 static void support_map(const pwfsrec_op *op, unsigned char *map)
 {
-    memset(map, 0, (size_t)op->geom.plane_stride);
-    for (int32_t t = 0; t < op->n_tiles; t++)
+    const pwfsrec_conv_args *a = &op->u.conv;
+    memset(map, 0, (size_t)a->geom.plane_stride);
+    for (int32_t t = 0; t < a->n_tiles; t++)
         for (int l = 0; l < PWFSREC_LANES; l++)
-            if ((op->tile_mask[t] >> l) & 1u) map[op->tile_offset[t] + l] = 1;
+            if ((a->tile_mask[t] >> l) & 1u) map[a->tile_offset[t] + l] = 1;
 }
 
 /* The full extent an op writes, floats: planes for tensors, blocks for linear, n otherwise. */
 static size_t op_extent(const pwfsrec_op *op)
 {
-    return op->type == PWFSREC_OP_CONV2D ? (size_t)op->cout * op->geom.plane_stride
-         : op->type == PWFSREC_OP_LINEAR ? (size_t)op->n_blocks * 16
-         : op->type == PWFSREC_OP_GATHER ? (size_t)op->n
-         : (op->type == PWFSREC_OP_GAIN || op->type == PWFSREC_OP_ADD) ? (size_t)op->n_values
-         : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->n_valid
-         : op->type == PWFSREC_OP_RELU ? (size_t)op->count
-         : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->geom.h * op->geom.w
-         : (size_t)(op->layout ? 4 : 1) * op->geom.plane_stride;
+    return op->type == PWFSREC_OP_CONV2D ? (size_t)op->u.conv.cout * op->u.conv.geom.plane_stride
+         : op->type == PWFSREC_OP_LINEAR ? (size_t)op->u.linear.n_blocks * 16
+         : op->type == PWFSREC_OP_GATHER ? (size_t)op->u.gather.n
+         : op->type == PWFSREC_OP_GAIN ? (size_t)op->u.gain.n_values
+         : op->type == PWFSREC_OP_ADD ? (size_t)op->u.add.n_values
+         : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->u.pre.n_valid
+         : op->type == PWFSREC_OP_RELU ? (size_t)op->u.relu.count
+         : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->u.pre.geom.h * op->u.pre.geom.w
+         : (size_t)(op->u.pre.layout ? 4 : 1) * op->u.pre.geom.plane_stride;
 }
 
 /* Every op's whole output region, ref vs each SIMD variant this CPU runs (AVX2, AVX-512), after
@@ -361,9 +363,9 @@ static void test_layers_all_variants(void **s)
                     while (first < n && memcmp(&oa[first], &ob[first], sizeof(float)) == 0) first++;
                     const char *where = "";
                     if (op->type == PWFSREC_OP_CONV2D) {
-                        unsigned char *map = malloc((size_t)op->geom.plane_stride);
+                        unsigned char *map = malloc((size_t)op->u.conv.geom.plane_stride);
                         support_map(op, map);
-                        where = map[first % (size_t)op->geom.plane_stride] ? " (a support pixel)"
+                        where = map[first % (size_t)op->u.conv.geom.plane_stride] ? " (a support pixel)"
                                                                             : " (outside the support: written by one of them)";
                         free(map);
                     }
@@ -446,8 +448,9 @@ static void test_conv_support(void **s)
     for (int32_t k = 0; k < prog->n_ops; k++) {
         const pwfsrec_op *op = &prog->ops[k];
         if (op->type != PWFSREC_OP_CONV2D) continue;
-        const int32_t ps = op->geom.plane_stride, rs = op->geom.row_stride, halo = op->geom.halo;
-        const size_t n_in = (size_t)op->cin * ps, n_out = (size_t)op->cout * ps;
+        const pwfsrec_conv_args *a = &op->u.conv;
+        const int32_t ps = a->geom.plane_stride, rs = a->geom.row_stride, halo = a->geom.halo;
+        const size_t n_in = (size_t)a->cin * ps, n_out = (size_t)a->cout * ps;
         float *in = NULL, *out = NULL, *want = malloc(n_out * sizeof(float));
         assert_int_equal(posix_memalign((void **)&in, 64, n_in * sizeof(float)), 0);
         assert_int_equal(posix_memalign((void **)&out, 64, n_out * sizeof(float)), 0);
@@ -465,7 +468,7 @@ static void test_conv_support(void **s)
                 for (size_t i = 0; i < n_in; i++) {
                     const int32_t q = (int32_t)(i % (size_t)ps), y = q / rs - halo, x = q % rs - halo;
                     seed = seed * 1664525u + 1013904223u;
-                    const int real = y >= 0 && y < op->geom.h && x >= 0 && x < op->geom.w;
+                    const int real = y >= 0 && y < a->geom.h && x >= 0 && x < a->geom.w;
                     in[i] = !real ? 0.0f : (prev && !prev_sup[q]) ? fills[f]
                                          : (float)(seed >> 8) * (2.0f / 16777216.0f) - 1.0f;
                 }
@@ -494,7 +497,7 @@ static void test_conv_support(void **s)
         }
         print_message("  %s: support %ld of %d pixels in %d tiles; nothing else written, same bits whatever lies "
                       "outside the input's support, every variant, 1 and 2 parts\n", op->name, n_sup,
-                      (int)(op->geom.h * op->geom.w), (int)op->n_tiles);
+                      (int)(a->geom.h * a->geom.w), (int)a->n_tiles);
         n_convs++;
         prev = op;
         free(in); free(out); free(want); free(sup); free(prev_sup);
@@ -510,8 +513,8 @@ static int init_with_tiles(const pwfsrec_model *m, const int32_t *offs, const ui
 {
     pwfsrec_op *ops = malloc((size_t)m->cnn.n_ops * sizeof *ops);
     memcpy(ops, m->cnn.ops, (size_t)m->cnn.n_ops * sizeof *ops);
-    ops[k].tile_offset = offs;
-    ops[k].tile_mask = masks;
+    ops[k].u.conv.tile_offset = offs;
+    ops[k].u.conv.tile_mask = masks;
     pwfsrec_model edited = *m;
     edited.cnn.ops = ops;
     void *mem = NULL;
@@ -531,32 +534,33 @@ static void test_tile_checks(void **s)
     (void)s;
     const pwfsrec_program *prog = &MODEL->cnn;
     int32_t k = 0;
-    while (k < prog->n_ops && !(prog->ops[k].type == PWFSREC_OP_CONV2D && prog->ops[k].n_tiles >= 2)) k++;
+    while (k < prog->n_ops && !(prog->ops[k].type == PWFSREC_OP_CONV2D && prog->ops[k].u.conv.n_tiles >= 2)) k++;
     if (k == prog->n_ops) skip();
     const pwfsrec_op *op = &prog->ops[k];
-    const int32_t n = op->n_tiles, rs = op->geom.row_stride, halo = op->geom.halo;
+    const pwfsrec_conv_args *a = &op->u.conv;
+    const int32_t n = a->n_tiles, rs = a->geom.row_stride, halo = a->geom.halo;
     int32_t *offs = malloc((size_t)n * sizeof *offs);
     uint16_t *masks = malloc((size_t)n * sizeof *masks);
-    memcpy(offs, op->tile_offset, (size_t)n * sizeof *offs);
-    memcpy(masks, op->tile_mask, (size_t)n * sizeof *masks);
+    memcpy(offs, a->tile_offset, (size_t)n * sizeof *offs);
+    memcpy(masks, a->tile_mask, (size_t)n * sizeof *masks);
     assert_int_equal(init_with_tiles(MODEL, offs, masks, k), PWFSREC_OK);
 
     offs[1] = offs[0];
     masks[1] = masks[0];
     assert_int_equal(init_with_tiles(MODEL, offs, masks, k), PWFSREC_E_MODEL);
-    offs[1] = op->tile_offset[1];
-    masks[1] = op->tile_mask[1];
+    offs[1] = a->tile_offset[1];
+    masks[1] = a->tile_mask[1];
 
     int32_t ht = -1, lane = -1;     /* a tile lane on the halo: none only when the halo is 0 */
     for (int32_t t = 0; t < n && ht < 0; t++)
         for (int l = 0; l < PWFSREC_LANES && ht < 0; l++) {
             const int32_t x = (offs[t] + l) % rs - halo;
-            if (x < 0 || x >= op->geom.w) { ht = t; lane = l; }
+            if (x < 0 || x >= a->geom.w) { ht = t; lane = l; }
         }
     if (ht >= 0) {
         masks[ht] = (uint16_t)(masks[ht] | (1u << lane));
         assert_int_equal(init_with_tiles(MODEL, offs, masks, k), PWFSREC_E_MODEL);
-        masks[ht] = op->tile_mask[ht];
+        masks[ht] = a->tile_mask[ht];
     }
 
     offs[0] = halo * rs + halo - 1;  /* one before the first pixel, which is its lane 1 */
