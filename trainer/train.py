@@ -107,7 +107,8 @@ RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "ca
 # gain-scheduled slopes reconstructor, with fresh noise at magnitude 8. Magnitudes 7.5-10.5 instead
 # were measured (3,000 frames, 20 epochs) to cost 8 % of the m8 residual (26.5 -> 28.7 nm; the gains
 # fitted over the range alone cost 5 %) for 15 % at m10 (53.9 -> 45.6 nm): set --mag_min/--mag_max
-# to train for faint stars.
+# to train for faint stars. 14 epochs: what the released model trained (38 min on 2 cores; its best
+# epoch was 12), so `make reproduce` trains the same number on any machine.
 PRESETS = {
     "paper": {"ckpt_every_steps": 20},
     "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
@@ -117,7 +118,7 @@ PRESETS = {
     "cpu": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
             "max_epochs": 200, "patience": 8, "bf16": True, "channels_last": True, "ckpt_every_steps": 100},
 }
-PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=8.0, mag_max=8.0)
+PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=8.0, mag_max=8.0, max_epochs=14)
 
 
 def check_config(cfg):

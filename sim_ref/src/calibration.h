@@ -30,7 +30,7 @@ void pwfs_calibration_free(pwfs_calibration *c);
 
 /* Bumped whenever a change to the simulator changes the numbers it produces, so that stale
  * calibrations and datasets are rebuilt; edits that keep the numbers keep it. */
-#define PWFS_PHYSICS_VERSION 1
+#define PWFS_PHYSICS_VERSION 2 /* 2: the canonical KL basis inside degenerate eigenspaces */
 
 /* The fingerprint that identifies a calibration: parameters + physics version. */
 void pwfs_calibration_id(const pwfs_params *p, char out[17]);
