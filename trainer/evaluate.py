@@ -45,6 +45,8 @@ import time
 
 import numpy as np
 
+from codegen.fingerprint import mismatch as fingerprint_mismatch
+
 H_BAND_NM = 1650.0   # Marechal Strehl in H band, as the paper's Strehl figures
 
 
@@ -513,7 +515,14 @@ def evaluate_all(args):
     mhash = model_hash(args.model)
     prov = manifest.get("provenance") or {}
     named = {v for v in (prov.get("calibration_sha256"), prov.get("calibration_id")) if v}
-    if named and not (named & calib.identities):
+    fp = manifest.get("calibration_fingerprint")
+    if fp is not None:
+        # The fingerprint survives rounding and recomputation (another machine, a newer simulator
+        # that gives the same numbers): it decides, not the ids.
+        why = fingerprint_mismatch(fp, args.calib)
+        if why:
+            raise InputError(f"{args.calib} is not the calibration model {args.model} was trained on: {why}")
+    elif named and not (named & calib.identities):
         raise InputError(f"model {args.model} was trained with calibration "
                          f"{(prov.get('calibration_id') or prov.get('calibration_sha256'))[:16]}, but "
                          f"{args.calib} is calibration {(calib.id or calib.sha256)[:16]}")

@@ -192,8 +192,9 @@ def test_ship_preset():
     s = T.load_config("ship")
     cpu = T.load_config("cpu")
     assert s.target == "residual" and s.fresh_noise and (s.mag_min, s.mag_max) == (8.0, 8.0)
-    assert {k: v for k, v in vars(s).items() if k not in ("target", "fresh_noise", "mag_min", "mag_max")} == \
-        {k: v for k, v in vars(cpu).items() if k not in ("target", "fresh_noise", "mag_min", "mag_max")}
+    own = ("target", "fresh_noise", "mag_min", "mag_max", "max_epochs")
+    assert s.max_epochs == 14        # what the released model trained, so make reproduce repeats it
+    assert {k: v for k, v in vars(s).items() if k not in own} == {k: v for k, v in vars(cpu).items() if k not in own}
     d = T.load_config("demo")
     assert d.target == "modes" and not d.fresh_noise
 
