@@ -227,7 +227,8 @@ def test_refusals_leave_output_alone(world, tmp_path, capsys):
     assert evaluate(world, out, "--no-c", tests=[foreign]) == 2
     assert "simulated with calibration" in capsys.readouterr().err
     assert ev.main(["--model", world["model"], "--calib", other, "--test", foreign, "--out", str(out), "--no-c"]) == 2
-    assert "trained with calibration" in capsys.readouterr().err
+    # (the model records its calibration's fingerprint, which decides: codegen/fingerprint.py)
+    assert "is not the calibration model" in capsys.readouterr().err
     # A run that does not export to the model.
     assert evaluate(world, out, "--no-c", model=world["const"]) == 2
     assert "does not export" in capsys.readouterr().err
