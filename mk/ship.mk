@@ -13,7 +13,7 @@ SHIP_TEST_FRAMES ?= 2000
 SHIP_FTEST_FRAMES ?= 1000
 
 .PHONY: ship-data
-# Seeds: validation 401-403, test 501 (m9 509, m10 510 by re-drawing its noise), f-value tests
+# Seeds: validation 401-403 (m9 413, m10 414 by re-drawing the f = 2.0 set's noise), test 501 (m9 509, m10 510 by re-drawing its noise), f-value tests
 # 502-503, training 600 + 10 i + chunk. Every noiseless frame is kept (--save-noiseless).
 ship-data: calibrate
 	@mkdir -p $(SHIP)/data $(SHIP)/test
@@ -21,6 +21,8 @@ ship-data: calibrate
 	  $(SIM) dataset --calib $(CALIB) --out $(SHIP)/data/val_m8_p$$p --frames $(SHIP_VAL_FRAMES) \
 	    --magnitude 8 --fvalue $$p --seed $$((400 + i)) --save-noiseless --threads $(SIM_THREADS); \
 	done
+	$(SIM) noise --from $(SHIP)/data/val_m8_p2.0 --out $(SHIP)/data/val_m9_p2.0 --magnitude 9 --seed 413
+	$(SIM) noise --from $(SHIP)/data/val_m8_p2.0 --out $(SHIP)/data/val_m10_p2.0 --magnitude 10 --seed 414
 	$(SIM) dataset --calib $(CALIB) --out $(SHIP)/test/test_m8_p2.0 --frames $(SHIP_TEST_FRAMES) \
 	  --magnitude 8 --fvalue 2.0 --seed 501 --save-noiseless --threads $(SIM_THREADS)
 	$(SIM) noise --from $(SHIP)/test/test_m8_p2.0 --out $(SHIP)/test/test_m9_p2.0 --magnitude 9 --seed 509
@@ -40,7 +42,7 @@ ship-data: calibrate
 SHIP_NAME ?= hybrid_quadrant
 SHIP_TRAIN_ARGS ?=
 SHIP_TRAIN = $(foreach c,$(shell seq 0 $$(($(SHIP_CHUNKS) - 1))),$(foreach p,$(SHIP_FVALUES),$(SHIP)/data/train_m8_p$(p)_c$(c)))
-SHIP_VAL = $(foreach p,$(SHIP_FVALUES),$(SHIP)/data/val_m8_p$(p))
+SHIP_VAL = $(foreach p,$(SHIP_FVALUES),$(SHIP)/data/val_m8_p$(p)) $(SHIP)/data/val_m9_p2.0 $(SHIP)/data/val_m10_p2.0
 SHIP_TESTS = $(foreach t,m8_p2.0 m9_p2.0 m10_p2.0 m8_p1.8 m8_p2.2,$(SHIP)/test/test_$(t))
 
 .PHONY: reproduce ship-train ship-export ship-evaluate ship-release

@@ -281,10 +281,11 @@ def to_layout(x, layout):
     raise ValueError(f"layout must be full or quadrants, not {layout!r}")
 
 
-def layout_shape(frame_shape, layout):
-    """(C, h, w) of the network input for frames of shape (H, W)."""
+def layout_shape(frame_shape, layout, flux_channel=False):
+    """(C, h, w) of the network input for frames of shape (H, W), with the flux plane or not."""
     h, w = frame_shape
-    return (1, h, w) if layout == "full" else (4, h // 2, w // 2)
+    c, h, w = (1, h, w) if layout == "full" else (4, h // 2, w // 2)
+    return (c + bool(flux_channel), h, w)
 
 
 def mask_indices(valid_pixels, frame_shape, layout):
@@ -310,13 +311,19 @@ class Preprocess:
     needs fit()). The state travels in checkpoints so evaluation sees the same input."""
 
     def __init__(self, reference_frame, layout, scaling="fixed", scale=1000.0,
-                 pixel_mean=None, pixel_std=None):
+                 pixel_mean=None, pixel_std=None, flux_channel=None):
         if scaling not in ("fixed", "frame", "pixel"):
             raise ValueError(f"scaling must be fixed, frame or pixel, not {scaling!r}")
         self.reference_frame = np.asarray(reference_frame, dtype=np.float32)   # (H, W) I0
         self.layout, self.scaling, self.scale = layout, scaling, float(scale)
         self.ref = reference_term(self.reference_frame, self.scale)           # (H, W)
         self.pixel_mean, self.pixel_std = pixel_mean, pixel_std
+        # {"reference_total_adu": F, "max": M} or None: one more input plane, the frame's flux
+        # (docs/model-format.md, input.flux_channel), so that a network sees how noisy a frame is.
+        self.flux_channel = None if flux_channel is None else {
+            "reference_total_adu": float(flux_channel["reference_total_adu"]), "max": float(flux_channel["max"])}
+        if self.flux_channel and not all(math.isfinite(v) and v > 0 for v in self.flux_channel.values()):
+            raise ValueError(f"flux_channel values must be finite and > 0, not {self.flux_channel}")
 
     def fit(self, frames, chunk=512):
         """Per-pixel mean and std of the scaled reduced intensity over the training frames."""
@@ -345,17 +352,39 @@ class Preprocess:
             if self.pixel_mean is None:
                 raise RuntimeError("pixel-wise scaling needs fit() on the training frames first")
             x = (x - self.pixel_mean) / self.pixel_std
-        return to_layout(x, self.layout)                                         # (N, C, h, w)
+        x = to_layout(x, self.layout)                                            # (N, C, h, w)
+        if self.flux_channel is None:
+            return x
+        v = flux_value(frame_totals(frames), self.scale, self.flux_channel)      # (N,)
+        plane = np.broadcast_to(v[:, None, None, None], (x.shape[0], 1) + x.shape[2:])
+        return np.concatenate([x, plane], axis=1)                                # (N, C + 1, h, w)
 
     def state_dict(self):
         return {"reference_frame": self.reference_frame, "layout": self.layout,
                 "scaling": self.scaling, "scale": self.scale,
-                "pixel_mean": self.pixel_mean, "pixel_std": self.pixel_std}
+                "pixel_mean": self.pixel_mean, "pixel_std": self.pixel_std,
+                "flux_channel": self.flux_channel}
 
     @classmethod
     def from_state(cls, s):
         return cls(s["reference_frame"], s["layout"], s["scaling"], s["scale"],
-                   s["pixel_mean"], s["pixel_std"])
+                   s["pixel_mean"], s["pixel_std"], s.get("flux_channel"))
+
+
+def frame_totals(frames):
+    """Each frame's sum: exact int64 for integer frames, float64 otherwise (reduced_intensity's)."""
+    frames = np.asarray(frames)
+    dt = np.int64 if np.issubdtype(frames.dtype, np.integer) else np.float64
+    return frames.sum(axis=(1, 2), dtype=dt)
+
+
+def flux_value(total, scale, flux_channel):
+    """The flux plane's value per frame, float32 (docs/arithmetic.md section 3 step 6):
+    min(sqrtf(RN32(s * k)), RN32(M)) with s = float32(scale) / float32(total) the CNN scale and
+    k = RN32(F / scale): ~sqrt(F / total), 1 at the reference flux."""
+    s = np.float32(scale) / np.asarray(total).astype(np.float32)
+    k = np.float32(flux_channel["reference_total_adu"] / float(scale))
+    return np.minimum(np.sqrt(s * k), np.float32(flux_channel["max"])).astype(np.float32)
 
 
 def load_batch(ds, idx, pre, n_modes, cache=None):

@@ -346,7 +346,8 @@ def load_manifest_cnn(model_dir, label=None):
     net = Net()
     base = manifest_table(manifest, arrays) if manifest.get("cnn_output") == "residual" else None
     ref = arrays[manifest["preprocess"]["reference_frame"]]
-    pre = data.Preprocess(ref, inp["layout"], "fixed", manifest["preprocess"]["scale"])
+    pre = data.Preprocess(ref, inp["layout"], "fixed", manifest["preprocess"]["scale"],
+                          flux_channel=inp.get("flux_channel"))
     n_params = int(sum(a.size for k, a in arrays.items() if k not in (manifest["preprocess"]["reference_frame"],)
                        and not any(L.get("indices") == k for L in manifest["layers"])))
     return CNN(label or manifest.get("name", os.path.basename(model_dir)), net, pre, manifest["n_modes"],

@@ -81,8 +81,10 @@ def export_model(ckpt_path, out_dir, name=None, onnx=True, calib_dir=None):
     pv = ck["provenance"]
     manifest = {
         "format": FORMAT, "version": VERSION, "name": name,
-        "input": {"layout": cfg.layout, "channels": cfg.in_channels, "height": cfg.height,
-                  "width": cfg.width},
+        "input": dict({"layout": cfg.layout, "channels": cfg.in_channels, "height": cfg.height,
+                       "width": cfg.width},
+                      **({"flux_channel": dict(ck["preprocess"]["flux_channel"])}
+                         if ck["preprocess"].get("flux_channel") else {})),
         "preprocess": {"scale": float(ck["preprocess"]["scale"]), "reference_frame": "reference_frame.npy"},
         "layers": layers,
         "n_modes": cfg.n_modes,
@@ -285,6 +287,10 @@ def numpy_forward(model_dir, frames, calib_dir=None):
         x = x.reshape(n, 2, h // 2, 2, w // 2).transpose(0, 1, 3, 2, 4).reshape(n, 4, h // 2, w // 2)
     else:
         x = x[:, None]                                                                 # (N, C, H, W)
+    fc = manifest["input"].get("flux_channel")
+    if fc:                                     # the flux plane, sqrt(F / total) capped (model-format.md)
+        v = np.minimum(np.sqrt(fc["reference_total_adu"] / f.sum(axis=(1, 2))), fc["max"])
+        x = np.concatenate([x, np.broadcast_to(v[:, None, None, None], (n, 1) + x.shape[2:])], axis=1)
     for layer in manifest["layers"]:
         t = layer["type"]
         if t == "conv2d":

@@ -23,6 +23,7 @@ Ctrl-C or SIGTERM (a batch system's pre-emption) finishes the current step, save
 import argparse
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -60,12 +61,19 @@ class TrainConfig:
     fresh_noise: bool = False
     mag_min: float = 8.0
     mag_max: float = 8.0
+    # Flux input (docs/model-format.md, input.flux_channel): the network also sees sqrt(F / total) as
+    # one more input plane, F the expected total ADU of a flat-wavefront frame at flux_ref_mag, capped
+    # at flux_max, so that one network trained over a magnitude range knows how noisy each frame is.
+    flux_input: bool = False
+    flux_ref_mag: float = 8.0
+    flux_max: float = 4.0
     # Target (gains.py): "modes" (the true coefficients) or "residual" (truth minus the gain-scheduled
     # slopes linear estimate of the same noisy frame, gain_bins RSS bins fitted before training on the
     # training set, with gain_fit_draws noise draws of it under fresh_noise).
     target: str = "modes"
     gain_bins: int = 5
     gain_fit_draws: int = 1
+    gain_fit_mag: float = 0.0     # > 0: fit the gains at this magnitude alone (0: the training range)
     # Optimisation (paper: AdamW, lr 8e-5, weight decay 1e-5, batch 256, MSE, early stopping).
     lr: float = 8e-5
     weight_decay: float = 1e-5    # decoupled, as AdamW in Keras and PyTorch: p -= lr * wd * p
@@ -104,11 +112,12 @@ RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "ca
 # the result does not depend on the machine's speed.
 # "ship": the shipped model (mk/ship.mk's data: noiseless frames at f-values 1.8, 2.0, 2.2 in
 # chunks, given as several --train directories): the cpu preset's quadrant CNN on the residual of the
-# gain-scheduled slopes reconstructor, with fresh noise at magnitude 8. Magnitudes 7.5-10.5 instead
-# were measured (3,000 frames, 20 epochs) to cost 8 % of the m8 residual (26.5 -> 28.7 nm; the gains
-# fitted over the range alone cost 5 %) for 15 % at m10 (53.9 -> 45.6 nm): set --mag_min/--mag_max
-# to train for faint stars. 14 epochs: what the released model trained (38 min on 2 cores; its best
-# epoch was 12), so `make reproduce` trains the same number on any machine.
+# gain-scheduled slopes reconstructor (gains fitted at magnitude 8), with fresh noise at magnitudes
+# 7.5-10.5 and the flux plane as a fifth input, so that one network serves magnitudes 8-10. Without
+# the flux plane the magnitude range was measured (3,000 frames, 20 epochs) to cost 8 % of the m8
+# residual (26.5 -> 28.7 nm; the gains fitted over the range alone cost 5 %) for 15 % at m10
+# (53.9 -> 45.6 nm): the network cannot tell a faint frame from a bright one. 14 epochs bound the
+# run (~40 min on 2 cores), so `make reproduce` trains the same number on any machine.
 PRESETS = {
     "paper": {"ckpt_every_steps": 20},
     "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
@@ -118,7 +127,8 @@ PRESETS = {
     "cpu": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
             "max_epochs": 200, "patience": 8, "bf16": True, "channels_last": True, "ckpt_every_steps": 100},
 }
-PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=8.0, mag_max=8.0, max_epochs=14)
+PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=7.5, mag_max=10.5,
+                       flux_input=True, flux_ref_mag=8.0, gain_fit_mag=8.0, max_epochs=14)
 
 
 def check_config(cfg):
@@ -134,6 +144,12 @@ def check_config(cfg):
         raise ValueError("--fresh_noise draws its own noise from frames_noiseless.npy: not with --frames=noisy")
     if cfg.fresh_noise and cfg.scaling != "fixed":
         raise ValueError(f"--fresh_noise preprocesses in torch with the fixed scale only, not --scaling={cfg.scaling}")
+    if cfg.flux_input and not (cfg.flux_max > 0 and math.isfinite(cfg.flux_max)):
+        raise ValueError(f"--flux_max must be finite and > 0, not {cfg.flux_max}")
+    if cfg.flux_input and cfg.frames == "noiseless" and not cfg.fresh_noise:
+        raise ValueError("--flux_input reads the flux of noisy frames: not with noiseless frames and no fresh noise")
+    if not (cfg.gain_fit_mag == 0 or -5 <= cfg.gain_fit_mag <= 30):
+        raise ValueError(f"--gain_fit_mag must be 0 (the training range) or within [-5, 30], not {cfg.gain_fit_mag}")
     if cfg.frames not in ("auto", "noisy", "noiseless"):
         raise ValueError(f"--frames must be auto, noisy or noiseless, not {cfg.frames!r}")
     return cfg
@@ -273,11 +289,26 @@ class Inputs:
     """Raw frames (a torch batch) -> network input, in torch, for frames drawn on the fly."""
 
     def __init__(self, pre, device):
-        self.layout, self.scale = pre.layout, pre.scale
+        self.layout, self.scale, self.flux = pre.layout, pre.scale, pre.flux_channel
         self.ref = torch.from_numpy(pre.ref).to(device)
 
     def __call__(self, frames):
-        return noise.to_layout(noise.reduced_intensity(frames, self.ref, self.scale), self.layout)
+        x = noise.to_layout(noise.reduced_intensity(frames, self.ref, self.scale), self.layout)
+        if self.flux is None:
+            return x
+        # data.flux_value's formula in float32 (exact float32 operations, as the runtime's)
+        s = torch.tensor(self.scale, dtype=torch.float32) / frames.double().sum(dim=(1, 2)).float()
+        k = torch.tensor(self.flux["reference_total_adu"] / self.scale, dtype=torch.float32)
+        v = torch.sqrt(s * k).clamp(max=float(np.float32(self.flux["max"])))
+        return torch.cat([x, v[:, None, None, None].expand(-1, 1, *x.shape[2:])], dim=1)
+
+
+def flux_reference_adu(det, calib, magnitude):
+    """The expected total ADU of the calibration's flat-wavefront frame at this magnitude: the
+    reference F of the flux plane (EMCCD: mean em_gain * (photons + dark) electrons per pixel)."""
+    i0 = np.asarray(calib.reference_frame, np.float64)
+    e = det.photons(magnitude) * i0.sum() + det.dark_e * i0.size
+    return float(e * det.em_gain / det.e_per_adu)
 
 
 @torch.no_grad()
@@ -285,11 +316,12 @@ def linear_estimates(sets, lin, cfg, det, device, draws):
     """(chat (N, n), truth (N, n)) of the training set: the linear estimate of each noisy frame, or
     of `draws` noise draws of each noiseless one (magnitudes from the configured range)."""
     chat, truth = [], []
+    mags = (cfg.gain_fit_mag,) * 2 if cfg.gain_fit_mag > 0 else (cfg.mag_min, cfg.mag_max)
     for d in range(draws):
         for i, fr in sets.chunks("frames", 256):
             f = torch.from_numpy(fr)
             if cfg.fresh_noise:
-                f, _ = noise.noisy_batch(f, det, (cfg.mag_min, cfg.mag_max), seed_of(cfg.seed, 2, d, i), device)
+                f, _ = noise.noisy_batch(f, det, mags, seed_of(cfg.seed, 2, d, i), device)
             chat.append(lin(f.to(device).float()).cpu().numpy())
             truth.append(sets.rows("coeffs", np.arange(i, i + len(fr)))[:, :cfg.n_modes])
     return np.concatenate(chat), np.concatenate(truth).astype(np.float32)
@@ -343,7 +375,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
     tr = data.Concat(tr_sets, cfg.max_train_frames)
     va = data.Concat(va_sets)
     n_train = len(tr)
-    det = training_detector(tr_sets) if cfg.fresh_noise else None
+    det = training_detector(tr_sets) if cfg.fresh_noise or cfg.flux_input else None
     lin = gains.SlopesLinear(calib.dir, cfg.n_modes, device) if cfg.target == "residual" else None
     provenance = {"train": tr.describe(), "val": va.describe(),
                   "calibration": {"dir": os.path.abspath(calib.dir), "id": calib.id,
@@ -376,7 +408,9 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         provenance["code_version_at_start"] = ck["provenance"].get("code_version_at_start",
                                                                    ck["provenance"]["code_version"])
     else:
-        pre = data.Preprocess(calib.reference_frame, cfg.layout, cfg.scaling, cfg.scale)
+        flux = ({"reference_total_adu": flux_reference_adu(det, calib, cfg.flux_ref_mag), "max": cfg.flux_max}
+                if cfg.flux_input else None)
+        pre = data.Preprocess(calib.reference_frame, cfg.layout, cfg.scaling, cfg.scale, flux_channel=flux)
         if cfg.scaling == "pixel":                       # an ablation: a copy of the set is fine
             pre.fit(np.concatenate([f for _, f in tr.chunks("frames")]))
         linear_base = fit_linear_base(tr, lin, cfg, det, device) if lin is not None else None
@@ -386,7 +420,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
                   f"{r['linear']:.2f} (slopes) -> {r['per_mode']:.2f} (per-mode gains) -> "
                   f"{r['scheduled']:.2f} nm ({cfg.gain_bins} RSS bins)", file=sys.stderr)
         mask = data.mask_indices(calib.valid_pixels, calib.frame_shape, cfg.layout)
-        c, h, w = data.layout_shape(calib.frame_shape, cfg.layout)
+        c, h, w = data.layout_shape(calib.frame_shape, cfg.layout, cfg.flux_input)
         mcfg = ModelConfig(in_channels=c, height=h, width=w, channels=cfg.channels, depth=cfg.depth,
                            kernel=cfg.kernel, batchnorm=cfg.batchnorm, n_mask=len(mask),
                            n_modes=cfg.n_modes, layout=cfg.layout)
