@@ -67,6 +67,11 @@ class TrainConfig:
     flux_input: bool = False
     flux_ref_mag: float = 8.0
     flux_max: float = 4.0
+    # Each frame's loss (and the validation MSE) times 1/v^2 = total/F, v its flux plane: the photon
+    # noise variance of an estimate goes as 1/flux, so without it the faint frames' noise dominates
+    # the loss and the network learns to denoise magnitude 10 instead of correcting the bright
+    # frames' non-linearity (measured: after 3 epochs, magnitude 8 no better than the linear base).
+    flux_weight: bool = False
     # Target (gains.py): "modes" (the true coefficients) or "residual" (truth minus the gain-scheduled
     # slopes linear estimate of the same noisy frame, gain_bins RSS bins fitted before training on the
     # training set, with gain_fit_draws noise draws of it under fresh_noise).
@@ -128,7 +133,7 @@ PRESETS = {
             "max_epochs": 200, "patience": 8, "bf16": True, "channels_last": True, "ckpt_every_steps": 100},
 }
 PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=7.5, mag_max=10.5,
-                       flux_input=True, flux_ref_mag=8.0, gain_fit_mag=8.0, max_epochs=14)
+                       flux_input=True, flux_ref_mag=8.0, flux_weight=True, gain_fit_mag=8.0, max_epochs=14)
 
 
 def check_config(cfg):
@@ -146,6 +151,8 @@ def check_config(cfg):
         raise ValueError(f"--fresh_noise preprocesses in torch with the fixed scale only, not --scaling={cfg.scaling}")
     if cfg.flux_input and not (cfg.flux_max > 0 and math.isfinite(cfg.flux_max)):
         raise ValueError(f"--flux_max must be finite and > 0, not {cfg.flux_max}")
+    if cfg.flux_weight and not cfg.flux_input:
+        raise ValueError("--flux_weight weighs by the flux plane: it needs --flux_input=true")
     if cfg.flux_input and cfg.frames == "noiseless" and not cfg.fresh_noise:
         raise ValueError("--flux_input reads the flux of noisy frames: not with noiseless frames and no fresh noise")
     if not (cfg.gain_fit_mag == 0 or -5 <= cfg.gain_fit_mag <= 30):
@@ -218,19 +225,28 @@ def epoch_batches(n, batch_size, seed, epoch):
     return [perm[i:i + batch_size] for i in range(0, n, batch_size)]
 
 
-def frame_loss(pred, y, rms, cfg):
+def frame_loss(pred, y, rms, cfg, flux=None):
     """Per-frame MSE over the modes (no per-mode rescaling: the large low-order coefficients weigh
-    most, as in the paper), times a * b^rms; the mean over the batch (Keras' sample_weight)."""
+    most, as in the paper), times a * b^rms, and times 1/flux^2 when given (flux: each frame's flux
+    plane value, see flux_weight); the mean over the batch (Keras' sample_weight)."""
     per_frame = ((pred.float() - y) ** 2).mean(1)                   # (B,)
     if cfg.sample_weights:
         per_frame = per_frame * (cfg.weight_a * cfg.weight_b ** rms)
+    if flux is not None:
+        per_frame = per_frame / flux.float() ** 2
     return per_frame
+
+
+def flux_of(x, cfg):
+    """The flux plane's value of each input (B,) when the loss is flux-weighted, else None."""
+    return x[:, -1, 0, 0] if cfg.flux_input and cfg.flux_weight else None
 
 
 @torch.no_grad()
 def validate(model, x_val, y_val, cfg, device, amp, base_val=None):
-    """Unweighted validation MSE (nm^2, early stopping) and mean residual RSS over the modes (nm),
-    of base + network when there is a linear base."""
+    """Validation MSE (nm^2, early stopping; flux-weighted as the loss under flux_weight, else
+    unweighted) and mean residual RSS over the modes (nm), of base + network when there is a linear
+    base."""
     model.eval()
     se, rss = 0.0, 0.0
     for i in range(0, len(x_val), cfg.eval_batch_size):
@@ -243,7 +259,8 @@ def validate(model, x_val, y_val, cfg, device, amp, base_val=None):
         if base_val is not None:
             pred = pred + torch.from_numpy(base_val[i:i + cfg.eval_batch_size]).to(device)
         err = pred - torch.from_numpy(y_val[i:i + cfg.eval_batch_size]).to(device)
-        se += float((err.double() ** 2).sum())
+        fl = flux_of(x, cfg)
+        se += float(((err.double() ** 2).sum(1) / (1.0 if fl is None else fl.double() ** 2)).sum())
         rss += float((err.double() ** 2).sum(1).sqrt().sum())
     model.train()
     return se / y_val.size, rss / len(y_val)
@@ -538,7 +555,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
                     pred = pred.float() + base                      # the reconstructor: base + network
                 # Sum over this rank's share / global batch * world: DDP's gradient mean over the ranks
                 # then equals the single-process gradient of the global batch mean.
-                loss = frame_loss(pred, y, rms, cfg).sum() * (world / len(b))
+                loss = frame_loss(pred, y, rms, cfg, flux_of(x, cfg)).sum() * (world / len(b))
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()

@@ -53,6 +53,18 @@ def test_numpy_and_torch_planes_agree(calib):
         data.Preprocess(cal.reference_frame, "quadrants", flux_channel={"reference_total_adu": -1, "max": 4})
 
 
+def test_flux_weight_divides_each_frame_loss_by_its_flux_squared():
+    c = T.TrainConfig(flux_input=True, flux_weight=True, sample_weights=False)
+    pred, y = torch.zeros(3, 4), torch.ones(3, 4) * torch.tensor([[1.0], [2.0], [3.0]])
+    x = torch.ones(3, 5, 6, 6)
+    x[:, 4] = torch.tensor([1.0, 2.0, 4.0])[:, None, None]
+    per = T.frame_loss(pred, y, torch.zeros(3), c, T.flux_of(x, c))
+    assert torch.allclose(per, torch.tensor([1.0, 4.0 / 4.0, 9.0 / 16.0]))
+    assert T.flux_of(x, T.TrainConfig(flux_input=True)) is None
+    assert torch.allclose(T.frame_loss(pred, y, torch.zeros(3), T.TrainConfig(sample_weights=False)),
+                          torch.tensor([1.0, 4.0, 9.0]))
+
+
 @pytest.fixture(scope="module")
 def flux_sets(sim, calib, tmp_path_factory):
     root = tmp_path_factory.mktemp("trainer_flux")
@@ -79,7 +91,7 @@ def test_flux_run_exports_the_plane(flux_sets, calib, tmp_path):
     c = T.check_config(T.TrainConfig(layout="quadrants", channels=2, depth=1, kernel=3, n_modes=20,
                                      batch_size=32, lr=3e-3, max_epochs=1, threads=2, target="residual",
                                      fresh_noise=True, mag_min=7.5, mag_max=10.5, gain_bins=2,
-                                     flux_input=True, gain_fit_mag=8.0))
+                                     flux_input=True, flux_weight=True, gain_fit_mag=8.0))
     st = T.train(c, [flux_sets / "tr"], flux_sets / "val", calib.path, str(tmp_path / "run"), progress=False)
     assert st["status"] == "done"
     ck = torch.load(tmp_path / "run" / "best.pt", weights_only=False)

@@ -157,6 +157,7 @@ BAD = [
     (["--flux_max=0"], "--flux_max must be finite and > 0"),
     (["--flux_input=true", "--fresh_noise=false", "--frames=noiseless"], "reads the flux of noisy frames"),
     (["--gain_fit_mag=40"], "--gain_fit_mag"),
+    (["--flux_input=false"], "--flux_weight weighs by the flux plane"),
 ]
 
 
@@ -195,9 +196,9 @@ def test_ship_preset():
     s = T.load_config("ship")
     cpu = T.load_config("cpu")
     assert s.target == "residual" and s.fresh_noise and (s.mag_min, s.mag_max) == (7.5, 10.5)
-    assert s.flux_input and s.flux_ref_mag == 8.0 and s.gain_fit_mag == 8.0
+    assert s.flux_input and s.flux_weight and s.flux_ref_mag == 8.0 and s.gain_fit_mag == 8.0
     own = ("target", "fresh_noise", "mag_min", "mag_max", "max_epochs", "flux_input", "flux_ref_mag",
-           "gain_fit_mag")
+           "flux_weight", "gain_fit_mag")
     assert s.max_epochs == 14        # what the released model trained, so make reproduce repeats it
     assert {k: v for k, v in vars(s).items() if k not in own} == {k: v for k, v in vars(cpu).items() if k not in own}
     d = T.load_config("demo")
