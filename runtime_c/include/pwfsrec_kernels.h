@@ -47,6 +47,10 @@ pwfsrec_status pwfsrec_preprocess_u16_avx2(const pwfsrec_op *op, const uint16_t 
                                            float *out, int part, int n_parts);
 pwfsrec_status pwfsrec_preprocess_f32_ref(const pwfsrec_op *op, const float *frame, float scale,
                                           float *out, int part, int n_parts);
+/* PRE_CNN's flux plane (an op with u.pre.flux_plane != 0; none: nothing written): v = min(sqrtf(
+ * RN32(scale * flux_k)), flux_max) on every real pixel of that plane, `scale` the one given to the
+ * preprocessing kernel; unit = rows of the plane. */
+pwfsrec_status pwfsrec_flux_plane_f32(const pwfsrec_op *op, float scale, float *out, int part, int n_parts);
 /* PRE_SLOPES: sum over valid pixels (exact), then s = fma(numerator, inv_n, -ref); unit = j. */
 pwfsrec_status pwfsrec_slopes_sum_u16(const pwfsrec_op *op, const uint16_t *frame, uint64_t *sum);
 pwfsrec_status pwfsrec_slopes_u16_ref(const pwfsrec_op *op, const uint16_t *frame, float inv_n,

@@ -17,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 4u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 5u      /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
 #define PWFSREC_MAX_PRE_OPS 2     /* preprocessing ops per program: the hybrid has PRE_SLOPES and PRE_CNN */
@@ -55,7 +55,13 @@ typedef struct {
  * (uint16 or float, H x W row-major) scaled by the frame's flux, minus a reference.
  *   PRE_CNN:    out = padded input tensor (geom: 1 plane [FULL] or 4 quadrant planes, planar padded
  *               layout of the conv tensors; geom.h x geom.w is the frame, or one quadrant of it),
- *               x = fma(I, scale / total, -ref[p]), ref [H*W] row-major, scale = 1000.
+ *               x = fma(I, scale / total, -ref[p]), ref [H*W] row-major, scale = 1000;
+ *               with a flux plane (a model with input.flux_channel, docs/model-format.md) one more
+ *               plane after the frame's, plane flux_plane, whose geom.h x geom.w pixels all hold
+ *               v = min(sqrtf(RN32(s * flux_k)), flux_max), s = RN32(scale / total) the frame's
+ *               scale of x (section 3 step 6; its halo stays zero). Why: a flux-normalised
+ *               frame does not say how noisy it is, so a network serving bright and faint stars
+ *               gets sqrt(F / total) beside it, 1 at the reference flux F, capped when faint.
  *   PRE_FRAME:  out = dI vector [geom.h * geom.w] (= H*W, row-major, no halo), scale = 1.
  *   PRE_SLOPES: out = slopes [2 n_valid] (x slopes then y slopes), from the four pupils' valid
  *               pixels; ref [2 n_valid]; scale unused (the flux is the valid pixels' sum). */
@@ -66,6 +72,15 @@ typedef struct {
     pwfsrec_geom geom;        /* PRE_CNN: the input tensor's geometry; PRE_FRAME: h, w of the frame */
     const int32_t *valid;     /* PRE_SLOPES: [4][n_valid] flat frame indices, pupils I1..I4 */
     int32_t n_valid;          /* PRE_SLOPES: valid pixels per pupil, >= 1 */
+    int32_t flux_plane;       /* PRE_CNN: 0 = no flux plane (plane 0 is always the frame's, so 0 is
+                               * free to mean none and a zero-initialised descriptor has none), else
+                               * the flux plane's channel index, the last input channel: 1 (FULL)
+                               * or 4 (QUADRANTS) */
+    float flux_k;             /* PRE_CNN with a flux plane: RN32(F / scale), ADU: F the reference
+                               * total (ADU) over the CNN's scale (1000), so that
+                               * RN32(scale / total) * flux_k ~ F / total; finite, > 0 */
+    float flux_max;           /* PRE_CNN with a flux plane: RN32(M), the cap of v (dimensionless,
+                               * = sqrt of a flux ratio); finite, > 0 */
 } pwfsrec_pre_args;
 
 /* CONV2D (u.conv): stride 1, 'same' zero padding (kernel = 2 pad + 1, pad <= geom.halo), optional

@@ -61,8 +61,17 @@ static int op_fits(const pwfsrec_op *op, size_t ws_floats)
     switch (op->type) {
     case PWFSREC_OP_PRE_CNN: {
         const pwfsrec_pre_args *a = &op->u.pre;
-        if (a->ref == NULL || a->geom.h <= 0 || a->geom.w <= 0 || a->geom.halo < 0) return 0;
-        out_end = op->out + (a->layout == PWFSREC_LAYOUT_QUADRANTS ? 4 : 1) * (int64_t)a->geom.plane_stride;
+        const int32_t frame_planes = a->layout == PWFSREC_LAYOUT_QUADRANTS ? 4 : 1;
+        if (a->ref == NULL || a->geom.h <= 0 || a->geom.w <= 0 || a->geom.halo < 0 ||
+            a->geom.row_stride != a->geom.w + 2 * a->geom.halo ||
+            a->geom.plane_stride < (int64_t)(a->geom.h + 2 * a->geom.halo) * a->geom.row_stride)
+            return 0;
+        /* a flux plane is the one channel after the frame's (docs/arithmetic.md section 3 step 6),
+         * with finite positive constants, so its value is finite and it overwrites no frame pixel */
+        if (a->flux_plane != 0 && (a->flux_plane != frame_planes || !isfinite(a->flux_k) || !(a->flux_k > 0.0f) ||
+                                   !isfinite(a->flux_max) || !(a->flux_max > 0.0f)))
+            return 0;
+        out_end = op->out + (frame_planes + (a->flux_plane != 0)) * (int64_t)a->geom.plane_stride;
         break;
     }
     case PWFSREC_OP_PRE_FRAME: {

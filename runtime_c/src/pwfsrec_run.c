@@ -127,9 +127,14 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
     const int k = ctx->kernels;
     switch (op->type) {
     case PWFSREC_OP_PRE_CNN:
-    case PWFSREC_OP_PRE_FRAME:
-        if (is_f32) return pwfsrec_preprocess_f32_ref(op, (const float *)frame, scale, ws + op->out, part, n_parts);
-        return PICK(k, pwfsrec_preprocess_u16, op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
+    case PWFSREC_OP_PRE_FRAME: {
+        const pwfsrec_status st =
+            is_f32 ? pwfsrec_preprocess_f32_ref(op, (const float *)frame, scale, ws + op->out, part, n_parts)
+                   : PICK(k, pwfsrec_preprocess_u16, op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
+        /* the flux plane takes the same scale; its rows are split as the frame's, no barrier needed */
+        if (st != PWFSREC_OK || op->type != PWFSREC_OP_PRE_CNN) return st;
+        return pwfsrec_flux_plane_f32(op, scale, ws + op->out, part, n_parts);
+    }
     case PWFSREC_OP_PRE_SLOPES:
         if (is_f32) return pwfsrec_slopes_f32_ref(op, (const float *)frame, scale, ws + op->out, part, n_parts);
         return pwfsrec_slopes_u16_ref(op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
