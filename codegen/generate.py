@@ -61,7 +61,21 @@ def _ref(i0, scale):
     return ((scale * i0.astype(np.float64)) / s0).astype(np.float32)
 
 
-def _plan_cnn(model, arr, storage):
+def _flux_plane(model, prefix):
+    """The PRE_CNN op's flux plane (input.flux_channel), or None: its channel (the last input one,
+    after the frame's) and the names and exact literals of its constants (docs/arithmetic.md
+    section 2), which the header defines."""
+    fc = model["flux_channel"]
+    if fc is None:
+        return None
+    P = prefix.upper()
+    return {"plane": model["frame_channels"], "plane_name": f"{P}_FLUX_PLANE",
+            "k": float_literal(fc["k"]), "k_name": f"{P}_FLUX_K", "max": float_literal(fc["max32"]),
+            "max_name": f"{P}_FLUX_MAX", "reference_total_adu": repr(fc["reference_total_adu"]),
+            "max_json": repr(fc["max"]), "scale": repr(model["scale"])}
+
+
+def _plan_cnn(model, arr, storage, prefix):
     c_in, h, w = model["input"]
     convs = [l for l in model["layers"] if l["type"] == "conv2d"]
     halo = max([l["pad"] for l in convs], default=0)
@@ -82,7 +96,7 @@ def _plan_cnn(model, arr, storage):
     ops = [{"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_CNN", "name": "preprocess", "torch": None,
             "in": 0, "out": bufs[0], "ref": ref, "scale": float_literal(np.float32(model["scale"])),
             "layout": "PWFSREC_LAYOUT_FULL" if model["layout"] == "full" else "PWFSREC_LAYOUT_QUADRANTS",
-            "geom": dict(g, c=c_in)}]
+            "geom": dict(g, c=c_in), "flux": _flux_plane(model, prefix)}]
     cur, cur_kind, cur_c, vi = 0, "tensor", c_in, 0
     layers = model["layers"]
     i = 0
@@ -199,7 +213,7 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
                              f"give its CALIB, or recompute it with `make calibrate` from this tree "
                              f"(the same KL basis on every machine)")
     arr = Arrays(prefix)
-    programs = {"cnn": _plan_cnn(model, arr, storage)}
+    programs = {"cnn": _plan_cnn(model, arr, storage, prefix)}
     if calib is not None:
         for kind in ("slopes", "frame"):
             try:
@@ -219,7 +233,7 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
         "prefix": prefix, "PREFIX": prefix.upper(), "version": GENERATOR_VERSION, "options": options,
         "model": model, "calib": calib, "programs": programs, "arrays": arr, "storage": storage,
         "workspace_bytes": 4 * ws_floats, "saturation_adu": int(saturation_adu), "build_hash": build_hash,
-        "name_literal": c_string(model["name"]), "c_string": c_string,
+        "name_literal": c_string(model["name"]), "c_string": c_string, "flux": programs["cnn"]["ops"][0]["flux"],
         "n_modes": {k: programs[k]["n_out"] if k in programs else 0 for k in PATHS}, "paths": PATHS,
     }
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), undefined=jinja2.StrictUndefined,

@@ -140,6 +140,16 @@ def gain_schedule(v, edge2, gains):
     return out, b
 
 
+def flux_plane_value(scale, flux_k, flux_max):
+    """The flux plane's value per frame (section 3 step 6) from the frames' f32 CNN scale (step 3):
+    v = sqrtf(RN32(scale * flux_k)), then (v < flux_max) ? v : flux_max. NumPy's float32 multiply and
+    sqrt are the correctly rounded IEEE operations, as the C ones are."""
+    scale = np.asarray(scale, np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        v = np.sqrt(np.multiply(scale, np.float32(flux_k), dtype=np.float32), dtype=np.float32)
+    return np.where(v < np.float32(flux_max), v, np.float32(flux_max)).astype(np.float32)
+
+
 def relu(v):
     v = np.asarray(v, np.float32)
     return np.where(v > 0, v, np.float32(0.0)).astype(np.float32)
@@ -152,7 +162,7 @@ class Golden:
         self.storage = storage
         self.saturation_adu = int(saturation_adu)
         self.model = None
-        self.linear_base, self.cnn_output = None, "modes"
+        self.linear_base, self.cnn_output, self.flux = None, "modes", None
         if model_dir is not None:
             with open(os.path.join(model_dir, "manifest.json")) as f:
                 self.model = json.load(f)
@@ -163,6 +173,10 @@ class Golden:
             self.cnn_scale = np.float32(scale)
             self.ref_cnn = ((scale * i0.astype(np.float64)) / s0).astype(np.float32)
             self.cnn_output = self.model.get("cnn_output", "modes")
+            fc = self.model["input"].get("flux_channel")
+            # section 2: flux_k = RN32(RN64(F / scale_cnn)), flux_max = RN32(M), from the JSON doubles
+            self.flux = None if fc is None else {
+                "k": np.float32(float(fc["reference_total_adu"]) / scale), "max": np.float32(float(fc["max"]))}
             lb = self.model.get("linear_base")
             self.linear_base = None if lb is None else {
                 "n": int(lb["n_modes"]), "edge2": edge_squares(lb["rss_edges_nm"]),
@@ -218,6 +232,11 @@ class Golden:
 
     def preprocess(self, frames, scale, ref):
         """x [N, H*W] float32 and status [N] for uint16 or float32 frames (section 3 steps 1-4)."""
+        x, _, status = self.preprocess_scaled(frames, scale, ref)
+        return x, status
+
+    def preprocess_scaled(self, frames, scale, ref):
+        """preprocess, with the frames' f32 scale of step 3 too: (x, scale [N] (0 where refused), status)."""
         frames = np.asarray(frames)
         if frames.dtype == np.uint16:
             flat, total, status = self._check_u16(frames)
@@ -240,7 +259,14 @@ class Golden:
         ok = status == OK
         sc = np.where(ok, sc, np.float32(0))
         x = fmaf(np.where(ok[:, None], pix, 0).astype(np.float32), sc[:, None], -ref.reshape(1, -1))
-        return x, status
+        return x, sc, status
+
+    def flux_values(self, frames):
+        """The flux plane's value [N] (float32, section 3 step 6; 0 for a refused frame) and status [N]."""
+        assert self.flux is not None, "the model has no input.flux_channel"
+        _, sc, status = self.preprocess_scaled(frames, self.cnn_scale, self.ref_cnn)
+        v = flux_plane_value(sc, self.flux["k"], self.flux["max"])
+        return np.where(status == OK, v, np.float32(0)).astype(np.float32), status
 
     # -- paths --------------------------------------------------------------------------------------
     def _finish(self, y, status):
@@ -257,7 +283,7 @@ class Golden:
     def cnn_raw(self, frames, upto=None):
         """The network's output [N, n_modes] and status [N] before the output check (section 7)."""
         m = self.model
-        x_all, status = self.preprocess(frames, self.cnn_scale, self.ref_cnn)
+        x_all, sc_all, status = self.preprocess_scaled(frames, self.cnn_scale, self.ref_cnn)
         keep = np.flatnonzero(status == OK)          # failed frames cost nothing
         x = x_all[keep]
         n = x.shape[0]
@@ -268,6 +294,10 @@ class Golden:
             hh, ww = 2 * h, 2 * w
             t = x.reshape(n, 2, h, 2, w).transpose(0, 1, 3, 2, 4).reshape(n, 4, h, w)
             assert hh * ww == x.shape[1]
+        if self.flux is not None:                    # step 6: one more plane, the last channel
+            v = flux_plane_value(sc_all[keep], self.flux["k"], self.flux["max"])
+            t = np.concatenate([t, np.broadcast_to(v[:, None, None, None], (n, 1, h, w))], axis=1)
+        assert t.shape[1] == m["input"]["channels"]
         layers = m["layers"] if upto is None else m["layers"][:upto]
         support = self.supports()
         for li, L in enumerate(layers):

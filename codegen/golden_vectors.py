@@ -3,14 +3,16 @@
 
 Writes the golden vectors pwfs-golden checks the C build against: input frames (uint16 and float32)
 and, for each path, the expected modes and status of the independent NumPy golden model
-(codegen/golden.py), plus build_hash.txt naming the generated build they belong to.
+(codegen/golden.py), for a model with input.flux_channel the flux plane's value per frame
+(flux_u16.npy, flux_f32.npy), plus build_hash.txt naming the generated build they belong to.
 
 Frames: synthetic photon-noise frames from the reference frame with random low-order distortions at
 guide-star fluxes of magnitude 8, 9 and 10 (docs/optics.md photometry) and EMCCD-like gains, the
 `--sim-frames` stacks (e.g. sim_ref datasets across RMS and magnitudes) when given, and edge cases:
 no flux, a saturated pixel, light only outside the pupils (no slopes flux), one bright pixel, a
-frame just below saturation; float frames add a dark-subtracted copy with negative pixels, NaN, Inf,
-a negative total and a subnormal total."""
+frame just below saturation, a faint star (magnitude 14: a model's flux plane at its cap); float
+frames add a dark-subtracted copy with negative pixels, NaN, Inf, a negative total, a subnormal
+total and a faint copy (1/1000 of the flux)."""
 import argparse
 import json
 import os
@@ -24,6 +26,8 @@ from .manifest import InputError, calib_hash, model_hash
 
 STATUS_CODE = {"OK": 0, "E_SATURATED": 10, "E_NO_FLUX": 11, "E_NONFINITE_INPUT": 12, "E_NONFINITE_OUTPUT": 13}
 PHOTONS_MAG = {8: 1.37e5, 9: 5.46e4, 10: 2.17e4}     # photons per 1 ms frame (docs/optics.md defaults)
+N_EDGE_FRAMES = 6                                     # synthetic_frames' edge cases, after the random ones
+FAINT_PHOTONS = PHOTONS_MAG[8] * 10 ** (-0.4 * 6)    # magnitude 14: 1/251 of magnitude 8's photons
 
 
 def synthetic_frames(i0, n, seed, saturation_adu, valid=None):
@@ -58,19 +62,24 @@ def synthetic_frames(i0, n, seed, saturation_adu, valid=None):
         one.reshape(-1)[valid[0, valid.shape[1] // 2]] = 7
     edge.append(one)
     edge.append(np.full((h, w), saturation_adu - 1, np.uint16))                       # just below saturation
+    # a faint star, no EM gain or offset: sqrt(F / total) ~ 16 for a flux plane whose F is a
+    # magnitude-8 total, above any sensible cap (drawn last, so the frames above keep their bits)
+    edge.append(np.clip(rng.poisson(np.clip(i0, 0, None) * FAINT_PHOTONS), 0, saturation_adu - 1).astype(np.uint16))
+    assert len(edge) == N_EDGE_FRAMES
     return np.concatenate([np.stack(frames), np.stack(edge)])
 
 
 def float_frames(u16, seed):
     rng = np.random.default_rng(seed + 1)
-    good = u16[: max(1, min(4, len(u16) - 5))].astype(np.float32)
+    good = u16[: max(1, min(4, len(u16) - N_EDGE_FRAMES))].astype(np.float32)
     dark = good - np.float32(1.5) + rng.standard_normal(good.shape).astype(np.float32) * np.float32(0.5)
     h, w = u16.shape[1:]
     nan = good[0].copy(); nan[3, 5] = np.nan
     inf = good[0].copy(); inf[7, 2] = np.inf
     neg = -np.abs(good[0]) - 1
     sub = np.zeros((h, w), np.float32); sub[1, 1] = np.float32(1e-41)              # scale overflows
-    return np.concatenate([good, dark, np.stack([nan, inf, neg, sub])]).astype(np.float32)
+    faint = good[0] * np.float32(1e-3)                                             # a flux plane's cap
+    return np.concatenate([good, dark, np.stack([nan, inf, neg, sub, faint])]).astype(np.float32)
 
 
 def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", saturation_adu=65535,
@@ -100,6 +109,15 @@ def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", s
             summary[f"{path}_{kind}"] = {"frames": int(len(frames)), "ok": int((codes == 0).sum()),
                                          "statuses": sorted(set(st.tolist()))}
             log(f"golden_vectors: {path} {kind}: {len(frames)} frames, {(codes == 0).sum()} ok")
+    if g.model is not None and g.flux is not None:
+        # the flux plane's value per frame (0 where refused), which pwfs-golden compares with the
+        # plane the preprocessing writes
+        for kind, frames in (("u16", u16), ("f32", f32)):
+            v, st = g.flux_values(frames)
+            np.save(os.path.join(out, f"flux_{kind}.npy"), v)
+            ok = st == "OK"
+            summary[f"flux_{kind}"] = {"frames": int(ok.sum()), "at_max": int((v[ok] == g.flux["max"]).sum()),
+                                       "min": float(v[ok].min()), "max": float(v[ok].max())}
     bh = make_build_hash(model_hash(model_dir), calib_hash(calib_dir) if calib_dir else None,
                          options_line(prefix, storage, saturation_adu))
     with open(os.path.join(out, "build_hash.txt"), "w") as f:

@@ -80,8 +80,9 @@ def model_hash(d):
 
 
 def load_model(d):
-    """-> dict with name, layout, frame_h/w, input (c, h, w), scale, reference_frame, layers, n_modes,
-    sha256. Layers carry their arrays; shapes are checked against the running tensor shape."""
+    """-> dict with name, layout, frame_h/w, input (c, h, w), frame_channels (1 or 4), flux_channel
+    (None or its values and float32 constants), scale, reference_frame, layers, n_modes, sha256.
+    Layers carry their arrays; shapes are checked against the running tensor shape."""
     mpath = os.path.join(d, "manifest.json")
     if not os.path.isfile(mpath):
         raise InputError(f"{mpath} does not exist (MODEL must be a model directory)")
@@ -110,12 +111,15 @@ def load_model(d):
     fh, fw = i0.shape
     if not i0.sum(dtype=np.float64) > 0:
         raise InputError(f"{w}: preprocess.reference_frame must have a positive sum")
-    want = (1, fh, fw) if layout == "full" else (4, fh // 2, fw // 2)
+    flux = _flux_channel(inp.get("flux_channel", None), float(scale), f"{w}: input.flux_channel")
+    frame_c = 1 if layout == "full" else 4          # the frame's planes; a flux plane comes after them
+    want = (frame_c + (flux is not None),) + ((fh, fw) if layout == "full" else (fh // 2, fw // 2))
     if layout == "quadrants" and (fh % 2 or fw % 2):
         raise InputError(f"{w}: quadrant layout needs an even frame, reference frame is {fh}x{fw}")
     if (c, h, wd) != want:
+        plus = " plus the flux_channel plane" if flux is not None else ""
         raise InputError(f"{w}: input is {c}x{h}x{wd} but a {layout} layout of the {fh}x{fw} reference "
-                         f"frame is {want[0]}x{want[1]}x{want[2]}")
+                         f"frame{plus} is {want[0]}x{want[1]}x{want[2]}")
     n_modes = _int(m.get("n_modes"), f"{w}: n_modes")
     raw_layers = m.get("layers")
     if not isinstance(raw_layers, list) or not raw_layers:
@@ -177,8 +181,35 @@ def load_model(d):
         raise InputError(f"{w}: the last layer gives {shape[1:]} but n_modes is {n_modes}")
     return {"name": str(m.get("name", "model")), "layout": layout, "frame_h": fh, "frame_w": fw,
             "input": (c, h, wd), "scale": float(scale), "reference_frame": i0, "layers": layers,
-            "n_modes": n_modes, "sha256": model_hash(d), "dir": d,
+            "n_modes": n_modes, "sha256": model_hash(d), "dir": d, "frame_channels": frame_c, "flux_channel": flux,
             "calibration_fingerprint": m.get("calibration_fingerprint")}
+
+
+def _flux_channel(fc, scale, where):
+    """input.flux_channel -> None, or dict with reference_total_adu F and max M (the JSON doubles) and
+    their float32 constants k = RN32(F / scale) and max32 = RN32(M) (docs/arithmetic.md section 2),
+    which must be finite and > 0 too: the runtime's plane value then is."""
+    if fc is None:
+        return None
+    if not isinstance(fc, dict):
+        raise InputError(f"{where} must be an object {{\"reference_total_adu\": F, \"max\": M}}, not {fc!r}")
+    unknown = sorted(set(fc) - {"reference_total_adu", "max"})
+    if unknown:
+        raise InputError(f"{where}: unknown key {unknown[0]!r} (keys: reference_total_adu, max)")
+    vals = {}
+    for key in ("reference_total_adu", "max"):
+        v = fc.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
+            raise InputError(f"{where}.{key} must be a finite number > 0, not {v!r}")
+        vals[key] = float(v)
+    with np.errstate(over="ignore", under="ignore"):
+        k, max32 = np.float32(vals["reference_total_adu"] / scale), np.float32(vals["max"])
+    for key, v32 in (("reference_total_adu", k), ("max", max32)):
+        if not (np.isfinite(v32) and v32 > 0):
+            what = "reference_total_adu / preprocess.scale" if key == "reference_total_adu" else "max"
+            raise InputError(f"{where}.{key} is {vals[key]!r}: {what} in float32 ({float(v32)!r}) is not finite "
+                             f"and > 0")
+    return {"reference_total_adu": vals["reference_total_adu"], "max": vals["max"], "k": k, "max32": max32}
 
 
 def load_calibration(d, frame_shape=None):

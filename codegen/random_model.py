@@ -1,6 +1,6 @@
 """python -m codegen.random_model --out DIR [--layout full|quadrants] [--seed S] [--channels 16]
 [--blocks 3] [--kernel 5] [--n-modes 400] [--calib DIR | --detector-px 140 --pupil-px 60 --offset-px 35]
-[--bias-linear] [--proj-relu] [--linear-base B [--residual]]
+[--bias-linear] [--proj-relu] [--linear-base B [--residual]] [--flux-channel [--flux-max M]]
 
 A seeded random model in the exported model format (docs/model-format.md), shaped like the paper's
 CNN: `blocks` x (conv k x k -> `channels`, bias, ReLU), a projection conv to 1 channel, the pupil-mask
@@ -13,6 +13,12 @@ rows of the slopes reconstructor, B gain tables uniform in [0.5, 1.5], and B - 1
 quantiles of the base estimate's RSS over the golden frames (`codegen.golden_vectors`' synthetic
 frames, seed 0), one of them exactly at a frame's rss2, so the golden sets fill every bin and test
 the `>=` of an edge. --residual marks the network's output as a correction to that base.
+
+--flux-channel adds input.flux_channel (docs/model-format.md): one more input plane after the frame's,
+reference_total_adu F = the total of a noiseless flat frame at magnitude 8 (the golden frames'
+photometry, codegen.golden_vectors: 1.37e5 photons times the reference frame's sum, gain 1), so the
+golden frames give values around 1 (magnitude 8), below it (brighter totals) and the cap
+--flux-max M (default 4.0) for the faint ones.
 """
 import argparse
 import json
@@ -38,7 +44,7 @@ def _mask_indices(layout, det_px, pupil_px, valid):
 
 def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_modes=400, calib=None,
                 det_px=140, pupil_px=60, offset_px=35, bias_linear=False, proj_relu=False, name=None,
-                linear_base=0, residual=False, edge_frames=6):
+                linear_base=0, residual=False, edge_frames=6, flux_channel=False, flux_max=4.0):
     rng = np.random.default_rng(seed)
     if calib is not None:
         i0 = np.load(os.path.join(calib, "reference_frame.npy"))
@@ -52,7 +58,8 @@ def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_mod
     if kernel % 2 != 1:
         raise ValueError(f"kernel must be odd for 'same' padding, not {kernel}")
     os.makedirs(out, exist_ok=True)
-    cin = 1 if layout == "full" else 4
+    frame_c = 1 if layout == "full" else 4
+    cin = frame_c + bool(flux_channel)          # the flux plane is the last input channel
     h = det_px if layout == "full" else det_px // 2
     layers, files = [], {}
     pad = (kernel - 1) // 2
@@ -94,7 +101,8 @@ def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_mod
     manifest = {
         "format": "pwfs-model", "version": 1,
         "name": name or f"random_{layout}_s{seed}",
-        "input": {"layout": layout, "channels": 1 if layout == "full" else 4, "height": h, "width": h},
+        "input": {"layout": layout, "channels": frame_c + bool(flux_channel), "height": h, "width": h,
+                  **({"flux_channel": _flux_channel(i0, flux_max)} if flux_channel else {})},
         "preprocess": {"scale": 1000.0, "reference_frame": "reference_frame.npy"},
         "layers": layers,
         "n_modes": n_modes,
@@ -110,6 +118,17 @@ def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_mod
         json.dump(manifest, f, indent=2)
         f.write("\n")
     return manifest
+
+
+def _flux_channel(i0, flux_max):
+    """{"reference_total_adu": F, "max": M}: F the noiseless magnitude-8 total of the golden frames."""
+    import math
+
+    from .golden_vectors import PHOTONS_MAG
+    if not (math.isfinite(flux_max) and flux_max > 0):
+        raise ValueError(f"--flux-max must be finite and > 0, not {flux_max!r}")
+    total = PHOTONS_MAG[8] * math.fsum(np.asarray(i0, np.float64).reshape(-1))
+    return {"reference_total_adu": float(f"{total:.6g}"), "max": float(flux_max)}
 
 
 def _rss_edges(calib, n_modes, n_bins, n_frames):
@@ -163,11 +182,13 @@ def main(argv=None):
     ap.add_argument("--linear-base", type=int, default=0, metavar="B",
                     help="add a gain-scheduled linear base with B gain tables (needs --calib)")
     ap.add_argument("--residual", action="store_true", help="cnn_output \"residual\" (needs --linear-base)")
+    ap.add_argument("--flux-channel", action="store_true", help="input.flux_channel: a flux plane after the frame's")
+    ap.add_argument("--flux-max", type=float, default=4.0, metavar="M", help="its cap (default 4.0)")
     a = ap.parse_args(argv)
     try:
         m = write_model(a.out, a.seed, a.layout, a.channels, a.blocks, a.kernel, a.n_modes, a.calib,
                         a.detector_px, a.pupil_px, a.offset_px, a.bias_linear, a.proj_relu, a.name,
-                        a.linear_base, a.residual)
+                        a.linear_base, a.residual, flux_channel=a.flux_channel, flux_max=a.flux_max)
     except (ValueError, OSError, AssertionError) as e:
         print(f"random_model: {e}", file=sys.stderr)
         return 2
