@@ -258,16 +258,22 @@ def manifest_module(model_dir):
 
 
 def preprocess(model_dir, manifest, ring):
-    """x = I (scale / sum I) - scale I0 / sum I0, re-laid per input.layout: float32 [n, C, H, W]."""
+    """x = I (scale / sum I) - scale I0 / sum I0, re-laid per input.layout, and with input.flux_channel
+    one more plane of min(sqrt(F / sum I), M) after the frame's: float32 [n, C, H, W]."""
     i0 = np.load(os.path.join(model_dir, manifest["preprocess"]["reference_frame"])).astype(np.float64)
     s = float(manifest["preprocess"]["scale"])
     f = ring.astype(np.float64)
-    x = f * (s / f.sum(axis=(1, 2), keepdims=True)) - s * i0 / i0.sum()
+    total = f.sum(axis=(1, 2), keepdims=True)
+    x = f * (s / total) - s * i0 / i0.sum()
     n, h, w = x.shape
     if manifest["input"]["layout"] == "quadrants":
         x = x.reshape(n, 2, h // 2, 2, w // 2).transpose(0, 1, 3, 2, 4).reshape(n, 4, h // 2, w // 2)
     else:
         x = x[:, None]
+    fc = manifest["input"].get("flux_channel")
+    if fc is not None:
+        v = np.minimum(np.sqrt(float(fc["reference_total_adu"]) / total[:, 0, 0]), float(fc["max"]))
+        x = np.concatenate([x, np.broadcast_to(v[:, None, None, None], (n, 1) + x.shape[2:])], axis=1)
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
@@ -277,7 +283,8 @@ def shipped_onnx(model_dir, calib, out_path):
 
     The network part is model.onnx beside the manifest (trainer/export.py) or, without one,
     trainer.export.write_onnx of the manifest. Around it, in the same graph: the CNN preprocessing
-    (x = I 1000 / sum I - 1000 I0 / sum I0, re-laid per input.layout) and, for a model with a
+    (x = I 1000 / sum I - 1000 I0 / sum I0, re-laid per input.layout, and with input.flux_channel
+    the plane of min(sqrt((1000 / sum I) (F / 1000)), M) after the frame's) and, for a model with a
     linear_base and cnn_output "residual", the hybrid's linear part (docs/arithmetic.md sections 5-6):
     the slopes of the valid pixels, the first n rows of the calibration's slopes reconstructor, the
     estimate's rss2, its bin among the squared edges, that bin's gains, and the sum with the network's
@@ -315,12 +322,22 @@ def shipped_onnx(model_dir, calib, out_path):
     total = node("ReduceSum", [f], "pre.total", keepdims=0)
     sc = node("Div", [const("pre.scale", np.float32(scale)), total], "pre.sc")
     xc = node("Sub", [node("Mul", [f, sc], "pre.fs"), const("pre.ref_cnn", ref_cnn)], "pre.x")
+    fc = m["input"].get("flux_channel")
+    frame_x = "cnn.x" if fc is None else "pre.frame_x"
     if m["input"]["layout"] == "quadrants":
         q = node("Reshape", [xc, const("pre.shape4", np.array([2, h // 2, 2, w // 2], np.int64))], "pre.q4")
         q = node("Transpose", [q], "pre.qt", perm=[0, 2, 1, 3])
-        node("Reshape", [q, const("pre.shape_in", np.array([1, 4, h // 2, w // 2], np.int64))], "cnn.x")
+        node("Reshape", [q, const("pre.shape_in", np.array([1, 4, h // 2, w // 2], np.int64))], frame_x)
     else:
-        node("Reshape", [xc, const("pre.shape_in", np.array([1, 1, h, w], np.int64))], "cnn.x")
+        node("Reshape", [xc, const("pre.shape_in", np.array([1, 1, h, w], np.int64))], frame_x)
+    if fc is not None:
+        # docs/arithmetic.md section 3 step 6: v = min(sqrt(sc flux_k), flux_max), one plane after the frame's
+        k = np.float32(float(fc["reference_total_adu"]) / scale)
+        root = node("Sqrt", [node("Mul", [sc, const("pre.flux_k", k)], "pre.flux_s")], "pre.flux_root")
+        v = node("Min", [root, const("pre.flux_max", np.float32(fc["max"]))], "pre.flux_v")
+        hw = [h, w] if m["input"]["layout"] == "full" else [h // 2, w // 2]
+        plane = node("Expand", [v, const("pre.flux_shape", np.array([1, 1] + hw, np.int64))], "pre.flux_plane")
+        node("Concat", [frame_x, plane], "cnn.x", axis=1)
     ren = {net_in: "cnn.x", net_out: "cnn.out"}
     for nd in net.graph.node:
         nd.input[:] = [ren.get(x, x) for x in nd.input]
@@ -366,6 +383,8 @@ def shipped_onnx(model_dir, calib, out_path):
     else:
         node("Identity", ["cnn.out"], "modes")
         what += "; the preprocessing from the raw uint16 frame in the same graph (ONNX ops)"
+    if fc is not None:
+        what += "; the flux plane (Sqrt, Min, Expand, Concat)"
     graph = helper.make_graph(nodes, m["name"] + "_shipped",
                               [helper.make_tensor_value_info("frame", TensorProto.UINT16, [h, w])],
                               [helper.make_tensor_value_info("modes", TensorProto.FLOAT, [1, m["n_modes"]])],
