@@ -78,9 +78,13 @@ def _broken(small, tmp_path, edit):
     (lambda m, d: m["input"].update(layout="rows"), "input.layout must be"),
 ])
 def test_bad_model_gives_one_line_and_no_output(small, tmp_path, edit, phrase):
-    d = _broken(small, tmp_path, edit)
+    assert_refused(_broken(small, tmp_path, edit), tmp_path, phrase)
+
+
+def assert_refused(model_dir, tmp_path, phrase):
+    """codegen refuses the model with exit status 2, one line naming `phrase`, and writes nothing."""
     out = tmp_path / "gen"
-    r = codegen("generate", "--model", d, "--out", out)
+    r = codegen("generate", "--model", model_dir, "--out", out)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("codegen: ") and phrase in lines[0], r.stderr

@@ -153,40 +153,71 @@ static void check_path(pwfsrec_path path, int is_f32)
     free(out); free(fr.data); free(ex.data); free(stx.data);
 }
 
+/* An editable copy of the model: the op tables of two of its programs are copied (`ops[p]`, NULL
+ * for a program without ops; the other programs are shared), so a test can change op arguments and
+ * see what init and a call make of them. */
+typedef struct {
+    pwfsrec_model m;
+    pwfsrec_op *ops[2];
+    int32_t n_ops[2];
+} edited_model;
+
+static void edited_copy(edited_model *e, pwfsrec_path a, pwfsrec_path b)
+{
+    e->m = PWFS_MODEL;
+    const pwfsrec_path paths[2] = {a, b};
+    for (int p = 0; p < 2; p++) {
+        pwfsrec_program *g = (pwfsrec_program *)prog_of(&e->m, paths[p]);
+        e->n_ops[p] = g->n_ops;
+        e->ops[p] = NULL;
+        if (g->n_ops == 0) continue;
+        e->ops[p] = malloc((size_t)g->n_ops * sizeof(pwfsrec_op));
+        memcpy(e->ops[p], g->ops, (size_t)g->n_ops * sizeof(pwfsrec_op));
+        g->ops = e->ops[p];
+    }
+}
+
+/* pwfsrec_init of the edited model in a fresh context (*mem: NULL when init fails). */
+static pwfsrec_status edited_init(edited_model *e, int threads, void **mem)
+{
+    assert_int_equal(posix_memalign(mem, 64, pwfsrec_ctx_bytes(&e->m)), 0);
+    pwfsrec_options o;
+    pwfsrec_options_default(&o);
+    o.threads = threads;
+    o.idle = PWFSREC_IDLE_YIELD;
+    const pwfsrec_status st = pwfsrec_init(*mem, pwfsrec_ctx_bytes(&e->m), &e->m, &o);
+    if (st != PWFSREC_OK) { free(*mem); *mem = NULL; }
+    return st;
+}
+
+static void edited_free(edited_model *e, void *mem)
+{
+    if (mem) { pwfsrec_shutdown(mem); free(mem); }
+    free(e->ops[0]); free(e->ops[1]);
+}
+
 /* init and a call with an edited copy of the model whose slopes_gc GAIN op (and the hybrid's) gets
  * `gains` / `edge2`; returns the init status, or the call's on frame `i` when init passed (out
  * must then still hold SENTINEL on error). */
 static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off, int threads, const uint16_t *frame,
                          float *out, int n_modes)
 {
-    pwfsrec_model edited = PWFS_MODEL;
-    pwfsrec_op *ops[2] = {NULL, NULL};
-    pwfsrec_program *progs[2] = {&edited.slopes_gc, &edited.hybrid};
-    for (int p = 0; p < 2; p++) {
-        if (progs[p]->n_ops == 0) continue;
-        ops[p] = malloc((size_t)progs[p]->n_ops * sizeof(pwfsrec_op));
-        memcpy(ops[p], progs[p]->ops, (size_t)progs[p]->n_ops * sizeof(pwfsrec_op));
-        for (int32_t k = 0; k < progs[p]->n_ops; k++)
-            if (ops[p][k].type == PWFSREC_OP_GAIN) {
-                if (gains) ops[p][k].u.gain.gains = gains;
-                if (edge2) ops[p][k].u.gain.edge2 = edge2;
-                if (out_off >= 0) ops[p][k].out = out_off;
+    edited_model e;
+    edited_copy(&e, PWFSREC_PATH_SLOPES_GC, PWFSREC_PATH_HYBRID);
+    for (int p = 0; p < 2; p++)
+        for (int32_t k = 0; k < e.n_ops[p]; k++)
+            if (e.ops[p][k].type == PWFSREC_OP_GAIN) {
+                if (gains) e.ops[p][k].u.gain.gains = gains;
+                if (edge2) e.ops[p][k].u.gain.edge2 = edge2;
+                if (out_off >= 0) e.ops[p][k].out = out_off;
             }
-        progs[p]->ops = ops[p];
-    }
     void *mem = NULL;
-    assert_int_equal(posix_memalign(&mem, 64, pwfsrec_ctx_bytes(&edited)), 0);
-    pwfsrec_options o;
-    pwfsrec_options_default(&o);
-    o.threads = threads;
-    o.idle = PWFSREC_IDLE_YIELD;
-    pwfsrec_status st = pwfsrec_init(mem, pwfsrec_ctx_bytes(&edited), &edited, &o);
+    pwfsrec_status st = edited_init(&e, threads, &mem);
     if (st == PWFSREC_OK) {
         for (int k = 0; k < n_modes; k++) out[k] = SENTINEL;
-        st = pwfsrec_reconstruct(mem, &edited, PWFSREC_PATH_SLOPES_GC, frame, out);
-        pwfsrec_shutdown(mem);
+        st = pwfsrec_reconstruct(mem, &e.m, PWFSREC_PATH_SLOPES_GC, frame, out);
     }
-    free(mem); free(ops[0]); free(ops[1]);
+    edited_free(&e, mem);
     return (int)st;
 }
 
@@ -323,7 +354,7 @@ static size_t op_extent(const pwfsrec_op *op)
          : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->u.pre.n_valid
          : op->type == PWFSREC_OP_RELU ? (size_t)op->u.relu.count
          : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->u.pre.geom.h * op->u.pre.geom.w
-         : (size_t)(op->u.pre.layout ? 4 : 1) * op->u.pre.geom.plane_stride;
+         : (size_t)((op->u.pre.layout ? 4 : 1) + (op->u.pre.flux_plane != 0)) * op->u.pre.geom.plane_stride;
 }
 
 /* Every op's whole output region, ref vs each SIMD variant this CPU runs (AVX2, AVX-512), after
@@ -572,6 +603,145 @@ static void test_tile_checks(void **s)
     free(masks);
 }
 
+/* init of a copy of the model whose PRE_CNN ops (cnn and hybrid programs) get the flux fields
+ * given and, when out_off >= 0, that output offset; returns the init status. */
+static int init_with_flux(int32_t plane, float k, float max, int32_t out_off)
+{
+    edited_model e;
+    edited_copy(&e, PWFSREC_PATH_CNN, PWFSREC_PATH_HYBRID);
+    for (int p = 0; p < 2; p++)
+        for (int32_t j = 0; j < e.n_ops[p]; j++)
+            if (e.ops[p][j].type == PWFSREC_OP_PRE_CNN) {
+                e.ops[p][j].u.pre.flux_plane = plane;
+                e.ops[p][j].u.pre.flux_k = k;
+                e.ops[p][j].u.pre.flux_max = max;
+                if (out_off >= 0) e.ops[p][j].out = out_off;
+            }
+    void *mem = NULL;
+    const pwfsrec_status st = edited_init(&e, 1, &mem);
+    edited_free(&e, mem);
+    return (int)st;
+}
+
+/* The flux plane (docs/arithmetic.md section 3 step 6). Init refuses a flux plane anywhere but
+ * right after the frame's planes, non-finite or non-positive constants, and an output whose flux
+ * plane leaves the workspace (the same offset without a flux plane passes). With a flux plane in
+ * the model: the plane after PRE_CNN holds the golden value (flux_<u16|f32>.npy) on every real
+ * pixel and zero on its halo, every variant; the kernel's 2-part split covers the real pixels and
+ * writes nothing else. */
+static void test_flux_plane(void **s)
+{
+    (void)s;
+    const pwfsrec_op *pre = &MODEL->cnn.ops[0];
+    const pwfsrec_pre_args *a = &pre->u.pre;
+    const int32_t frame_planes = a->layout == PWFSREC_LAYOUT_QUADRANTS ? 4 : 1;
+    const int has = a->flux_plane != 0;
+    const float k = has ? a->flux_k : 1.0f, mx = has ? a->flux_max : 1.0f;
+    assert_int_equal(init_with_flux(frame_planes, k, mx, -1), PWFSREC_OK);
+    assert_int_equal(init_with_flux(0, NAN, -1.0f, -1), PWFSREC_OK);           /* unused without a plane */
+    /* before the frame's last plane (quadrants), one past it, negative, far past the workspace */
+    const int32_t bad_planes[] = {frame_planes - 1, frame_planes + 1, -1, 1 << 20};
+    char refused[128] = "";
+    for (size_t i = 0; i < sizeof bad_planes / sizeof bad_planes[0]; i++) {
+        if (bad_planes[i] == 0) continue;        /* 0 is "none" (the full layout's frame_planes - 1) */
+        assert_int_equal(init_with_flux(bad_planes[i], k, mx, -1), PWFSREC_E_MODEL);
+        snprintf(refused + strlen(refused), sizeof refused - strlen(refused), " %d", (int)bad_planes[i]);
+    }
+    const float bad_values[] = {0.0f, -1.0f, NAN, INFINITY};
+    for (size_t i = 0; i < sizeof bad_values / sizeof bad_values[0]; i++) {
+        assert_int_equal(init_with_flux(frame_planes, bad_values[i], mx, -1), PWFSREC_E_MODEL);
+        assert_int_equal(init_with_flux(frame_planes, k, bad_values[i], -1), PWFSREC_E_MODEL);
+    }
+    const int32_t ws_floats = (int32_t)(MODEL->workspace_bytes / sizeof(float));
+    const int32_t last = ws_floats - frame_planes * a->geom.plane_stride;   /* the frame's planes just fit */
+    assert_int_equal(init_with_flux(0, k, mx, last), PWFSREC_OK);
+    assert_int_equal(init_with_flux(frame_planes, k, mx, last), PWFSREC_E_MODEL);
+    print_message("  init refuses a flux plane at%s (the frame has %d), zero, negative, NaN and Inf constants, "
+                  "and a flux plane past the workspace\n", refused, (int)frame_planes);
+    if (!has) { print_message("  the model has no flux plane: its values not checked\n"); return; }
+    assert_int_equal(a->flux_plane, frame_planes);
+
+    const int32_t ps = a->geom.plane_stride, rs = a->geom.row_stride, halo = a->geom.halo;
+    const size_t npx = (size_t)MODEL->frame_h * MODEL->frame_w;
+    long checked = 0, capped = 0, below = 0;
+    for (int is_f32 = 0; is_f32 <= 1; is_f32++) {
+        pwfsrec_npy_array fr, fl, stx;
+        assert_int_equal(load(is_f32 ? "frames_f32.npy" : "frames_u16.npy", &fr), 0);
+        assert_int_equal(load(is_f32 ? "flux_f32.npy" : "flux_u16.npy", &fl), 0);
+        assert_int_equal(load(is_f32 ? "status_cnn_f32.npy" : "status_cnn_u16.npy", &stx), 0);
+        assert_int_equal(fl.shape[0], fr.shape[0]);
+        for (int vi = 0; vi < N_VARIANTS; vi++) {
+            if (!supported(VARIANTS[vi])) continue;
+            pwfsrec_status st;
+            pwfsrec_ctx *ctx = new_ctx(1, VARIANTS[vi], &st);
+            assert_non_null(ctx);
+            for (int64_t i = 0; i < fr.shape[0]; i++) {
+                if (((const int32_t *)stx.data)[i] != 0) continue;
+                const float want = ((const float *)fl.data)[i];
+                /* pwfsrec_debug_run reads uint16 frames: float frames go through the op directly */
+                const float *x;
+                if (!is_f32) {
+                    x = pwfsrec_debug_run(ctx, MODEL, PWFSREC_PATH_CNN, (const uint16_t *)fr.data + i * npx, 1, &st);
+                    assert_int_equal(st, PWFSREC_OK);
+                } else {
+                    const float *f = (const float *)fr.data + i * npx;
+                    const double total = pwfsrec_lane_sum_f64(f, NULL, (int32_t)npx);
+                    const float scale = a->scale / (float)total;
+                    float *ws = ctx->ws;
+                    assert_int_equal(pwfsrec_preprocess_f32_ref(pre, f, scale, ws + pre->out, 0, 1), PWFSREC_OK);
+                    assert_int_equal(pwfsrec_flux_plane_f32(pre, scale, ws + pre->out, 0, 1), PWFSREC_OK);
+                    x = ws + pre->out;
+                }
+                const float *plane = x + (size_t)frame_planes * ps;
+                long bad = 0;
+                for (int32_t q = 0; q < ps; q++) {
+                    const int32_t y = q / rs - halo, xx = q % rs - halo;
+                    const int real = q < (a->geom.h + 2 * halo) * rs && y >= 0 && y < a->geom.h && xx >= 0 &&
+                                     xx < a->geom.w;
+                    const float w = real ? want : 0.0f;
+                    bad += memcmp(&plane[q], &w, sizeof w) != 0;
+                }
+                if (bad) {
+                    print_error("  flux plane %s %s frame %lld: %ld floats differ from the golden %a (halo: 0)\n",
+                                is_f32 ? "f32" : "u16", variant_name(VARIANTS[vi]), (long long)i, bad, (double)want);
+                    fail();
+                }
+                checked++;
+                capped += want == a->flux_max;
+                below += want < a->flux_max && want != 1.0f;
+            }
+            free_ctx(ctx);
+        }
+        free(fr.data); free(fl.data); free(stx.data);
+    }
+    assert_true(capped > 0 && below > 0);      /* the golden frames reach the cap, and values below it */
+
+    /* the split: two parts together write every real pixel, and no halo or slack float */
+    float *buf = NULL;
+    const size_t n = (size_t)(frame_planes + 1) * ps;
+    assert_int_equal(posix_memalign((void **)&buf, 64, n * sizeof *buf), 0);
+    const uint32_t sentinel_bits = 0x7fc0beefu;
+    for (size_t i = 0; i < n; i++) memcpy(&buf[i], &sentinel_bits, sizeof *buf);
+    const float scale = a->scale / 123456.0f;
+    assert_int_equal(pwfsrec_flux_plane_f32(pre, scale, buf, 0, 2), PWFSREC_OK);
+    assert_int_equal(pwfsrec_flux_plane_f32(pre, scale, buf, 1, 2), PWFSREC_OK);
+    const float root = sqrtf(scale * a->flux_k), v = root < a->flux_max ? root : a->flux_max;
+    long wrong = 0;
+    for (size_t i = 0; i < n; i++) {
+        const int32_t q = (int32_t)(i % (size_t)ps), y = q / rs - halo, xx = q % rs - halo;
+        const int real = i >= (size_t)frame_planes * ps && q < (a->geom.h + 2 * halo) * rs && y >= 0 &&
+                         y < a->geom.h && xx >= 0 && xx < a->geom.w;
+        uint32_t bits;
+        memcpy(&bits, &buf[i], sizeof bits);
+        wrong += real ? memcmp(&buf[i], &v, sizeof v) != 0 : bits != sentinel_bits;
+    }
+    assert_int_equal(wrong, 0);
+    free(buf);
+    print_message("  flux plane: %ld frames x variants bit-exact with the golden value (%ld at the cap %a, %ld "
+                  "below it and not 1), halo zero; 2 parts cover the plane's pixels and nothing else\n", checked,
+                  capped, (double)a->flux_max, below);
+}
+
 static void test_bad_arguments(void **s)
 {
     (void)s;
@@ -716,7 +886,7 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_mixed_paths),
         cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_debug_run_ops_in_steps),
         cmocka_unit_test(test_conv_support),
-        cmocka_unit_test(test_tile_checks), cmocka_unit_test(test_bad_arguments),
+        cmocka_unit_test(test_tile_checks), cmocka_unit_test(test_flux_plane), cmocka_unit_test(test_bad_arguments),
         cmocka_unit_test(test_latency),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
