@@ -171,7 +171,7 @@ def test_bench_onnx_graph_has_the_flux_plane(flux, tmp_path):
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
     sys.path.insert(0, ROOT)
-    from bench.bench import preprocess, shipped_onnx
+    from bench.models import preprocess, shipped_onnx
 
     model, cal = str(flux["dir"] / "m"), str(flux["dir"] / "cal")
     info = shipped_onnx(model, cal, str(tmp_path / "shipped.onnx"))
