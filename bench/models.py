@@ -1,22 +1,20 @@
 """The peers' models, built from an exported model directory (docs/model-format.md): the torch
 module of the manifest, the peers' preprocessed input, and the shipped reconstructor as one ONNX
 graph from the raw frame to the modes."""
-import json
 import math
 import os
 
 import numpy as np
-
-from .util import load_json
 
 
 def manifest_module(model_dir):
     """A torch module equivalent to the manifest (docs/model-format.md), from its .npy weights."""
     import torch
 
-    with open(os.path.join(model_dir, "manifest.json")) as f:
-        m = json.load(f)
-    ld = lambda n: torch.from_numpy(np.load(os.path.join(model_dir, n)))  # noqa: E731
+    from trainer.export import load_exported
+
+    m, arrays = load_exported(model_dir)
+    ld = lambda n: torch.from_numpy(arrays[n])  # noqa: E731
 
     class Gather(torch.nn.Module):
         def __init__(self, idx):
@@ -96,9 +94,9 @@ def shipped_onnx(model_dir, calib, out_path):
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    from trainer.export import write_onnx
+    from trainer.export import load_exported, write_onnx
 
-    m = load_json(os.path.join(model_dir, "manifest.json"))
+    m, arrays = load_exported(model_dir)
     net_path = os.path.join(model_dir, "model.onnx")
     if os.path.isfile(net_path):
         what = "network: model.onnx beside manifest.json (trainer/export.py)"
@@ -108,7 +106,7 @@ def shipped_onnx(model_dir, calib, out_path):
         what = "network: trainer.export.write_onnx of the manifest"
     net = onnx.load(net_path)
     net_in, net_out = net.graph.input[0].name, net.graph.output[0].name
-    i0 = np.load(os.path.join(model_dir, m["preprocess"]["reference_frame"])).astype(np.float64)
+    i0 = arrays[m["preprocess"]["reference_frame"]].astype(np.float64)
     h, w = i0.shape
     scale = float(m["preprocess"]["scale"])
     ref_cnn = ((scale * i0) / math.fsum(i0.ravel())).astype(np.float32)
@@ -157,7 +155,7 @@ def shipped_onnx(model_dir, calib, out_path):
         ref_s = np.load(os.path.join(calib, "reference_slopes.npy")).astype(np.float32).reshape(1, 2 * nv)
         r = np.ascontiguousarray(np.load(os.path.join(calib, "reconstructor_slopes.npy"), mmap_mode="r")[:n],
                                  dtype=np.float32)
-        gains = np.load(os.path.join(model_dir, lb["gains"])).astype(np.float32)
+        gains = arrays[lb["gains"]].astype(np.float32)
         flat = node("Reshape", [f, const("lb.flat_shape", np.array([-1], np.int64))], "lb.flat")
         a4 = node("Gather", [flat, const("lb.valid", valid)], "lb.a", axis=0)            # [4, nv]: I1..I4
         inv_n = node("Div", [const("lb.nv", np.float32(nv)), node("ReduceSum", [a4], "lb.ssum", keepdims=0)],
