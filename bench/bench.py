@@ -5,7 +5,7 @@
     python bench/bench.py peer --engine onnxruntime|torch --model DIR --ring RING.npy ...   (internal)
 
 Writes DIR/latency.json ({"machine", "kernels", "peers", "floors", "targets", "histograms", ...}),
-DIR/latency.md (tables, floors, the issue-5 targets as PASS/FAIL lines) and DIR/hist_<kernel>.png
+DIR/latency.md (tables, floors, the latency targets as PASS/FAIL lines) and DIR/hist_<kernel>.png
 (log-scale latency histograms). The C kernels are timed by bench/pwfs_bench.c (one process per kernel
 and thread count), the OpenBLAS peer by bench/bench_openblas.c, ONNX Runtime and PyTorch each in a
 subprocess of this script. This file is the command line and the order of the run; the parts are

@@ -199,7 +199,7 @@ def render_md(doc, pngs):
     for key, r in sorted(doc["floors"]["bandwidth"].items(), key=lambda kv: (kv[1]["bytes"], kv[1]["threads"])):
         L.append(f"| {r['bytes'] / 1e6:,.2f} MB | {r['threads']} | {r.get('pattern', '')} | {r['passes']:,} | {r['min_ns'] / 1e3:,.1f} | "
                  f"{r['best_gbps']:.1f} | {r['median_ns'] / 1e3:,.1f} | {r['median_gbps']:.1f} | {r['p99_ns'] / 1e3:,.1f} |")
-    L += ["", "## Targets (issue 5 section 2; this run, 2 threads unless stated)", ""]
+    L += ["", "## Targets (bench/targets.py; this run, 2 threads unless stated)", ""]
     for t in doc["targets"]:
         mark = "PASS" if t["pass"] is True else "FAIL" if t["pass"] is False else "NOT TESTED"
         L.append(f"- **{mark}** {t['target']}: {t['detail']}")

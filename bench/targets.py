@@ -1,4 +1,4 @@
-"""The targets of issue 5 section 2, judged on one run's 2-thread numbers (every call counted): a
+"""The latency targets, judged on one run's 2-thread numbers (every call counted): a
 PASS, FAIL or NOT TESTED line each, with the numbers behind it."""
 
 
