@@ -31,7 +31,7 @@ PY = "$$(cat $(VENV_STAMP))/bin/python"
 # earlier run left in $(BUILD): the released model once RELEASED_MODEL holds one (its calibration in
 # $(RELEASED_MODEL)/calib when it ships one, else CALIB: `make calibrate`), otherwise codegen's seeded
 # random paper-size CNN and calibration. Nothing changes while the directory is absent.
-RELEASED_MODEL ?= models/hybrid_quadrant
+RELEASED_MODEL ?= models/hybrid_quadrant_flux
 RELEASED := $(if $(wildcard $(RELEASED_MODEL)/manifest.json),$(RELEASED_MODEL))
 DEFAULT_MODEL := $(if $(RELEASED),$(RELEASED),$(BUILD)/models/random_paper_cnn)
 DEFAULT_CALIB = $(if $(RELEASED),$(if $(wildcard $(RELEASED)/calib/metadata.json),$(RELEASED)/calib,$(CALIB)),$(BUILD)/calib/random_paper)

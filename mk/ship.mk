@@ -39,7 +39,7 @@ ship-data: calibrate
 # Training, export and evaluation of the shipped reconstructor (the `ship` preset of trainer/train.py:
 # quadrant CNN on the residual of the gain-scheduled slopes estimate, fresh detector noise every
 # epoch at magnitudes 7.5-10.5). Resumable like the data: rerun to continue.
-SHIP_NAME ?= hybrid_quadrant
+SHIP_NAME ?= hybrid_quadrant_flux
 SHIP_TRAIN_ARGS ?=
 SHIP_TRAIN = $(foreach c,$(shell seq 0 $$(($(SHIP_CHUNKS) - 1))),$(foreach p,$(SHIP_FVALUES),$(SHIP)/data/train_m8_p$(p)_c$(c)))
 SHIP_VAL = $(foreach p,$(SHIP_FVALUES),$(SHIP)/data/val_m8_p$(p)) $(SHIP)/data/val_m9_p2.0 $(SHIP)/data/val_m10_p2.0
