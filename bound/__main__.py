@@ -43,6 +43,8 @@ def parse(argv):
                                          "(default: --data)")
     ap.add_argument("--pixels", choices=["all", "valid"], default="all",
                     help="likelihood over all detector pixels or the slopes' valid pixels")
+    ap.add_argument("--start", help="FILE.npy [N_frames, >= modes] float32 nm, one row per dataset "
+                    "frame: the starting estimates (default the dataset's linear_slopes.npy)")
     ap.add_argument("--max-iter", type=int, default=50, help="L-BFGS iterations per frame")
     ap.add_argument("--gtol", type=float, default=0.05, help="stop at ||whitened gradient|| < gtol")
     ap.add_argument("--indices", help="comma-separated frame indices instead of the first N")
@@ -126,9 +128,13 @@ def check_inputs(a):
             raise BadInput(f"--calib {calib}: {f} is missing")
     if not 1 <= a.modes <= int(cmeta.get("n_modes", 0)):
         raise BadInput(f"--modes {a.modes}: the calibration has {cmeta.get('n_modes')} modes")
-    lin = np.load(data / "linear_slopes.npy", mmap_mode="r")
-    if lin.shape[0] != n_total or lin.shape[1] < a.modes:
-        raise BadInput(f"--data {data}: linear_slopes.npy {lin.shape} does not cover "
+    start = Path(a.start) if a.start else data / "linear_slopes.npy"
+    try:
+        lin = np.load(start, mmap_mode="r")
+    except (OSError, ValueError) as e:
+        raise BadInput(f"--start {start}: not a readable .npy ({e})") from None
+    if lin.ndim != 2 or lin.shape[0] != n_total or lin.shape[1] < a.modes:
+        raise BadInput(f"{'--start' if a.start else '--data'} {start}: {lin.shape} does not cover "
                        f"{n_total} frames x {a.modes} modes")
     if tuple(frames.shape[1:]) != (pc["detector_px"],) * 2:
         raise BadInput(f"--data {data}: frames are {frames.shape[1:]}, the calibration's detector "
@@ -169,7 +175,7 @@ def check_inputs(a):
         "indices": idx, "n_modes": a.modes, "map": bool(a.map),
         "prior": str(prior.resolve()) if prior else None, "max_iter": a.max_iter,
         "gtol": a.gtol, "pixels": a.pixels, "dtype": "float64" if a.float64 else "float32",
-        "magnitude": float(meta["magnitude"]),
+        "magnitude": float(meta["magnitude"]), "start": str(start.resolve()),
     }
     return config, pd, device, out
 
@@ -216,7 +222,7 @@ def run(a) -> int:
             print("bound: unreadable partial results; starting afresh", file=sys.stderr)
     data = Path(config["dataset"])
     frames = np.load(data / "frames.npy", mmap_mode="r")
-    lin = np.load(data / "linear_slopes.npy", mmap_mode="r")
+    lin = np.load(config["start"], mmap_mode="r")
     det = DetectorModel.from_params(pd, config["magnitude"])
     prior = prior_variances(config["prior"]) if config["prior"] else None
     t0 = time.perf_counter()

@@ -101,6 +101,22 @@ def test_cli_writes_estimates_and_sidecar_and_resumes(calib, noisy, tmp_path):
     assert not list(tmp_path.glob("*.partial.*"))
 
 
+def test_cli_start_from_given_estimates(noisy, tmp_path):
+    """--start: the estimator starts where it is told (from the truth it stays near the truth; the
+    config records the start so a resume cannot mix starts)."""
+    truth = np.load(noisy.path / "coeffs.npy")
+    out = tmp_path / "t.npy"
+    r = run_cli("--data", noisy.path, "--frames", 2, "--out", out, "--modes", 40, "--map",
+                "--start", noisy.path / "coeffs.npy")
+    assert r.returncode == 0, r.stderr
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["config"]["start"].endswith("coeffs.npy")
+    lin = np.load(noisy.path / "linear_slopes.npy")[:2, :40]
+    e_t = np.sqrt(((np.load(out) - truth[:2, :40]) ** 2).sum(1))
+    e_l = np.sqrt(((lin - truth[:2, :40]) ** 2).sum(1))
+    assert np.all(np.isfinite(e_t)) and e_t.mean() < e_l.mean() * 1.5
+
+
 def test_cli_map_uses_the_prior(noisy, tmp_path):
     out = tmp_path / "map.npy"
     r = run_cli("--data", noisy.path, "--frames", 2, "--out", out, "--modes", 40, "--map")
@@ -137,5 +153,11 @@ def test_bad_input(sim, calib, calib_frac, noisy, tmp_path):
     assert "--indices" in _bad(o, "--data", noisy.path, "--frames", 2, "--out", out,
                                "--indices", "0,9", "--modes", 50)
     _bad(o, "--data", noisy.path, "--out", out)  # --frames missing: argparse's message, one line
+    np.save(tmp_path / "short.npy", np.zeros((N_FRAMES - 1, 50), np.float32))
+    assert "does not cover" in _bad(o, "--data", noisy.path, "--frames", 2, "--out", out, "--modes", 50,
+                                    "--start", tmp_path / "short.npy")
+    (tmp_path / "junk.npy").write_text("not npy")
+    assert "not a readable .npy" in _bad(o, "--data", noisy.path, "--frames", 2, "--out", out, "--modes", 50,
+                                         "--start", tmp_path / "junk.npy")
     nl = make_dataset(sim, calib, tmp_path / "nl", "--frames", 2, "--noiseless", "--seed", 1)
     assert "noiseless" in _bad(o, "--data", nl.path, "--frames", 1, "--out", out)
