@@ -17,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 4u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 5u      /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
 #define PWFSREC_MAX_PRE_OPS 2     /* preprocessing ops per program: the hybrid has PRE_SLOPES and PRE_CNN */
@@ -166,13 +166,18 @@ typedef struct {
 typedef struct pwfsrec_model {
     uint32_t abi;             /* PWFSREC_MODEL_ABI */
     const char *name;         /* manifest "name" */
-    const char *hash_hex;     /* SHA-256 of the model (docs/model-format.md) and calibration */
+    const char *hash_hex;     /* build hash (docs/model-format.md): generator, model, calibration, options */
     int32_t frame_h, frame_w; /* detector frame, pixels */
     uint32_t saturation_adu;  /* any uint16 pixel >= this: PWFSREC_E_SATURATED */
     size_t workspace_bytes;
     pwfsrec_program cnn, slopes, frame;   /* n_ops == 0: path not generated */
     pwfsrec_program slopes_gc;   /* PRE_SLOPES, LINEAR (first rows of reconstructor_slopes), GAIN */
     pwfsrec_program hybrid;      /* the slopes_gc ops, the cnn ops, ADD of the two outputs */
+    /* The rest of the identity, last so that readers of the fields above by offset (loop/runtime.py)
+     * keep working: what a binary computes, without the generated header it was built with. */
+    const char *model_hash_hex;  /* model hash, 64 hex digits: the manifest and tensors generated from */
+    const char *calib_hash_hex;  /* calibration files hash, or NULL when generated without a calibration */
+    const char *options;         /* the generator's options line: prefix, weight storage, saturation level */
 } pwfsrec_model;
 
 #endif

@@ -1,9 +1,10 @@
 """The default build (`make`: build/bin/pwfs-reconstruct and the model linked into libpwfsrec) against
 the independent NumPy golden model, bit for bit, on every path and thread count; the CNN against a
-PyTorch float64 forward of the same manifest; the CLI's bad-input handling. PWFS_BUILD names another
-build tree (default build/)."""
+PyTorch float64 forward of the same manifest; --info against the generated header and the generator's
+hashes; the CLI's bad-input handling. PWFS_BUILD names another build tree (default build/)."""
 import json
 import os
+import re
 import shlex
 import subprocess
 
@@ -31,7 +32,7 @@ def default_build(tmp_path_factory):
     i0 = np.load(os.path.join(opts["--calib"], "reference_frame.npy"))
     frames = synthetic_frames(i0, 3, 21, int(opts["--saturation-adu"]), g.calib["valid"])[:3]
     np.save(d / "frames.npy", frames)
-    return {"dir": d, "golden": g, "frames": frames, "model": opts["--model"]}
+    return {"dir": d, "golden": g, "frames": frames, "model": opts["--model"], "opts": opts}
 
 
 def run_cli(*args):
@@ -129,3 +130,33 @@ def test_cli_unknown_option_and_missing_value():
         assert r.stderr.splitlines()[0] == "pwfs-reconstruct: unknown option --bogus", r.stderr
     r = run_cli("--frames")
     assert r.returncode == 2 and r.stderr.splitlines()[0] == "pwfs-reconstruct: missing value after --frames"
+
+
+def test_info_is_the_identity_of_the_generated_build(default_build):
+    """--info: one JSON object with the hashes the generated header states (and the generator computes
+    from the build's model, calibration and options), the paths with their modes, the ABI, the kernels."""
+    from codegen.generate import make_build_hash, options_line
+    from codegen.manifest import calib_hash, model_hash
+    o = default_build["opts"]
+    r = run_cli("--info")
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    info = json.loads(r.stdout)
+    header = open(os.path.join(BUILD, "generated", o["--prefix"] + ".h")).read()
+    stated = lambda pat: re.search(pat, header).group(1)  # noqa: E731
+    assert info["model_sha256"] == stated(r"\* model: .*, sha256 ([0-9a-f]{64})") == model_hash(o["--model"])
+    assert info["calib_sha256"] == stated(r"\* calibration: sha256 ([0-9a-f]{64})") == calib_hash(o["--calib"])
+    assert info["build_hash"] == stated(r"\* build hash: ([0-9a-f]{64})")
+    assert info["options"] == stated(r"\* options: (.*)") == options_line(o["--prefix"], o["--storage"],
+                                                                           o["--saturation-adu"])
+    assert info["build_hash"] == make_build_hash(info["model_sha256"], info["calib_sha256"], info["options"])
+    assert info["model_name"] == json.load(open(os.path.join(o["--model"], "manifest.json")))["name"]
+    defines = {k.lower(): int(v) for k, v in re.findall(r"#define \w+_N_MODES_(\w+) (\d+)", header)}
+    assert info["paths"] == {k: n for k, n in defines.items() if n} and "cnn" in info["paths"]
+    abi = re.search(r"#define PWFSREC_MODEL_ABI (\d+)u", open(os.path.join(ROOT, "runtime_c", "include",
+                                                                           "pwfsrec_model.h")).read()).group(1)
+    assert info["abi"] == int(abi)
+    assert info["kernels"]["cpu"][0] == "ref" and info["kernels"]["selected"] in info["kernels"]["cpu"]
+    forced = json.loads(run_cli("--info", "--kernels", "ref").stdout)
+    assert forced["kernels"]["selected"] == "ref" and forced["build_hash"] == info["build_hash"]
+    r = run_cli("--info", "--frames", default_build["dir"] / "frames.npy")
+    assert r.returncode == 2 and r.stdout == "" and "--info reads no frames" in r.stderr
