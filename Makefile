@@ -37,7 +37,8 @@ DEFAULT_MODEL := $(if $(RELEASED),$(RELEASED),$(BUILD)/models/random_paper_cnn)
 DEFAULT_CALIB = $(if $(RELEASED),$(if $(wildcard $(RELEASED)/calib/metadata.json),$(RELEASED)/calib,$(CALIB)),$(BUILD)/calib/random_paper)
 all: deps
 
-# The main job. Parts append their steps (the trainer adds training, export, generation, evaluation).
+# The main job. Parts append their steps (the trainer adds training, export and generation; the
+# evaluation its report).
 demo: demo-sim
 
 include mk/deps.mk
@@ -46,6 +47,7 @@ include mk/data.mk
 -include codegen/codegen.mk
 -include runtime_c/runtime.mk
 -include trainer/trainer.mk
+-include evaluation/evaluation.mk
 include mk/reproduce.mk
 include mk/ship.mk
 -include bench/bench.mk

@@ -78,7 +78,7 @@ demo: demo-released
 demo-released: demo-evaluate
 ifneq ($(RELEASED),)
 	$(MAKE) --no-print-directory generate all CALIB=$(CALIB)
-	$(PY) -m trainer.evaluate --model $(RELEASED) --calib $(CALIB) --test $(DEMO)/test_m8_p2.0 --no-ridge \
+	$(PY) -m evaluation --model $(RELEASED) --calib $(CALIB) --test $(DEMO)/test_m8_p2.0 --no-ridge \
 	  --cli $(BUILD)/bin/pwfs-reconstruct --cache $(BUILD)/eval-cache --out $(REPORT)/released
 	@echo "demo: the released model $(RELEASED) on the demo's test set: $(REPORT)/released/report.md"
 else

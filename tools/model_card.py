@@ -22,7 +22,8 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from trainer.evaluate import c_build_info, rss_residual  # noqa: E402
+from evaluation.clib import c_build_info  # noqa: E402
+from evaluation.metrics import rss_residual  # noqa: E402
 from trainer.export import model_hash  # noqa: E402
 
 PATHS = ("hybrid", "slopes_gc", "slopes")

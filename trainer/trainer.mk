@@ -4,7 +4,6 @@
 #   make export-model           -> $(MODEL_DIR)/manifest.json (+ model.onnx)
 #   make test-trainer           the trainer's tests only (~30 s)
 #   make trainer-speed          one training step of both CNNs, fp32 / bf16 / channels-last
-#   make evaluate               model + run + test sets -> $(REPORT)/ (report.md, metrics.json, PNGs)
 TRAIN_CONFIG ?= demo
 TRAIN_MAGNITUDE ?= 8
 TRAIN_FVALUE ?= 2.0
@@ -33,7 +32,7 @@ $(TRAINER_DEFAULT_MODEL)/manifest.json:
 endif
 endif
 
-.PHONY: trainer-data train-model export-model demo-train test-trainer trainer-speed evaluate demo-evaluate
+.PHONY: trainer-data train-model export-model demo-train test-trainer trainer-speed
 
 # pwfs-sim decides whether an existing dataset is current (mk/data.mk), so this always asks it.
 # Seeds: 1 train, 2 validation (demo-sim's test set uses 3).
@@ -53,34 +52,11 @@ export-model: train-model
 	$(PY) -m trainer.export --ckpt $(TRAIN_RUN)/best.pt --out $(MODEL_DIR)
 
 # The trainer's part of `make demo`: train and export, then generate and build the C library from
-# that model. (demo-evaluate below then writes the report.)
+# that model. (evaluation/evaluation.mk's demo-evaluate then writes the report.)
 demo: demo-train
 demo-train: export-model
 	$(MAKE) --no-print-directory generate all MODEL=$(MODEL_DIR) CALIB=$(CALIB)
 	@echo "demo: model $(MODEL_DIR), run log $(TRAIN_RUN)/log.json"
-
-# Evaluation (trainer/evaluate.py). EVAL_TESTS: dataset directories, or directories searched for
-# test_m{mag}_p{fvalue} datasets. EVAL_COMPARE: LABEL=RUN_DIR of other training runs, evaluated in
-# PyTorch beside the main model (trained on another magnitude or f-value, or without sample weights:
-# the robustness and ablation figures appear when they are there; make reproduce-paper fills it in).
-# Needs the C library built from EVAL_MODEL (demo-train does it); EVAL_ARGS=--no-c skips it.
-EVAL_MODEL ?= $(MODEL_DIR)
-EVAL_RUN ?= $(TRAIN_RUN)
-EVAL_TESTS ?= $(DEMO)
-EVAL_COMPARE ?=
-EVAL_ARGS ?=
-REPORT ?= $(BUILD)/report
-
-evaluate: | $(VENV_STAMP)
-	$(PY) -m trainer.evaluate --model $(EVAL_MODEL) --run $(EVAL_RUN) --calib $(CALIB) \
-	  $(addprefix --test ,$(EVAL_TESTS)) $(addprefix --compare ,$(EVAL_COMPARE)) \
-	  --cli $(BUILD)/bin/pwfs-reconstruct --cache $(BUILD)/eval-cache --out $(REPORT) $(EVAL_ARGS)
-
-# The end of `make demo`: after the C library is built from the trained model and the test set
-# is simulated, the report.
-demo: demo-evaluate
-demo-evaluate: demo-train demo-sim
-	$(MAKE) --no-print-directory evaluate
 
 test-trainer: | $(VENV_STAMP)
 	$(PY) -m pytest -q tests/python/test_trainer*.py $(PYTEST_ARGS)

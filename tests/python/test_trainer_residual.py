@@ -13,7 +13,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-from trainer import data, evaluate as ev, export, gains, noise, train as T  # noqa: E402
+from evaluation.__main__ import main as evaluate_main  # noqa: E402
+from trainer import data, export, gains, noise, train as T  # noqa: E402
 
 N_MODES = 30
 
@@ -206,7 +207,7 @@ def test_ship_preset():
 
 
 def test_evaluate_gain_baselines(sets, calib, tmp_path, residual_run):
-    """evaluate.py's gain baselines: the residual model's own tables, its CNN as base + network; for a
+    """The evaluation's gain baselines: the residual model's own tables, its CNN as base + network; for a
     plain model, tables fitted on its training set's linear_slopes.npy."""
     run, _ = residual_run
     model = tmp_path / "model"
@@ -222,8 +223,8 @@ def test_evaluate_gain_baselines(sets, calib, tmp_path, residual_run):
             "cnn": res(export.numpy_forward(model, frames, calib_dir=calib.path))}
     for extra in (["--run", str(run)], []):          # from the checkpoint, and from the manifest alone
         out = tmp_path / f"report{len(extra)}"
-        assert ev.main(["--model", str(model), "--calib", str(calib.path), "--test", str(sets / "val"),
-                        "--out", str(out), "--no-cache", "--no-c", "--no-ridge", *extra]) == 0
+        assert evaluate_main(["--model", str(model), "--calib", str(calib.path), "--test", str(sets / "val"),
+                              "--out", str(out), "--no-cache", "--no-c", "--no-ridge", *extra]) == 0
         m = json.loads((out / "metrics.json").read_text())
         got = m["tests"]["val"]["mean_residual_nm"]
         assert got["gain_sched"] == pytest.approx(want["gain_sched"], rel=1e-5)
@@ -240,8 +241,8 @@ def test_evaluate_gain_baselines(sets, calib, tmp_path, residual_run):
             str(plain), progress=False)
     export.export_model(str(plain / "best.pt"), str(tmp_path / "plain_model"), onnx=False)
     out = tmp_path / "report_plain"
-    assert ev.main(["--model", str(tmp_path / "plain_model"), "--run", str(plain), "--calib", str(calib.path),
-                    "--test", str(sets / "val"), "--out", str(out), "--no-cache", "--no-c", "--no-ridge"]) == 0
+    assert evaluate_main(["--model", str(tmp_path / "plain_model"), "--run", str(plain), "--calib", str(calib.path),
+                          "--test", str(sets / "val"), "--out", str(out), "--no-cache", "--no-c", "--no-ridge"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     tr = data.open_dataset(sets / "tr18", data.open_calibration(calib.path), "noisy")
     t5 = gains.fit_gains(np.asarray(tr.linear_slopes[:, :N_MODES]), np.asarray(tr.coeffs[:, :N_MODES]), 3)

@@ -1,8 +1,9 @@
-"""The report driver (`python -m trainer.evaluate`, `make evaluate`) on tiny synthetic problems:
+"""The evaluation (`python -m evaluation`, `make evaluate`) on tiny synthetic problems:
 numbers a hand can check (a constant-output model, a linear baseline growing with x), metrics.json's
 schema, the crossover, refusals with exit status 2 and an untouched output directory, the checkpoint
 path with ridge and its cache, compared runs (f-value robustness, sample-weight ablation), a stand-in
-C CLI (agreement, a disagreement flagged with exit 1, a build of another model refused), and the real
+C CLI (agreement, a disagreement flagged with exit 1, a build of another model, one without --info
+and a header of another build refused), and the real
 build/bin/pwfs-reconstruct where it is built (skipped otherwise)."""
 import json
 import os
@@ -16,8 +17,11 @@ import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 sys.path.insert(0, ROOT)
+from evaluation.__main__ import main as evaluate_main  # noqa: E402
+from evaluation.metrics import rss_residual, strehl_gain, window_stats  # noqa: E402
+from evaluation.models import frame_reconstructor_numpy  # noqa: E402
+from evaluation.records import TOLERANCE_NM  # noqa: E402
 from trainer import data, export, ridge, synth  # noqa: E402
-from trainer import evaluate as ev  # noqa: E402
 from trainer.train import TrainConfig, train  # noqa: E402
 
 torch.set_num_threads(2)
@@ -107,7 +111,7 @@ def evaluate(world, out, *extra, model=None, tests=None, run=True):
         args += ["--run", world["run"]]
     for t in (tests or [world["tests"]]):
         args += ["--test", t]
-    return ev.main(args + list(extra))
+    return evaluate_main(args + list(extra))
 
 
 def metrics(out):
@@ -132,7 +136,7 @@ def test_handmade_numbers_and_schema(world, tmp_path):
     # middle frame's, so the moving average of x / 4 is x / 4 again).
     assert m["crossover_nm"]["8"] == pytest.approx(20.0, abs=1e-3)
     assert m["crossover_nm"]["9"] is None and m["crossover_nm"]["10"] is None
-    g = ev.strehl_gain(150, h["linear_nm"]["mean"], 5.0)
+    g = strehl_gain(150, h["linear_nm"]["mean"], 5.0)
     assert m["strehl_h_band"]["efficiency_gain"] == pytest.approx(g["efficiency_gain"], rel=1e-4)
     assert m["c_vs_torch_max_nm"] is None and m["c_vs_torch_ok"] is None
     assert m["model"]["params"] > 0 and m["model"]["hash"] == export.model_hash(world["const"])
@@ -164,10 +168,10 @@ def test_checkpoint_ridge_compares(world, tmp_path):
     t8 = os.path.join(world["tests"], "test_m8_p2.0")
     ds = data.open_dataset(t8, cal)
     want = export.numpy_forward(world["model"], ds.frames[:])
-    res = ev.rss_residual(want, ds.coeffs, N_MODES)
+    res = rss_residual(want, ds.coeffs, N_MODES)
     x = np.asarray(ds.rss_nm, np.float64)
     assert m["tests"]["test_m8_p2.0"]["mean_residual_nm"]["cnn"] == pytest.approx(res.mean(), rel=1e-4)
-    assert m["headline"]["cnn_nm"]["mean"] == pytest.approx(ev.window_stats(x, res)["mean"], rel=1e-4)
+    assert m["headline"]["cnn_nm"]["mean"] == pytest.approx(window_stats(x, res)["mean"], rel=1e-4)
     # Ridge: fitted on the run's training set, alpha picked on its validation set, cached in the run.
     rpath = os.path.join(world["run"], f"ridge_n{N_MODES}.npz")
     assert os.path.isfile(rpath) and m["ridge"]["n_train"] == 256 and m["ridge"]["form"] == "dual"
@@ -175,7 +179,7 @@ def test_checkpoint_ridge_compares(world, tmp_path):
     r = ridge.Ridge.load(rpath)
     pr = r.predict(ds.frames, cal)
     assert m["tests"]["test_m8_p2.0"]["mean_residual_nm"]["ridge"] == pytest.approx(
-        ev.rss_residual(pr, ds.coeffs, N_MODES).mean(), rel=1e-6)
+        rss_residual(pr, ds.coeffs, N_MODES).mean(), rel=1e-6)
     mtime = os.path.getmtime(rpath)
     assert evaluate(world, tmp_path / "again", "--no-c", "--max-frames", "50") == 0
     assert os.path.getmtime(rpath) == mtime                       # the cached fit was reused
@@ -226,7 +230,7 @@ def test_refusals_leave_output_alone(world, tmp_path, capsys):
     foreign = synth.write_dataset(str(tmp_path / "foreign"), other, 30, seed=1)
     assert evaluate(world, out, "--no-c", tests=[foreign]) == 2
     assert "simulated with calibration" in capsys.readouterr().err
-    assert ev.main(["--model", world["model"], "--calib", other, "--test", foreign, "--out", str(out), "--no-c"]) == 2
+    assert evaluate_main(["--model", world["model"], "--calib", other, "--test", foreign, "--out", str(out), "--no-c"]) == 2
     # (the model records its calibration's fingerprint, which decides: codegen/fingerprint.py)
     assert "is not the calibration model" in capsys.readouterr().err
     # A run that does not export to the model.
@@ -241,15 +245,20 @@ def test_refusals_leave_output_alone(world, tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------------------------
-# The C part, with a stand-in CLI (NumPy only, so it starts fast): --path cnn gives the exported
-# model's NumPy float64 forward (precomputed by the test, plus an optional offset), --path frame the
-# NumPy full-frame reconstructor (precomputed), --path slopes the simulator's slopes.
+# The C part, with a stand-in CLI (NumPy only, so it starts fast): --info gives the identity JSON of
+# pwfs-reconstruct --info, --path cnn the exported model's NumPy float64 forward (precomputed by the
+# test, plus an optional offset), --path frame the NumPy full-frame reconstructor (precomputed),
+# --path slopes the simulator's slopes.
 
 FAKE_CLI = r'''#!{python}
-# build hash: {build_hash}
-import os, sys
+import json, os, sys
 import numpy as np
+if sys.argv[1:] == ["--info"] and {info!r} is not None:
+    print(json.dumps({info!r}))
+    sys.exit(0)
 a = dict(zip(sys.argv[1::2], sys.argv[2::2]))
+if "--frames" not in a:
+    sys.exit("pwfs-reconstruct: unknown option " + sys.argv[1])
 n = len(np.load(a["--frames"], mmap_mode="r"))
 if a["--path"] == "slopes":
     m = np.load(os.path.join(os.path.dirname(a["--frames"]), "linear_slopes.npy"))
@@ -261,7 +270,7 @@ np.save(a["--status-out"], np.zeros(n, np.int32))
 '''
 
 
-def _fake_build(world, tmp_path, model_dir, test_dir):
+def _fake_build(world, tmp_path, model_dir, test_dir, with_info=True):
     from codegen.manifest import calib_hash
     bh = "ab" * 32
     bindir, inc, pre = tmp_path / "b" / "bin", tmp_path / "b" / "include", tmp_path / "b" / "pre"
@@ -269,14 +278,16 @@ def _fake_build(world, tmp_path, model_dir, test_dir):
         d.mkdir(parents=True)
     frames = np.load(os.path.join(test_dir, "frames.npy"))
     np.save(pre / "cnn.npy", export.numpy_forward(world["model"], frames))
-    np.save(pre / "frame.npy", ev.frame_reconstructor_numpy(world["calib"], frames, 10))
+    np.save(pre / "frame.npy", frame_reconstructor_numpy(world["calib"], frames, 10))
+    options = "prefix=pwfsnet storage=fp32 saturation_adu=65535"
+    info = {"model_name": "fake", "model_sha256": export.model_hash(model_dir), "calib_sha256": calib_hash(world["calib"]),
+            "build_hash": bh, "options": options, "abi": 5, "paths": {"cnn": N_MODES, "slopes": 10, "frame": 10}}
     cli = bindir / "pwfs-reconstruct"
-    cli.write_text(FAKE_CLI.format(python=sys.executable, build_hash=bh, pre=str(pre)))
+    cli.write_text(FAKE_CLI.format(python=sys.executable, info=info if with_info else None, pre=str(pre)))
     cli.chmod(cli.stat().st_mode | stat.S_IXUSR)
     (inc / "pwfsnet.h").write_text(
-        f"/* pwfsnet.h -- generated\n * model: fake, sha256 {export.model_hash(model_dir)}\n"
-        f" * calibration: sha256 {calib_hash(world['calib'])}\n * options: prefix=pwfsnet storage=fp32 "
-        f"saturation_adu=65535\n * build hash: {bh}\n */\n")
+        f"/* pwfsnet.h -- generated\n * model: fake, sha256 {info['model_sha256']}\n"
+        f" * calibration: sha256 {info['calib_sha256']}\n * options: {options}\n * build hash: {bh}\n */\n")
     return str(cli)
 
 
@@ -297,9 +308,20 @@ def test_c_path_with_a_stand_in_cli(world, tmp_path, monkeypatch, capsys):
     m = metrics(out)
     assert m["c_vs_torch_ok"] is False and m["c_vs_torch_max_coeff_nm"] == pytest.approx(0.05, abs=1e-3)
     assert "DISAGREE" in open(out / "report.md").read() and "DISAGREE" in capsys.readouterr().err
-    # A build of another model is refused, as is a binary without the header's build hash.
+    # A build of another model is refused, as is one that cannot say what it holds (no --info), and
+    # a header given with --c-header that is not its build's.
     assert evaluate(world, out, "--cli", _fake_build(world, tmp_path / "x", world["const"], t8[0]), tests=t8) == 2
     assert "is built from model fake" in capsys.readouterr().err
+    old = _fake_build(world, tmp_path / "old", world["model"], t8[0], with_info=False)
+    assert evaluate(world, out, "--cli", old, tests=t8) == 2
+    assert "cannot tell which model it was built from" in capsys.readouterr().err
+    other_header = os.path.join(os.path.dirname(os.path.dirname(_fake_build(world, tmp_path / "y", world["const"], t8[0]))),
+                                "include", "pwfsnet.h")
+    assert evaluate(world, out, "--cli", cli, "--c-header", other_header, "--no-ridge", tests=t8) == 2
+    assert "is not the header of" in capsys.readouterr().err
+    monkeypatch.setenv("FAKE_CLI_OFFSET", "0")
+    header = os.path.join(os.path.dirname(os.path.dirname(cli)), "include", "pwfsnet.h")
+    assert evaluate(world, out, "--cli", cli, "--c-header", header, "--no-ridge", tests=t8) == 0
     assert evaluate(world, out, "--cli", str(tmp_path / "none"), tests=t8) == 2
     assert "not built" in capsys.readouterr().err
 
@@ -345,11 +367,11 @@ def test_real_c_library_agrees_with_torch(tmp_path):
     json.dump({"kind": "pwfs-dataset", "calibration": {"id": cal.id}, "magnitude": 8,
                "params": {"fvalue": 2.0}, "seed": 7}, open(d / "metadata.json", "w"))
     out = tmp_path / "report"
-    rc = ev.main(["--model", o["--model"], "--calib", o["--calib"], "--test", str(d), "--out", str(out),
+    rc = evaluate_main(["--model", o["--model"], "--calib", o["--calib"], "--test", str(d), "--out", str(out),
                   "--cli", CLI, "--no-ridge", "--no-cache"])
     assert rc == 0
     m = metrics(out)
-    assert m["c_vs_torch_ok"] is True and m["c_vs_torch_max_nm"] < ev.TOLERANCE_NM
+    assert m["c_vs_torch_ok"] is True and m["c_vs_torch_max_nm"] < TOLERANCE_NM
     # The edge frames (no flux, saturated, no flux in the pupils) are left out, and said so.
     kept = m["tests"]["test_m8_p2.0"]["n"]
     assert n - 5 <= kept <= n - 3 and any("without a valid output" in s for s in m["tests"]["test_m8_p2.0"]["notes"])

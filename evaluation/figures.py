@@ -1,8 +1,8 @@
-"""The report's figures (matplotlib, Agg), drawn from what trainer/evaluate.py computed.
+"""The report's figures (matplotlib, Agg), drawn from an Evaluation and its Summary.
 
 Each drawer returns {"file", "title", "caption"} or, when its data are absent, {"file": None,
 "title", "note"}: the report then lists it as not drawn and says why. Nothing here computes a number
-the report quotes; the curves use evaluate.moving_average, as metrics.json does.
+the report quotes; the curves use metrics.moving_average, as metrics.json does.
 """
 import os
 
@@ -13,7 +13,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from . import evaluate as ev  # noqa: E402
+from .groups import (ablation_groups, fvalue_groups, headline_test, magnitude_models, model_label,  # noqa: E402
+                     model_list, tests_by_magnitude)
+from .metrics import error_by_mode, moving_average  # noqa: E402
+from .records import LABELS, WINDOW, mag_key  # noqa: E402
 
 STYLE = {"linear": ("tab:blue", "-"), "frame": ("tab:green", "--"), "ridge": ("tab:purple", ":"),
          "gain_mode": ("tab:cyan", "-."), "gain_sched": ("tab:olive", "--"), "cnn": ("tab:red", "-")}
@@ -21,27 +24,27 @@ CMP_COLORS = ["tab:orange", "tab:brown", "tab:olive", "tab:cyan", "tab:pink", "t
 DPI = 110
 
 
-def _label(R, key):
+def _label(E, key):
     if key == "cnn":
-        return f"CNN ({'C library' if R['cinfo'] is not None else 'PyTorch'})"
+        return f"CNN ({'C library' if E.cinfo is not None else 'PyTorch'})"
     if key.startswith("cnn:"):
-        c = next(c for k, c in ev.model_list(R) if k == key)
-        return ev.model_label(c)
-    return ev.LABELS.get(key, key)
+        c = next(c for k, c in model_list(E) if k == key)
+        return model_label(c)
+    return LABELS.get(key, key)
 
 
-def _style(R, key):
+def _style(E, key):
     if key in STYLE:
         return STYLE[key]
-    keys = [k for k, _ in ev.model_list(R)[1:]]
+    keys = [k for k, _ in model_list(E)[1:]]
     return CMP_COLORS[keys.index(key) % len(CMP_COLORS)] if key in keys else "k", "-"
 
 
-def band(ax, x, y, label, color, ls="-", window=ev.WINDOW, alpha=0.15):
+def band(ax, x, y, label, color, ls="-", window=WINDOW, alpha=0.15):
     """Moving average of y over frames sorted by x, with its +/- 1 sigma band. False if too few frames."""
     if len(x) < window:
         return False
-    xm, ym, ys = ev.moving_average(x, y, window)
+    xm, ym, ys = moving_average(x, y, window)
     ax.plot(xm, ym, ls, color=color, label=label, lw=1.5)
     ax.fill_between(xm, ym - ys, ym + ys, color=color, alpha=alpha, lw=0)
     return True
@@ -64,44 +67,44 @@ def _panels(n, w=5.0, h=4.0):
 
 # ---------------------------------------------------------------------------------------------------
 
-def fig_residual_vs_rms(R, M, out):
+def fig_residual_vs_rms(E, M, out):
     title = "Residual vs RMS per magnitude"
-    by = {m: t for m, t in ev.tests_by_magnitude(R).items() if t.n >= ev.WINDOW}
+    by = {m: t for m, t in tests_by_magnitude(E).items() if t.n >= WINDOW}
     if not by:
-        return _skip(title, f"no test set with {ev.WINDOW} frames or more")
-    models = ev.magnitude_models(R)
+        return _skip(title, f"no test set with {WINDOW} frames or more")
+    models = magnitude_models(E)
     fig, axes = _panels(len(by))
     for ax, (mag, t) in zip(axes, by.items()):
         for key in ["linear", "frame", "ridge", "gain_mode", "gain_sched"] + [k for k, _ in models]:
             if key in t.res:
-                c, ls = _style(R, key)
-                band(ax, t.x, t.res[key], _label(R, key), c, ls)
+                c, ls = _style(E, key)
+                band(ax, t.x, t.res[key], _label(E, key), c, ls)
         ax.plot([0, t.x.max()], [0, t.x.max()], color="0.7", lw=0.8, ls=":", label="residual = input")
-        cx = M["crossover_nm"].get(ev._mag_key(mag))
+        cx = M.crossover_nm.get(mag_key(mag))
         if cx is not None:
             ax.axvline(cx, color="0.4", lw=0.8, ls="--")
             ax.text(cx, ax.get_ylim()[1] * 0.95, f" {cx:.0f} nm", va="top", fontsize=8, color="0.3")
-        ax.set_title(f"magnitude {ev._mag_key(mag)}, f-value {t.fvalue} ({t.n} frames)")
+        ax.set_title(f"magnitude {mag_key(mag)}, f-value {t.fvalue} ({t.n} frames)")
         ax.set_xlabel("RMS of the wavefront (RSS of all true modes), nm")
-        ax.set_ylabel(f"residual RSS, first {R['n_modes']} modes, nm")
+        ax.set_ylabel(f"residual RSS, first {E.n_modes} modes, nm")
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="upper left")
     return {"file": _save(fig, out, "residual_vs_rms.png"), "title": title,
-            "caption": f"Moving averages over {ev.WINDOW} frames, +/- 1 sigma. The dashed line marks "
+            "caption": f"Moving averages over {WINDOW} frames, +/- 1 sigma. The dashed line marks "
                        f"where the CNN starts to beat the slopes reconstructor for good (paper Fig. "
                        f"'model quality': 75 / 85 / 120 nm at magnitudes 8 / 9 / 10)."}
 
 
-def _error_by_mode_panel(ax, R, t, keys, ref="linear", inset=True):
-    n = R["n_modes"]
+def _error_by_mode_panel(ax, E, t, keys, ref="linear", inset=True):
+    n = E.n_modes
     modes = np.arange(n)
     eb = {}
     for key in keys:
         if key in t.est:
-            eb[key] = ev.error_by_mode(t.est[key], t.truth, n)
-            c, ls = _style(R, key)
-            ax.plot(modes, eb[key], ls, color=c, lw=1.0, label=_label(R, key))
+            eb[key] = error_by_mode(t.est[key], t.truth, n)
+            c, ls = _style(E, key)
+            ax.plot(modes, eb[key], ls, color=c, lw=1.0, label=_label(E, key))
     ax.set_yscale("log")
     ax.set_xlabel("KL mode index")
     ax.set_ylabel("RMS error over frames, nm")
@@ -111,7 +114,7 @@ def _error_by_mode_panel(ax, R, t, keys, ref="linear", inset=True):
         for key, v in eb.items():
             if key == ref:
                 continue
-            c, ls = _style(R, key)
+            c, ls = _style(E, key)
             r = v / np.maximum(eb[ref], 1e-30)
             k = min(9, len(r))
             sm = np.convolve(r, np.ones(k) / k, mode="valid") if k > 1 else r
@@ -123,15 +126,15 @@ def _error_by_mode_panel(ax, R, t, keys, ref="linear", inset=True):
     return eb
 
 
-def fig_error_by_mode(R, M, out):
+def fig_error_by_mode(E, M, out):
     title = "Error by mode"
-    by = ev.tests_by_magnitude(R)
+    by = tests_by_magnitude(E)
     if not any("linear" in t.est for t in by.values()):
         return _skip(title, "no test set with the simulator's linear_slopes.npy")
     fig, axes = _panels(len(by))
     for ax, (mag, t) in zip(axes, by.items()):
-        _error_by_mode_panel(ax, R, t, ["linear", "frame", "ridge", "gain_mode", "gain_sched", "cnn"])
-        ax.set_title(f"magnitude {ev._mag_key(mag)}, f-value {t.fvalue} ({t.n} frames)")
+        _error_by_mode_panel(ax, E, t, ["linear", "frame", "ridge", "gain_mode", "gain_sched", "cnn"])
+        ax.set_title(f"magnitude {mag_key(mag)}, f-value {t.fvalue} ({t.n} frames)")
     axes[0].legend(fontsize=7, loc="lower left")
     return {"file": _save(fig, out, "error_by_mode.png"), "title": title,
             "caption": "RMS over all test frames of each mode's error; inset: each reconstructor's "
@@ -139,18 +142,18 @@ def fig_error_by_mode(R, M, out):
                        "mean (paper Fig. 'error by mode': up to 40 % less at low orders)."}
 
 
-def fig_single_modes(R, M, out):
+def fig_single_modes(E, M, out):
     title = "Single modes vs RMS"
-    t = ev.headline_test(R)
-    modes = [m for m in (0, 10, 100) if m < R["n_modes"]]
-    if t.n < ev.WINDOW or "linear" not in t.est:
+    t = headline_test(E)
+    modes = [m for m in (0, 10, 100) if m < E.n_modes]
+    if t.n < WINDOW or "linear" not in t.est:
         return _skip(title, f"the test set {t.name} has too few frames or no linear_slopes.npy")
     fig, axes = _panels(len(modes), 4.5, 3.6)
     for ax, m in zip(axes, modes):
         for key in ("linear", "frame", "ridge", "cnn"):
             if key in t.est:
-                c, ls = _style(R, key)
-                band(ax, t.x, np.abs(t.est[key][:, m] - t.truth[:, m]), _label(R, key), c, ls)
+                c, ls = _style(E, key)
+                band(ax, t.x, np.abs(t.est[key][:, m] - t.truth[:, m]), _label(E, key), c, ls)
         ax.set_title(f"mode {m}{' (tip/tilt)' if m == 0 else ''}")
         ax.set_xlabel("RMS of the wavefront, nm")
         ax.set_ylabel("|error|, nm")
@@ -159,21 +162,21 @@ def fig_single_modes(R, M, out):
     axes[0].legend(fontsize=7, loc="upper left")
     return {"file": _save(fig, out, "single_modes.png"), "title": title,
             "caption": f"Absolute error of modes {', '.join(map(str, modes))} on `{t.name}`, moving "
-                       f"averages over {ev.WINDOW} frames (paper Fig. 'RMS quality singles')."}
+                       f"averages over {WINDOW} frames (paper Fig. 'RMS quality singles')."}
 
 
-def fig_flux_fraction(R, M, out):
+def fig_flux_fraction(E, M, out):
     title = "In-pupil flux fraction vs RMS"
-    by = {m: t for m, t in ev.tests_by_magnitude(R).items() if t.flux is not None and t.n >= ev.WINDOW}
+    by = {m: t for m, t in tests_by_magnitude(E).items() if t.flux is not None and t.n >= WINDOW}
     if not by:
         return _skip(title, "no test set with pupil_flux_fraction.npy")
     fig, axes = _panels(2, 5.5, 4.0)
     for i, (mag, t) in enumerate(by.items()):
         c = plt.cm.viridis(i / max(len(by) - 1, 1))
         axes[0].scatter(t.x, t.flux, s=2, color=c, alpha=0.3)
-        band(axes[0], t.x, t.flux, f"magnitude {ev._mag_key(mag)}", c)
+        band(axes[0], t.x, t.flux, f"magnitude {mag_key(mag)}", c)
         if t.photons_per_frame:
-            band(axes[1], t.x, t.flux * float(t.photons_per_frame), f"magnitude {ev._mag_key(mag)}", c)
+            band(axes[1], t.x, t.flux * float(t.photons_per_frame), f"magnitude {mag_key(mag)}", c)
     axes[0].set_ylabel("fraction of the entering photons in the pupil images")
     axes[1].set_ylabel("photons in the pupil images (noiseless)")
     if len(by) > 1:
@@ -191,16 +194,16 @@ def fig_flux_fraction(R, M, out):
                        "as the RMS grows (paper Fig. 'photon loss': up to ~30 %)."}
 
 
-def fig_cumulative_energy(R, M, out):
+def fig_cumulative_energy(E, M, out):
     title = "Cumulative modal energy"
     by_fv = {}
-    for t in R["tests"]:
+    for t in E.tests:
         if t.fvalue is not None and t.fvalue not in by_fv:
             by_fv[t.fvalue] = t
     if not by_fv:
         return _skip(title, "no test set with a known f-value")
     fig, ax = plt.subplots(figsize=(6, 4))
-    n = R["n_modes"]
+    n = E.n_modes
     at_n = {}
     for fv, t in sorted(by_fv.items()):
         c = np.asarray(t.ds.coeffs[t.idx], np.float64)
@@ -227,15 +230,15 @@ def fig_cumulative_energy(R, M, out):
                        f"at least 75 %)."}
 
 
-def fig_wavefronts(R, M, out, calib_dir):
+def fig_wavefronts(E, M, out, calib_dir):
     title = "Sample wavefront maps"
-    t = ev.headline_test(R)
+    t = headline_test(E)
     kp, pp = os.path.join(calib_dir, "kl_modes.npy"), os.path.join(calib_dir, "pupil.npy")
     if not (os.path.isfile(kp) and os.path.isfile(pp)):
         return _skip(title, "the calibration has no kl_modes.npy / pupil.npy")
     if "linear" not in t.est:
         return _skip(title, f"{t.name} has no linear_slopes.npy")
-    n = R["n_modes"]
+    n = E.n_modes
     kl = np.load(kp, mmap_mode="r")
     pupil = np.load(pp).astype(bool)
     basis = np.asarray(kl[:n], np.float64).reshape(n, -1)              # (n, P*P)
@@ -273,9 +276,9 @@ def fig_wavefronts(R, M, out, calib_dir):
                        f"30/8/10, 80/25/19, 134/85/69 nm)."}
 
 
-def fig_fvalue(R, M, out):
+def fig_fvalue(E, M, out):
     title = "f-value robustness"
-    groups = ev.fvalue_groups(R)
+    groups = fvalue_groups(E)
     if not groups:
         return _skip(title, "needs test sets at two f-values (test_m{mag}_p{fvalue}) and, for the full "
                             "figure, models trained on each (--compare LABEL=RUN); make reproduce-paper supplies them")
@@ -285,25 +288,25 @@ def fig_fvalue(R, M, out):
     for row, (fv_test, t) in enumerate(tests):
         ax = axes[row, 0]
         if "linear" in t.res:
-            band(ax, t.x, t.res["linear"], _label(R, "linear"), *STYLE["linear"])
+            band(ax, t.x, t.res["linear"], _label(E, "linear"), *STYLE["linear"])
         keys = []
         for fv_model, (k, c) in sorted(g["models"].items()):
             col = CMP_COLORS[[*sorted(g["models"])].index(fv_model) % len(CMP_COLORS)]
             band(ax, t.x, t.res[k], f"CNN trained p{fv_model:.1f}", col)
             keys.append((k, col, fv_model))
-        ax.set_title(f"test: magnitude {ev._mag_key(g['magnitude'])}, f-value {fv_test}")
+        ax.set_title(f"test: magnitude {mag_key(g['magnitude'])}, f-value {fv_test}")
         ax.set_xlabel("RMS of the wavefront, nm")
         ax.set_ylabel("residual RSS, nm")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
         ax = axes[row, 1]
-        n = R["n_modes"]
-        ref = ev.error_by_mode(t.est["linear"], t.truth, n) if "linear" in t.est else None
+        n = E.n_modes
+        ref = error_by_mode(t.est["linear"], t.truth, n) if "linear" in t.est else None
         if ref is not None:
             ax.plot(ref, color="tab:blue", lw=1, label="linear")
         ins = ax.inset_axes([0.45, 0.55, 0.52, 0.4]) if ref is not None else None
         for k, col, fv_model in keys:
-            e = ev.error_by_mode(t.est[k], t.truth, n)
+            e = error_by_mode(t.est[k], t.truth, n)
             ax.plot(e, color=col, lw=1, label=f"CNN trained p{fv_model:.1f}")
             if ins is not None:
                 r = e / np.maximum(ref, 1e-30)
@@ -322,9 +325,9 @@ def fig_fvalue(R, M, out):
                        "the ratio to the linear reconstructor (right)."}
 
 
-def fig_ablation(R, M, out):
+def fig_ablation(E, M, out):
     title = "Sample-weighting ablation"
-    groups = ev.ablation_groups(R)
+    groups = ablation_groups(E)
     if not groups:
         return _skip(title, "needs a run trained with --sample_weights=false on the main model's "
                             "training set (--compare LABEL=RUN); make reproduce-paper supplies it")
@@ -334,7 +337,7 @@ def fig_ablation(R, M, out):
     for ax, zoom in zip(axes, (False, True)):
         sel = t.x < 125 if zoom else np.ones(t.n, bool)
         if "linear" in t.res:
-            band(ax, t.x[sel], t.res["linear"][sel], _label(R, "linear"), *STYLE["linear"])
+            band(ax, t.x[sel], t.res["linear"][sel], _label(E, "linear"), *STYLE["linear"])
         band(ax, t.x[sel], t.res[g["on"][0]][sel], "CNN, sample weights 1000 x 0.975^rms", "tab:red")
         band(ax, t.x[sel], t.res[g["off"][0]][sel], "CNN, unweighted", "tab:orange", "--")
         ax.set_xlabel("RMS of the wavefront, nm")
@@ -347,9 +350,9 @@ def fig_ablation(R, M, out):
                        "(paper Fig. 'weight regularization')."}
 
 
-def fig_training(R, M, out):
+def fig_training(E, M, out):
     title = "Training curves"
-    curves = ((R["main"].log or {}).get("state") or {}).get("curves") or []
+    curves = ((E.main.log or {}).get("state") or {}).get("curves") or []
     if not curves:
         return _skip(title, "no run log (log.json) with curves")
     ep = [c["epoch"] for c in curves]
@@ -364,12 +367,12 @@ def fig_training(R, M, out):
     ax.legend(loc="upper right", fontsize=7)
     ax2.legend(loc="center right", fontsize=7)
     return {"file": _save(fig, out, "training_curves.png"), "title": title,
-            "caption": f"From {R['main'].run_dir}/log.json."}
+            "caption": f"From {E.main.run_dir}/log.json."}
 
 
-def draw_all(R, M, out, calib_dir):
-    figs = [fig_residual_vs_rms(R, M, out), fig_error_by_mode(R, M, out), fig_single_modes(R, M, out),
-            fig_flux_fraction(R, M, out), fig_cumulative_energy(R, M, out),
-            fig_wavefronts(R, M, out, calib_dir), fig_fvalue(R, M, out), fig_ablation(R, M, out),
-            fig_training(R, M, out)]
+def draw_all(E, M, out, calib_dir):
+    figs = [fig_residual_vs_rms(E, M, out), fig_error_by_mode(E, M, out), fig_single_modes(E, M, out),
+            fig_flux_fraction(E, M, out), fig_cumulative_energy(E, M, out),
+            fig_wavefronts(E, M, out, calib_dir), fig_fvalue(E, M, out), fig_ablation(E, M, out),
+            fig_training(E, M, out)]
     return figs
