@@ -11,7 +11,7 @@ A network trained on the residual of the gain-scheduled slopes estimate (train.p
 also gets linear_gains.npy and the manifest's "linear_base" and "cnn_output": "residual"; its ONNX
 graph is the network alone (the residual).
 Also here: model_hash (the hash the code generator writes into generated C) and a plain NumPy
-forward of an exported model, the reference the tests and evaluate.py hold the other paths against.
+forward of an exported model, the reference the tests and the evaluation hold the other paths against.
 """
 import argparse
 import filecmp

@@ -16,7 +16,7 @@ The out directory holds
   ckpt.pt   the latest state (weights, optimizer, early-stopping state, curves); running the same
             command again resumes from it, with the same result as an uninterrupted run;
   best.pt   the best-validation weights with their model arguments, config, preprocessing state and
-            provenance: everything export.py and evaluate.py need;
+            provenance: everything export.py and the evaluation need;
   log.json  the config, dataset and calibration hashes, the curves, the outcome.
 Ctrl-C or SIGTERM (a batch system's pre-emption) finishes the current step, saves ckpt.pt and exits.
 """
