@@ -143,7 +143,10 @@ def _plan_cnn(model, arr, storage, prefix):
                 i += 1
                 continue
         if lay["type"] == "linear":
-            blocked, nb = L.rows16(lay["weight"], storage)
+            try:
+                blocked, nb = L.rows16(lay["weight"], storage)
+            except ValueError as e:           # storage range
+                raise InputError(f"{os.path.join(model['dir'], 'manifest.json')}: layer {lay['name']!r}: {e}") from None
             wn = arr.add(f"{nm}_w_rows16", blocked, f"{lay['name']}: [{nb}][{lay['n_in']}][16] {storage}")
             b = arr.add(f"{nm}_bias", lay["bias"], lay["name"]) if lay["bias"] is not None else None
             ops.append({"tpl": "op_linear", "type": "PWFSREC_OP_LINEAR", "name": lay["name"],
@@ -218,7 +221,7 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
         for kind in ("slopes", "frame"):
             try:
                 programs[kind] = _plan_linear(kind, calib, arr, storage, programs["cnn"]["end"])
-            except ValueError as e:           # fp16 range
+            except ValueError as e:           # storage range
                 raise InputError(f"{calib_dir}: reconstructor_{kind}: {e}") from None
     base = load_linear_base(model_dir, model["n_modes"])       # linear_base, cnn_output (validated)
     if base is not None and calib is not None:

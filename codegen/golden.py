@@ -22,25 +22,40 @@ E_NONFINITE_INPUT = "E_NONFINITE_INPUT"
 E_NONFINITE_OUTPUT = "E_NONFINITE_OUTPUT"
 
 
+# (significand bits with the hidden one, smallest normal exponent, largest finite value) of the
+# reduced storage formats: IEEE binary16 and bfloat16 (float32's exponent range, 8 bits).
+STORAGE_FORMATS = {"fp16": (11, -14, 65504.0), "bf16": (8, -126, float(2.0 ** 128 - 2.0 ** 120))}
+
+
+def round_to_format(x, p, emin, max_finite):
+    """x (float32) rounded to nearest, ties to even, in the binary format (p, emin, max_finite), as
+    float64; NaN where it would round to infinity.
+
+    The golden model's own construction, unlike the generator's (NumPy's float16 cast, the bfloat16
+    bit trick in codegen/layout.py), so that the two agree only if both are right: the quantum q of
+    x's binade (of the subnormal one below 2^emin) is a power of two, so x / q and n * q are exact
+    in float64 and np.rint, which ties to even on the integer significand n, is the only rounding."""
+    x = np.asarray(x, np.float64)
+    _, e = np.frexp(x)                        # 2^(e-1) <= |x| < 2^e; e = 0 for zeros
+    q = np.ldexp(1.0, np.maximum(e - 1, emin) - (p - 1))
+    r = np.rint(x / q) * q                    # keeps the sign of a zero
+    return np.where(np.abs(r) > max_finite, np.nan, r)
+
+
 def round_storage(w, storage):
-    """The contract's value of a weight stored as fp32, fp16 or bf16 (docs/arithmetic.md, section 2)."""
+    """The contract's value of a weight stored as fp32, fp16 or bf16 (docs/arithmetic.md, section 2).
+    Refuses (ValueError) a weight that is not finite or whose stored value would be infinite."""
     w = np.asarray(w, np.float32)
+    if storage not in ("fp32",) + tuple(STORAGE_FORMATS):
+        raise ValueError(f"unknown storage {storage!r}")
+    if not np.all(np.isfinite(w)):
+        raise ValueError("a weight is NaN or infinite")
     if storage == "fp32":
         return w
-    if storage == "fp16":
-        with np.errstate(over="ignore"):
-            h = w.astype(np.float16)
-        if not np.all(np.isfinite(h)):
-            raise ValueError("a weight is outside the binary16 range; use --storage bf16 or fp32")
-        return h.astype(np.float32)
-    if storage == "bf16":
-        u = w.view(np.uint32).astype(np.uint64)
-        r = ((u + 0x7FFF + ((u >> 16) & 1)) >> 16) << 16       # round to nearest even on the top half
-        out = r.astype(np.uint32).view(np.float32)
-        if not np.all(np.isfinite(out)):
-            raise ValueError("a weight rounds to infinity in bfloat16")
-        return out
-    raise ValueError(f"unknown storage {storage!r}")
+    r = round_to_format(w, *STORAGE_FORMATS[storage])
+    if np.isnan(r).any():
+        raise ValueError(f"a weight rounds to infinity in {storage}: outside its finite range")
+    return r.astype(np.float32)               # exact: every fp16 / bf16 value is a float32
 
 
 def lane_sum_f64(v):

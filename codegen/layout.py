@@ -16,8 +16,6 @@ Conventions shared with runtime_c/include/pwfsrec_model.h:
 """
 import numpy as np
 
-from .golden import round_storage
-
 LANES = 16
 ALIGN_FLOATS = 16          # 64 bytes
 
@@ -147,16 +145,61 @@ def padded_offsets(flat_idx, g):
     return (c * g["plane_stride"] + (y + g["halo"]) * g["row_stride"] + x + g["halo"]).astype(np.int32)
 
 
+# The smallest magnitudes that round to infinity: the midpoint above the largest finite value, which
+# has an odd significand and so ties upwards. binary16: 65504 + 16; bfloat16: the float32 pattern
+# 0x7F7F8000, 2^128 - 2^119.
+F16_OVERFLOW = 65520.0
+BF16_OVERFLOW = float(2.0 ** 128 - 2.0 ** 119)
+BF16_INF = 0x7F80
+
+
+def _first(mask):
+    """'[i, j]' of the first True of mask, for one-line messages."""
+    return "[" + ", ".join(str(int(i)) for i in np.unravel_index(int(np.argmax(mask)), mask.shape)) + "]"
+
+
+def storage_bits(w, storage):
+    """float32 weights -> what the tables hold: the float32 values for fp32, else the uint16 bits of
+    float16 / bfloat16 rounded to nearest even (docs/arithmetic.md section 2).
+
+    Written apart from the golden model's rounding (codegen/golden.py) on purpose: a shared routine
+    would make a rounding bug invisible to the golden vectors. Refuses, one line each, a weight that
+    is not finite or that rounds to infinity: the kernels would widen it to Inf and every frame
+    would end in PWFSREC_E_NONFINITE_OUTPUT instead of the build failing here."""
+    w = np.asarray(w, np.float32)
+    bad = ~np.isfinite(w)
+    if bad.any():
+        raise ValueError(f"weight {_first(bad)} is {float(w[bad][0])!r}: weights must be finite")
+    if storage == "fp32":
+        return w
+    if storage == "fp16":
+        with np.errstate(over="ignore"):
+            h = w.astype(np.float16)          # NumPy's conversion rounds to nearest even
+        over = np.isinf(h)
+        if over.any():
+            raise ValueError(f"weight {_first(over)} = {float(w[over][0]):.9g} is outside the binary16 range "
+                             f"(|w| >= {F16_OVERFLOW:g} rounds to infinity); use --storage bf16 or fp32")
+        return h.view(np.uint16)
+    if storage == "bf16":
+        u = w.view(np.uint32)
+        # add just under half of the dropped 16 bits, plus one when the kept half is odd, then
+        # truncate: ties go to the even neighbour. Finite patterns are <= 0x7F7FFFFF in magnitude,
+        # so the sum stays below 2^32 and a carry into the exponent is the correct round-up.
+        kept = ((u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16)).astype(np.uint16)
+        over = (kept & np.uint16(0x7FFF)) == BF16_INF
+        if over.any():
+            raise ValueError(f"weight {_first(over)} = {float(w[over][0]):.9g} rounds to infinity in bfloat16 "
+                             f"(|w| >= {BF16_OVERFLOW:.8g}); use --storage fp32")
+        return kept
+    raise ValueError(f"unknown storage {storage!r}")
+
+
 def rows16(w, storage):
-    """[n_out][n_in] float32 -> ([n_blocks][n_in][16] in the storage dtype, n_blocks)."""
+    """[n_out][n_in] float32 -> ([n_blocks][n_in][16] in the storage dtype, n_blocks); padding rows
+    are zero bits, +0.0 in every storage."""
     n_out, n_in = w.shape
     nb = (n_out + LANES - 1) // LANES
-    wr = round_storage(w, storage)
-    full = np.zeros((nb * LANES, n_in), np.float32)
-    full[:n_out] = wr
-    blocked = np.ascontiguousarray(full.reshape(nb, LANES, n_in).transpose(0, 2, 1))
-    if storage == "fp32":
-        return blocked, nb
-    if storage == "fp16":
-        return blocked.astype(np.float16).view(np.uint16), nb       # exact: values are fp16 already
-    return (blocked.view(np.uint32) >> 16).astype(np.uint16), nb    # exact: low halves are zero
+    bits = storage_bits(w, storage)
+    full = np.zeros((nb * LANES, n_in), bits.dtype)
+    full[:n_out] = bits
+    return np.ascontiguousarray(full.reshape(nb, LANES, n_in).transpose(0, 2, 1)), nb
