@@ -4,15 +4,27 @@
 # binary.
 RT_LIB := $(BUILD)/lib/libpwfsrec.a
 RT_CORE_LIB := $(BUILD)/lib/libpwfsrec_core.a
+RT_C99_LIB := $(BUILD)/lib/libpwfsrec_c99.a
 RT_INC_DIR := $(BUILD)/include
 RT_PC := $(BUILD)/lib/pkgconfig/pwfsrec.pc
 RT_VERSION := 0.1.0
 RT_HEADERS := $(wildcard runtime_c/include/*.h)
-RT_SRC := $(wildcard runtime_c/src/*.c) $(wildcard runtime_c/kernels/*.c)
+# The core (plain C99) and its platform layer: the POSIX one (worker thread, pinning, mlockall) in
+# libpwfsrec.a and libpwfsrec_core.a, or none in libpwfsrec_c99.a (src/pwfsrec_platform.h).
+RT_POSIX_SRC := runtime_c/src/pwfsrec_posix.c
+RT_NO_POSIX_SRC := runtime_c/src/pwfsrec_no_posix.c
+RT_CORE_SRC := $(filter-out $(RT_POSIX_SRC) $(RT_NO_POSIX_SRC),$(wildcard runtime_c/src/*.c)) $(wildcard runtime_c/kernels/*.c)
+RT_SRC := $(RT_CORE_SRC) $(RT_POSIX_SRC)
+RT_CORE_OBJ := $(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_CORE_SRC))
 RT_OBJ := $(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_SRC))
+RT_C99_OBJ := $(RT_CORE_OBJ) $(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_NO_POSIX_SRC))
 # -ffp-contract=off: no compiler-made FMAs (clang contracts a*b+c by default); the arithmetic is
 # exactly the explicit fmaf calls (docs/arithmetic.md). Never -ffast-math.
 RT_CFLAGS := $(CFLAGS_BASE) -ffp-contract=off -fno-strict-aliasing -pthread -Iruntime_c/include -Iruntime_c/kernels
+# The core and the generated models: the same without the feature-test macro and -pthread, so that
+# they build as ISO C99 alone (checked by tests/c/runtime/check_c99_core.sh); only the POSIX layer
+# and the tools get RT_CFLAGS.
+RT_CORE_CFLAGS := $(filter-out -D_POSIX_C_SOURCE=% -pthread,$(RT_CFLAGS))
 # The SIMD kernels' own optimisation level (after OPT on their command line); `make test-o0` sets
 # it to -O0 with OPT=-O0 to check that optimisation changes no bit.
 RT_SIMD_OPT ?= -O3
@@ -22,26 +34,31 @@ RT_LIBS := -lm -pthread
 GEN_OBJ := $(BUILD)/obj/generated/$(GEN_PREFIX).o $(BUILD)/obj/generated/$(GEN_PREFIX)_weights.o
 PREFIX ?= /usr/local
 
-all: $(RT_LIB) $(RT_PC) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden
+all: $(RT_LIB) $(RT_C99_LIB) $(RT_PC) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden
 
 $(BUILD)/obj/runtime/%_avx512.o: runtime_c/%_avx512.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) $(RT_AVX512_FLAGS) -c $< -o $@
+	$(CC) $(RT_CORE_CFLAGS) $(RT_AVX512_FLAGS) -c $< -o $@
 $(BUILD)/obj/runtime/%_avx2.o: runtime_c/%_avx2.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) $(RT_AVX2_FLAGS) -c $< -o $@
+	$(CC) $(RT_CORE_CFLAGS) $(RT_AVX2_FLAGS) -c $< -o $@
+$(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_POSIX_SRC)): RT_OBJ_CFLAGS = $(RT_CFLAGS)
+RT_OBJ_CFLAGS = $(RT_CORE_CFLAGS)
 $(BUILD)/obj/runtime/%.o: runtime_c/%.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h runtime_c/src/*.h)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) -c $< -o $@
+	$(CC) $(RT_OBJ_CFLAGS) -c $< -o $@
 
 $(BUILD)/obj/generated/%.o: $(GEN_DIR)/%.c $(GEN_STAMP) $(RT_HEADERS)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) -I$(GEN_DIR) -c $< -o $@
+	$(CC) $(RT_CORE_CFLAGS) -I$(GEN_DIR) -c $< -o $@
 $(BUILD)/obj/generated/%_weights.o: $(GEN_DIR)/%_weights.S $(GEN_STAMP)
 	@mkdir -p $(@D)
 	$(CC) -c -Wa,-I$(GEN_DIR) $< -o $@
 
 $(RT_CORE_LIB): $(RT_OBJ)
+	@mkdir -p $(@D)
+	rm -f $@ && ar rcs $@ $^
+$(RT_C99_LIB): $(RT_C99_OBJ)
 	@mkdir -p $(@D)
 	rm -f $@ && ar rcs $@ $^
 $(RT_LIB): $(RT_OBJ) $(GEN_OBJ) $(RT_HEADERS) $(GEN_STAMP)
@@ -97,7 +114,7 @@ $(GOLDEN_ROOT)/$(1)/gen/.stamp: $(CODEGEN_SRC) $(GOLDEN_ROOT)/$(1)/model/manifes
 	@touch $$@
 $(GOLDEN_ROOT)/$(1)/obj/model.o: $(GOLDEN_ROOT)/$(1)/gen/.stamp $(RT_HEADERS)
 	@mkdir -p $$(@D)
-	$(CC) $(RT_CFLAGS) -I$(GOLDEN_ROOT)/$(1)/gen -c $(GOLDEN_ROOT)/$(1)/gen/g_$(1).c -o $$@
+	$(CC) $(RT_CORE_CFLAGS) -I$(GOLDEN_ROOT)/$(1)/gen -c $(GOLDEN_ROOT)/$(1)/gen/g_$(1).c -o $$@
 $(GOLDEN_ROOT)/$(1)/obj/weights.o: $(GOLDEN_ROOT)/$(1)/gen/.stamp
 	@mkdir -p $$(@D)
 	$(CC) -c -Wa,-I$(GOLDEN_ROOT)/$(1)/gen $(GOLDEN_ROOT)/$(1)/gen/g_$(1)_weights.S -o $$@

@@ -12,11 +12,16 @@
  * Arithmetic: docs/arithmetic.md (bit-exact across kernels, thread counts, compilers).
  * Threads: with threads == 2, init starts one worker pinned to `worker_cpu`; each call splits every
  * layer's outputs between the caller and the worker, which meet at a spin barrier between layers.
- * With start_worker == 0 the integrator's own two threads call pwfsrec_run_part with part 0 and 1. */
+ * With start_worker == 0 the integrator's own two threads call pwfsrec_run_part with part 0 and 1.
+ *
+ * This header and the core are plain C99 (no POSIX header, type or call), so an integrator with
+ * threads of its own links the core alone (libpwfsrec_c99.a) and calls pwfsrec_run_part from them.
+ * The worker, CPU pinning, mlockall and SCHED_FIFO are the POSIX layer's (src/pwfsrec_posix.c, in
+ * libpwfsrec.a and libpwfsrec_core.a); without it, init refuses start_worker with threads == 2
+ * (PWFSREC_E_THREAD) and does not pin or lock (the PWFSREC_INFO_* bits stay clear). */
 #ifndef PWFSREC_H
 #define PWFSREC_H
 
-#include <pthread.h>
 #include <stddef.h>
 #include <stdint.h>
 
@@ -36,7 +41,8 @@ typedef enum {
     PWFSREC_E_PATH = 6,              /* this model was generated without that path (no calibration;
                                       * slopes_gc: no linear_base; hybrid: no residual network) */
     PWFSREC_E_CPU = 7,               /* the requested kernel variant needs an ISA this CPU lacks */
-    PWFSREC_E_THREAD = 8,            /* the worker thread could not be started */
+    PWFSREC_E_THREAD = 8,            /* the worker thread could not be started (or the library
+                                      * has no POSIX layer: use start_worker = 0 and run_part) */
     PWFSREC_E_FPENV = 9,             /* rounding mode not nearest, or FTZ/DAZ set on this thread */
     PWFSREC_E_SATURATED = 10,        /* a pixel >= the saturation level */
     PWFSREC_E_NO_FLUX = 11,          /* total flux 0 (or not positive and finite for float frames) */
@@ -67,7 +73,8 @@ typedef enum { PWFSREC_IDLE_SPIN = 0, PWFSREC_IDLE_YIELD = 1 } pwfsrec_idle;
 
 typedef struct {
     int threads;          /* 1 or 2 */
-    int start_worker;     /* 1: init starts the worker (threads == 2); 0: caller runs both parts */
+    int start_worker;     /* 1: init starts the worker (threads == 2; POSIX layer); 0: the caller's
+                           * threads run both parts (pwfsrec_run_part) */
     int worker_cpu;       /* CPU the worker is pinned to; -1: no pinning. Default 1 */
     int caller_cpu;       /* pin the calling thread at init; -1 (default): leave it */
     int kernels;          /* pwfsrec_kernels */
@@ -87,7 +94,9 @@ typedef struct pwfsrec_ctx {
     float *ws;                         /* workspace base, 64-byte aligned, inside this context */
     int threads, kernels, idle, have_worker;
     unsigned info;                     /* PWFSREC_INFO_* bits: what init managed to set up */
-    pthread_t worker;
+    /* the worker's thread handle, kept by the POSIX layer (a pthread_t inside), so that this header
+     * names no POSIX type; the union aligns it for any handle type */
+    union { void *align_p; uint64_t align_u; unsigned char bytes[32]; } worker;
     unsigned char pad0[64];
     volatile uint64_t epoch0;          /* barrier epoch of part 0 (written by part 0 only) */
     unsigned char pad1[64];
@@ -114,12 +123,14 @@ typedef struct pwfsrec_ctx {
 size_t pwfsrec_ctx_bytes(const pwfsrec_model *model);
 
 /* Checks the descriptor and ctx_bytes, zeroes the workspace, prefaults the weights, selects the
- * kernels, optionally locks memory and starts the worker. Not real-time. */
+ * kernels; then the POSIX layer, where linked, optionally locks memory, pins the caller and starts
+ * the worker. Not real-time. */
 pwfsrec_status pwfsrec_init(pwfsrec_ctx *ctx, size_t ctx_bytes, const pwfsrec_model *model,
                             const pwfsrec_options *opt);
 
 /* One frame -> modes (nm). frame: uint16 [frame_h * frame_w] row-major; modes: [n_out of the path].
- * Real-time: no allocation, no system call, no lock. On error nothing is written to modes. */
+ * Real-time: no allocation, no system call, no lock. On error nothing is written to modes.
+ * threads == 2 needs the worker (PWFSREC_E_ARG without one: call pwfsrec_run_part instead). */
 pwfsrec_status pwfsrec_reconstruct(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwfsrec_path path,
                                    const uint16_t *frame, float *modes);
 /* The same for a float frame (e.g. dark-subtracted), docs/arithmetic.md section 3. */
@@ -130,7 +141,10 @@ int pwfsrec_n_modes(const pwfsrec_model *model, pwfsrec_path path);
 
 /* Per-part entry for an integrator's own threads (ctx initialised with threads = 2,
  * start_worker = 0): two threads call it concurrently, one with part 0 and one with part 1, with
- * the same arguments. Each returns the frame's status. With threads == 1, part must be 0. */
+ * the same arguments. Each returns the frame's status. With threads == 1, part must be 0. The core
+ * alone provides it: no POSIX layer needed. Each thread may go on to its next frame as soon as its
+ * call returns; the parts stay in step by themselves (they meet after every layer, and again before
+ * returning, by when both shares of modes are written). */
 pwfsrec_status pwfsrec_run_part(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwfsrec_path path,
                                 const void *frame, int frame_is_f32, float *modes, int part);
 
@@ -147,7 +161,7 @@ const float *pwfsrec_debug_run(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwf
 const float *pwfsrec_debug_run_ops(pwfsrec_ctx *ctx, const pwfsrec_model *model, pwfsrec_path path,
                                    const uint16_t *frame, int op_begin, int op_end, pwfsrec_status *st);
 
-/* Stops and joins the worker; the context must be initialised again before use. */
+/* Stops and joins the worker (if any); the context must be initialised again before use. */
 pwfsrec_status pwfsrec_shutdown(pwfsrec_ctx *ctx);
 
 #ifdef __cplusplus

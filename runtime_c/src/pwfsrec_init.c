@@ -1,18 +1,12 @@
 /* Start-up and shutdown (not real-time): descriptor validation, workspace zeroing and prefaulting,
- * kernel selection, optional memory locking, the pinned worker thread. */
-#define _GNU_SOURCE 1       /* pthread_setaffinity_np, CPU_SET: Linux-specific real-time set-up */
-#include <errno.h>
+ * kernel selection; memory locking, pinning and the worker thread are the platform layer's
+ * (pwfsrec_platform.h), so this file is plain C99. */
 #include <math.h>
-#include <sched.h>
 #include <string.h>
-#include <sys/mman.h>
-#include <unistd.h>
-#if defined(__x86_64__)
-#include <xmmintrin.h>
-#endif
 
 #include "pwfsrec_internal.h"
 #include "pwfsrec_kernels.h"
+#include "pwfsrec_platform.h"
 
 void pwfsrec_options_default(pwfsrec_options *opt)
 {
@@ -195,40 +189,6 @@ static void prefault_model(const pwfsrec_model *m)
     }
 }
 
-static void *worker_main(void *arg)
-{
-    pwfsrec_ctx *ctx = (pwfsrec_ctx *)arg;
-#if defined(__x86_64__)
-    _mm_setcsr(0x1F80u);    /* our own thread: default MXCSR (nearest, no FTZ/DAZ, exceptions masked) */
-#endif
-    uint64_t seen = 0;
-    for (;;) {
-        uint64_t seq;
-        unsigned spins = 0;
-        while ((seq = __atomic_load_n(&ctx->job_seq, __ATOMIC_ACQUIRE)) == seen) {
-            pwfsrec_cpu_relax();
-            /* idle policy only between frames, never inside one: ~2^14 pauses is ~50-100 us */
-            if (ctx->idle == PWFSREC_IDLE_YIELD && ++spins > (1u << 14)) { sched_yield(); spins = 0; }
-        }
-        seen = seq;
-        if (ctx->job_quit) break;
-        const pwfsrec_status st = pwfsrec_run_program(ctx, (pwfsrec_path)ctx->job_path, ctx->job_frame,
-                                                      ctx->job_is_f32, ctx->job_modes, 1, 2, 0);
-        ctx->done_status = (int)st;
-        __atomic_store_n(&ctx->done_seq, seq, __ATOMIC_RELEASE);
-    }
-    return NULL;
-}
-
-static void pin(pthread_t t, int cpu, unsigned *info, unsigned bit)
-{
-    if (cpu < 0) return;
-    cpu_set_t set;
-    CPU_ZERO(&set);
-    CPU_SET(cpu, &set);
-    if (pthread_setaffinity_np(t, sizeof set, &set) == 0) *info |= bit;
-}
-
 pwfsrec_status pwfsrec_init(pwfsrec_ctx *ctx, size_t ctx_bytes, const pwfsrec_model *model,
                             const pwfsrec_options *opt)
 {
@@ -261,22 +221,10 @@ pwfsrec_status pwfsrec_init(pwfsrec_ctx *ctx, size_t ctx_bytes, const pwfsrec_mo
     if (ctx->kernels == PWFSREC_KERNELS_AVX512) ctx->info |= PWFSREC_INFO_AVX512;
     if (ctx->kernels == PWFSREC_KERNELS_AVX2) ctx->info |= PWFSREC_INFO_AVX2;
     prefault_model(model);
-    if (o.lock_memory && mlockall(MCL_CURRENT | MCL_FUTURE) == 0) ctx->info |= PWFSREC_INFO_MEMORY_LOCKED;
-    pin(pthread_self(), o.caller_cpu, &ctx->info, 0);
-    if (o.threads == 2 && o.start_worker) {
-        if (pthread_create(&ctx->worker, NULL, worker_main, ctx) != 0) {
-            memset(ctx, 0, sizeof *ctx);
-            return PWFSREC_E_THREAD;
-        }
-        ctx->have_worker = 1;
-        if (o.worker_cpu >= 0 && o.worker_cpu < (int)sysconf(_SC_NPROCESSORS_ONLN))
-            pin(ctx->worker, o.worker_cpu, &ctx->info, PWFSREC_INFO_WORKER_PINNED);
-        if (o.sched_fifo > 0) {
-            struct sched_param sp;
-            memset(&sp, 0, sizeof sp);
-            sp.sched_priority = o.sched_fifo;
-            if (pthread_setschedparam(ctx->worker, SCHED_FIFO, &sp) == 0) ctx->info |= PWFSREC_INFO_SCHED_FIFO;
-        }
+    const pwfsrec_status st = pwfsrec_platform_start(ctx, &o);
+    if (st != PWFSREC_OK) {
+        memset(ctx, 0, sizeof *ctx);
+        return st;
     }
     __atomic_store_n(&ctx->magic, PWFSREC_MAGIC, __ATOMIC_RELEASE);
     return PWFSREC_OK;
@@ -287,9 +235,7 @@ pwfsrec_status pwfsrec_shutdown(pwfsrec_ctx *ctx)
     if (ctx == NULL) return PWFSREC_E_NULL;
     if (ctx->magic != PWFSREC_MAGIC) return PWFSREC_E_NOT_INIT;
     if (ctx->have_worker) {
-        ctx->job_quit = 1;
-        __atomic_store_n(&ctx->job_seq, ctx->job_seq + 1, __ATOMIC_RELEASE);
-        pthread_join(ctx->worker, NULL);
+        pwfsrec_platform_stop(ctx);
         ctx->have_worker = 0;
     }
     ctx->magic = 0;
