@@ -4,15 +4,27 @@
 # binary.
 RT_LIB := $(BUILD)/lib/libpwfsrec.a
 RT_CORE_LIB := $(BUILD)/lib/libpwfsrec_core.a
+RT_C99_LIB := $(BUILD)/lib/libpwfsrec_c99.a
 RT_INC_DIR := $(BUILD)/include
 RT_PC := $(BUILD)/lib/pkgconfig/pwfsrec.pc
 RT_VERSION := 0.1.0
 RT_HEADERS := $(wildcard runtime_c/include/*.h)
-RT_SRC := $(wildcard runtime_c/src/*.c) $(wildcard runtime_c/kernels/*.c)
+# The core (plain C99) and its platform layer: the POSIX one (worker thread, pinning, mlockall) in
+# libpwfsrec.a and libpwfsrec_core.a, or none in libpwfsrec_c99.a (src/pwfsrec_platform.h).
+RT_POSIX_SRC := runtime_c/src/pwfsrec_posix.c
+RT_NO_POSIX_SRC := runtime_c/src/pwfsrec_no_posix.c
+RT_CORE_SRC := $(filter-out $(RT_POSIX_SRC) $(RT_NO_POSIX_SRC),$(wildcard runtime_c/src/*.c)) $(wildcard runtime_c/kernels/*.c)
+RT_SRC := $(RT_CORE_SRC) $(RT_POSIX_SRC)
+RT_CORE_OBJ := $(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_CORE_SRC))
 RT_OBJ := $(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_SRC))
+RT_C99_OBJ := $(RT_CORE_OBJ) $(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_NO_POSIX_SRC))
 # -ffp-contract=off: no compiler-made FMAs (clang contracts a*b+c by default); the arithmetic is
 # exactly the explicit fmaf calls (docs/arithmetic.md). Never -ffast-math.
 RT_CFLAGS := $(CFLAGS_BASE) -ffp-contract=off -fno-strict-aliasing -pthread -Iruntime_c/include -Iruntime_c/kernels
+# The core and the generated models: the same without the feature-test macro and -pthread, so that
+# they build as ISO C99 alone (checked by tests/c/runtime/check_c99_core.sh); only the POSIX layer
+# and the tools get RT_CFLAGS.
+RT_CORE_CFLAGS := $(filter-out -D_POSIX_C_SOURCE=% -pthread,$(RT_CFLAGS))
 # The SIMD kernels' own optimisation level (after OPT on their command line); `make test-o0` sets
 # it to -O0 with OPT=-O0 to check that optimisation changes no bit.
 RT_SIMD_OPT ?= -O3
@@ -22,26 +34,31 @@ RT_LIBS := -lm -pthread
 GEN_OBJ := $(BUILD)/obj/generated/$(GEN_PREFIX).o $(BUILD)/obj/generated/$(GEN_PREFIX)_weights.o
 PREFIX ?= /usr/local
 
-all: $(RT_LIB) $(RT_PC) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden
+all: $(RT_LIB) $(RT_C99_LIB) $(RT_PC) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden
 
 $(BUILD)/obj/runtime/%_avx512.o: runtime_c/%_avx512.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) $(RT_AVX512_FLAGS) -c $< -o $@
+	$(CC) $(RT_CORE_CFLAGS) $(RT_AVX512_FLAGS) -c $< -o $@
 $(BUILD)/obj/runtime/%_avx2.o: runtime_c/%_avx2.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) $(RT_AVX2_FLAGS) -c $< -o $@
+	$(CC) $(RT_CORE_CFLAGS) $(RT_AVX2_FLAGS) -c $< -o $@
+$(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_POSIX_SRC)): RT_OBJ_CFLAGS = $(RT_CFLAGS)
+RT_OBJ_CFLAGS = $(RT_CORE_CFLAGS)
 $(BUILD)/obj/runtime/%.o: runtime_c/%.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h runtime_c/src/*.h)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) -c $< -o $@
+	$(CC) $(RT_OBJ_CFLAGS) -c $< -o $@
 
 $(BUILD)/obj/generated/%.o: $(GEN_DIR)/%.c $(GEN_STAMP) $(RT_HEADERS)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) -I$(GEN_DIR) -c $< -o $@
+	$(CC) $(RT_CORE_CFLAGS) -I$(GEN_DIR) -c $< -o $@
 $(BUILD)/obj/generated/%_weights.o: $(GEN_DIR)/%_weights.S $(GEN_STAMP)
 	@mkdir -p $(@D)
 	$(CC) -c -Wa,-I$(GEN_DIR) $< -o $@
 
 $(RT_CORE_LIB): $(RT_OBJ)
+	@mkdir -p $(@D)
+	rm -f $@ && ar rcs $@ $^
+$(RT_C99_LIB): $(RT_C99_OBJ)
 	@mkdir -p $(@D)
 	rm -f $@ && ar rcs $@ $^
 $(RT_LIB): $(RT_OBJ) $(GEN_OBJ) $(RT_HEADERS) $(GEN_STAMP)
@@ -97,7 +114,7 @@ $(GOLDEN_ROOT)/$(1)/gen/.stamp: $(CODEGEN_SRC) $(GOLDEN_ROOT)/$(1)/model/manifes
 	@touch $$@
 $(GOLDEN_ROOT)/$(1)/obj/model.o: $(GOLDEN_ROOT)/$(1)/gen/.stamp $(RT_HEADERS)
 	@mkdir -p $$(@D)
-	$(CC) $(RT_CFLAGS) -I$(GOLDEN_ROOT)/$(1)/gen -c $(GOLDEN_ROOT)/$(1)/gen/g_$(1).c -o $$@
+	$(CC) $(RT_CORE_CFLAGS) -I$(GOLDEN_ROOT)/$(1)/gen -c $(GOLDEN_ROOT)/$(1)/gen/g_$(1).c -o $$@
 $(GOLDEN_ROOT)/$(1)/obj/weights.o: $(GOLDEN_ROOT)/$(1)/gen/.stamp
 	@mkdir -p $$(@D)
 	$(CC) -c -Wa,-I$(GOLDEN_ROOT)/$(1)/gen $(GOLDEN_ROOT)/$(1)/gen/g_$(1)_weights.S -o $$@
@@ -120,6 +137,27 @@ $(eval $(call GOLDEN_SET,f16,--seed 7 $(SMALL_CALIB),--seed 8 --channels 16 --bl
 # slopes_gc and hybrid: a gain-scheduled linear base (5 gain tables) and a residual network
 $(eval $(call GOLDEN_SET,hyb,--seed 9 $(SMALL_CALIB),--seed 10 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 5 --residual --flux-channel,fp32,6))
 EXTRA_C_TESTS += $(GOLDEN_TESTS)
+
+# ---- The core as plain C99, without the POSIX layer (part of `make test` through EXTRA_C_TESTS) ---
+# check_c99_core.sh: the core's flags are strict C99 with no feature-test macro, every public header
+# compiles alone with them, no core source, header or generated model reaches a POSIX header, and
+# libpwfsrec_c99.a calls no POSIX function. Then c99-run-part, linked against that library alone,
+# runs the small set's golden frames through pwfsrec_run_part on two threads of its own.
+C99_DIR := $(BUILD)/c99
+$(C99_DIR)/check.ok: tests/c/runtime/check_c99_core.sh $(RT_C99_LIB) $(RT_CORE_SRC) $(RT_HEADERS) $(wildcard runtime_c/src/*.h runtime_c/kernels/*.h) $(GOLDEN_ROOT)/small/gen/.stamp
+	@mkdir -p $(@D)
+	CC="$(CC)" tests/c/runtime/check_c99_core.sh "$(RT_CORE_CFLAGS) -I$(GOLDEN_ROOT)/small/gen" $(RT_C99_LIB) $(RT_HEADERS) -- $(RT_CORE_SRC) $(RT_NO_POSIX_SRC) $(GOLDEN_ROOT)/small/gen/g_small.c
+	@touch $@
+$(C99_DIR)/c99-run-part: tests/c/runtime/c99_run_part.c $(RT_TOOL_SRC) runtime_c/tools/pwfsrec_npy.h $(RT_C99_LIB) $(GOLDEN_ROOT)/small/obj/model.o $(GOLDEN_ROOT)/small/obj/weights.o $(C99_DIR)/check.ok
+	$(CC) $(RT_CFLAGS) -Iruntime_c/tools -DPWFS_MODEL=g_small_model $< $(RT_TOOL_SRC) $(GOLDEN_ROOT)/small/obj/model.o $(GOLDEN_ROOT)/small/obj/weights.o -o $@ $(RT_C99_LIB) $(RT_LIBS)
+$(BUILD)/tests/c99_core: $(C99_DIR)/c99-run-part $(GOLDEN_ROOT)/small/vectors/build_hash.txt
+	@mkdir -p $(@D)
+	printf '#!/bin/sh\n# generated by runtime_c/runtime.mk: the plain-C99 core with caller threads\nexec %s --dir %s "$$@"\n' $(abspath $<) $(abspath $(GOLDEN_ROOT)/small/vectors) > $@
+	chmod +x $@
+EXTRA_C_TESTS += $(BUILD)/tests/c99_core
+.PHONY: test-c99-core
+test-c99-core: $(BUILD)/tests/c99_core
+	$<
 
 # The paper-size check: the default generated model (build/bin/pwfs-golden), few frames, short latency.
 ifeq ($(findstring sanitize,$(EXTRA_CFLAGS)),)
@@ -154,14 +192,17 @@ $(BUILD)/example/rtc_loop: examples/rtc_loop.c $(RT_LIB) $(RT_PC)
 
 # ---- Runtime sanitizer and valgrind tiers (make test-runtime-sanitize; part of make test) ---------
 # ASan + UBSan already cover the golden sets through tests/tests.mk's test-sanitize tier (it rebuilds
-# EXTRA_C_TESTS with the sanitizers). Here: the worker and barrier under TSan (clang), and valgrind's
-# memcheck on the small set (every kernel variant, 1 and 2 threads).
+# EXTRA_C_TESTS with the sanitizers). Here: the worker and barrier under TSan (clang), also with the
+# caller's own two threads on the plain-C99 core (c99-run-part), and valgrind's memcheck on the
+# small set (every kernel variant, 1 and 2 threads).
 TSAN_BUILD := $(BUILD)/tsan
 .PHONY: test-runtime-sanitize test-tsan test-valgrind
 test-runtime-sanitize: test-tsan test-valgrind
 test-tsan:
 	$(MAKE) --no-print-directory BUILD=$(TSAN_BUILD) CC=clang EXTRA_CFLAGS="-fsanitize=thread -fno-omit-frame-pointer" $(TSAN_BUILD)/golden/small/pwfs-golden $(TSAN_BUILD)/golden/small/vectors/build_hash.txt
 	TSAN_OPTIONS="halt_on_error=1 second_deadlock_stack=1" $(TSAN_BUILD)/golden/small/pwfs-golden --dir $(TSAN_BUILD)/golden/small/vectors --latency-frames 300
+	$(MAKE) --no-print-directory BUILD=$(TSAN_BUILD) CC=clang EXTRA_CFLAGS="-fsanitize=thread -fno-omit-frame-pointer" $(TSAN_BUILD)/tests/c99_core
+	TSAN_OPTIONS="halt_on_error=1 second_deadlock_stack=1" $(TSAN_BUILD)/tests/c99_core
 test-valgrind: $(GOLDEN_ROOT)/small/pwfs-golden $(GOLDEN_ROOT)/small/vectors/build_hash.txt
 	valgrind -q --error-exitcode=3 --leak-check=full --errors-for-leak-kinds=definite $(GOLDEN_ROOT)/small/pwfs-golden --dir $(GOLDEN_ROOT)/small/vectors --latency-frames 50
 test: test-runtime-sanitize example
