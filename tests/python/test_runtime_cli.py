@@ -62,7 +62,8 @@ def test_cli_is_bit_exact_with_the_golden_model(default_build, path):
 
 
 def torch_forward(model_dir, frames):
-    """PyTorch float64 forward straight from the manifest (x = I/sum(I)*scale - scale*I0/sum(I0))."""
+    """PyTorch float64 forward straight from the manifest (x = I/sum(I)*scale - scale*I0/sum(I0), and
+    the flux plane when the model has one)."""
     m = json.load(open(os.path.join(model_dir, "manifest.json")))
     ld = lambda n: torch.from_numpy(np.load(os.path.join(model_dir, n)).astype(np.float64))  # noqa: E731
     i0 = ld(m["preprocess"]["reference_frame"])
@@ -75,6 +76,10 @@ def torch_forward(model_dir, frames):
     else:
         h, w = hh // 2, ww // 2
         t = x.reshape(n, 2, h, 2, w).permute(0, 1, 3, 2, 4).reshape(n, 4, h, w)
+    fc = m["input"].get("flux_channel")
+    if fc:                  # the flux plane, sqrt(F / total) capped (docs/model-format.md)
+        v = torch.clamp(torch.sqrt(fc["reference_total_adu"] / f.sum(dim=(1, 2))), max=fc["max"])
+        t = torch.cat([t, v[:, None, None, None].expand(n, 1, *t.shape[2:])], dim=1)
     for L in m["layers"]:
         if L["type"] == "conv2d":
             t = torch.nn.functional.conv2d(t, ld(L["weight"]), ld(L["bias"]) if L["bias"] else None,
