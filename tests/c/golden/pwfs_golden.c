@@ -1,4 +1,4 @@
-/* pwfs-golden --dir GOLDEN_DIR [--latency-frames N] [--no-latency]
+/* pwfs-golden --dir GOLDEN_DIR | --installed [--latency-frames N] [--no-latency]
  *
  * Proves a build: every path (CNN, slopes, frame, slopes_gc, hybrid) of the model linked into this binary, for raw and
  * float frames, with every kernel variant this CPU runs and 1 and 2 threads, must give bit for bit
@@ -8,8 +8,17 @@
  * ref (AVX2, AVX-512), the support contract of every conv (docs/arithmetic.md section 4: only its
  * support is written, and no support pixel reads an input pixel outside the previous support), and
  * latency percentiles (p50, p99, p99.9, max) over N frames (default 10,000) cycling through the
- * golden frames, for each SIMD variant the CPU runs. Exit status 0 only when every check passes. */
+ * golden frames, for each SIMD variant the CPU runs. The last line is the verdict; exit status 0
+ * only when every check passes, 1 when one fails, 2 when the vectors are refused.
+ *
+ * --installed: the vectors `make install` put in PREFIX/share/pwfsrec/golden/<build hash>/, PREFIX
+ * the folder above this binary's own (so a moved or copied prefix works), with their manifest.txt:
+ * every vector file and PREFIX/lib/libpwfsrec.a must have the SHA-256 it records, so a damaged file
+ * is refused as such rather than taken for a wrong result; no latency unless --latency-frames. A
+ * GOLDEN_DIR given with --dir that holds a manifest.txt is checked the same way. */
 #define _GNU_SOURCE 1
+#include <errno.h>
+#include <limits.h>
 #include <math.h>
 #include <setjmp.h>
 #include <stdarg.h>
@@ -19,6 +28,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
+#include <unistd.h>
 #if defined(__x86_64__)
 #include <xmmintrin.h>
 #endif
@@ -26,6 +36,7 @@
 #include <cmocka.h>
 
 #include "pwfsrec_npy.h"
+#include "pwfsrec_sha256.h"
 #include "pwfsrec.h"
 #include "pwfsrec_kernels.h"
 
@@ -855,17 +866,161 @@ static void test_latency(void **s)
     free(t); free(out); free(fr.data);
 }
 
+/* PREFIX for --installed: the folder above the one holding this binary (PREFIX/bin/pwfs-golden);
+ * -1 when /proc/self/exe cannot say. */
+static int own_prefix(char *prefix, size_t n)
+{
+    char exe[PATH_MAX];
+    const ssize_t k = readlink("/proc/self/exe", exe, sizeof exe - 1);
+    if (k <= 0) return -1;
+    exe[k] = '\0';
+    for (int up = 0; up < 2; up++) {
+        char *slash = strrchr(exe, '/');
+        if (!slash) return -1;
+        *slash = '\0';
+    }
+    snprintf(prefix, n, "%s", exe);
+    return 0;
+}
+
+/* out = a/b; -1 with one line when it does not fit. */
+static int join_path(char *out, size_t n, const char *a, const char *b)
+{
+    const int k = snprintf(out, n, "%s/%s", a, b);
+    if (k < 0 || (size_t)k >= n) { fprintf(stderr, "pwfs-golden: path too long: %s/%s\n", a, b); return -1; }
+    return 0;
+}
+
+/* A path for messages: resolved when it exists (the library's is relative to the vectors). */
+static const char *shown(const char *path, char *buf)
+{
+    return realpath(path, buf) ? buf : path;
+}
+
+/* The installed archive whose digest matched, for the verdict ("" when none was checked). */
+static char g_library[PATH_MAX] = "";
+
+/* manifest.txt of installed vectors, written by `make install` (runtime_c/runtime.mk):
+ *     pwfsrec-golden-manifest 1
+ *     model NAME
+ *     build_hash HEX                 (the model build the vectors belong to)
+ *     library SHA256 PATH            (the installed libpwfsrec.a, PATH relative to the vectors' folder)
+ *     file SHA256 NAME               (one line per vector file)
+ * The build hash is compared first, so vectors of another build are refused in one line; then
+ * every digest, one line per missing or damaged file. 0 when all match, else 2. */
+#define MAX_MANIFEST_FILES 64
+static int check_manifest(const char *dir)
+{
+    char mpath[PATH_MAX], line[4352], err[PATH_MAX + 64], buf[PATH_MAX];
+    if (join_path(mpath, sizeof mpath, dir, "manifest.txt") != 0) return 2;
+    FILE *f = fopen(mpath, "r");
+    if (!f) { fprintf(stderr, "pwfs-golden: %s: cannot read (%s)\n", mpath, strerror(errno)); return 2; }
+    static char digest[MAX_MANIFEST_FILES + 1][65], name[MAX_MANIFEST_FILES + 1][4096];
+    int version = 0, n = 0, lib = -1;
+    char hash[128] = "";
+    while (fgets(line, sizeof line, f)) {
+        char key[32], a[128], b[4096];
+        const int k = sscanf(line, "%31s %127s %4095s", key, a, b);
+        if (k <= 0 || key[0] == '#') continue;
+        if (n > MAX_MANIFEST_FILES) {
+            fprintf(stderr, "pwfs-golden: %s: more than %d files listed\n", mpath, MAX_MANIFEST_FILES);
+            fclose(f);
+            return 2;
+        }
+        if (!strcmp(key, "pwfsrec-golden-manifest") && k == 2) version = atoi(a);
+        else if (!strcmp(key, "model") && k >= 2) continue;
+        else if (!strcmp(key, "build_hash") && k == 2) snprintf(hash, sizeof hash, "%s", a);
+        else if ((!strcmp(key, "file") || !strcmp(key, "library")) && k == 3 && strlen(a) == 64) {
+            if (key[0] == 'l') lib = n;
+            memcpy(digest[n], a, 65);        /* 64 hex digits and the terminator, length checked above */
+            snprintf(name[n], sizeof name[n], "%s", b);
+            n++;
+        } else {
+            const int len = (int)strcspn(line, "\r\n");
+            fprintf(stderr, "pwfs-golden: %s: not a golden manifest (line '%.*s%s')\n", mpath, len < 100 ? len : 100,
+                    line, len < 100 ? "" : "...");
+            fclose(f);
+            return 2;
+        }
+    }
+    fclose(f);
+    if (version != 1 || !hash[0] || lib < 0 || n < 2) {
+        fprintf(stderr, "pwfs-golden: %s: not a version-1 manifest with build_hash, library and file lines\n", mpath);
+        return 2;
+    }
+    if (strcmp(hash, MODEL->hash_hex) != 0) {
+        fprintf(stderr, "pwfs-golden: %s lists vectors for build %s, but this binary links model '%s' build %s\n",
+                mpath, hash, MODEL->name, MODEL->hash_hex);
+        return 2;
+    }
+    int bad = 0;
+    for (int i = 0; i < n; i++) {
+        char path[PATH_MAX], got[65];
+        if (join_path(path, sizeof path, dir, name[i]) != 0) return 2;
+        const int r = pwfsrec_sha256_file(path, got, err, sizeof err);
+        if (r == -1 && errno == ENOENT)
+            fprintf(stderr, "pwfs-golden: %s: missing (%s lists it)\n", path, mpath);
+        else if (r != 0)
+            fprintf(stderr, "pwfs-golden: %s\n", err);
+        else if (strcmp(got, digest[i]) != 0 && i == lib)
+            fprintf(stderr, "pwfs-golden: %s is not the archive this pwfs-golden was linked from at install "
+                    "(SHA-256 %.16s, manifest %.16s): run `make install` again\n", shown(path, buf), got, digest[i]);
+        else if (strcmp(got, digest[i]) != 0)
+            fprintf(stderr, "pwfs-golden: %s: corrupted vector file (SHA-256 %.16s, manifest %.16s): run `make "
+                    "install` again\n", path, got, digest[i]);
+        else {
+            if (i == lib) {
+                const char *lp = shown(path, buf);
+                memcpy(g_library, lp, strlen(lp) + 1);
+            }
+            continue;
+        }
+        bad++;
+    }
+    return bad ? 2 : 0;
+}
+
 int main(int argc, char **argv)
 {
+    int installed = 0, latency_given = 0, dir_given = 0, bad_arg = 0;
     for (int i = 1; i < argc; i++) {
-        if (!strcmp(argv[i], "--dir") && i + 1 < argc) g_dir = argv[++i];
-        else if (!strcmp(argv[i], "--latency-frames") && i + 1 < argc) g_latency_frames = atol(argv[++i]);
-        else if (!strcmp(argv[i], "--no-latency")) g_latency_frames = 0;
-        else { fprintf(stderr, "usage: pwfs-golden --dir GOLDEN_DIR [--latency-frames N | --no-latency]\n"); return 2; }
+        if (!strcmp(argv[i], "--dir") && i + 1 < argc) { g_dir = argv[++i]; dir_given = 1; }
+        else if (!strcmp(argv[i], "--installed")) installed = 1;
+        else if (!strcmp(argv[i], "--latency-frames") && i + 1 < argc) { g_latency_frames = atol(argv[++i]); latency_given = 1; }
+        else if (!strcmp(argv[i], "--no-latency")) { g_latency_frames = 0; latency_given = 1; }
+        else bad_arg = 1;
+    }
+    if (bad_arg || (installed && dir_given)) {
+        fprintf(stderr, "usage: pwfs-golden --dir GOLDEN_DIR | --installed [--latency-frames N | --no-latency]\n");
+        return 2;
+    }
+    char path[PATH_MAX];
+    static char dir[PATH_MAX];
+    if (installed) {
+        char prefix[PATH_MAX], share[PATH_MAX];
+        if (own_prefix(prefix, sizeof prefix) != 0) {
+            fprintf(stderr, "pwfs-golden: cannot find its own path (/proc/self/exe): give --dir "
+                    "PREFIX/share/pwfsrec/golden/%s\n", MODEL->hash_hex);
+            return 2;
+        }
+        if (join_path(share, sizeof share, prefix, "share/pwfsrec/golden") != 0 ||
+            join_path(dir, sizeof dir, share, MODEL->hash_hex) != 0)
+            return 2;
+        if (access(dir, F_OK) != 0) {
+            fprintf(stderr, "pwfs-golden: no golden vectors for model '%s' build %.16s in %s (`make install` "
+                    "installs them with this binary)\n", MODEL->name, MODEL->hash_hex, share);
+            return 2;
+        }
+        g_dir = dir;
+        if (!latency_given) g_latency_frames = 0;      /* a proof of bits; latency is the bench's */
+    }
+    if (join_path(path, sizeof path, g_dir, "manifest.txt") != 0) return 2;
+    if (installed || access(path, F_OK) == 0) {
+        const int r = check_manifest(g_dir);
+        if (r != 0) return r;
     }
     /* the golden vectors must belong to the linked model */
-    char path[4096];
-    snprintf(path, sizeof path, "%s/build_hash.txt", g_dir);
+    if (join_path(path, sizeof path, g_dir, "build_hash.txt") != 0) return 2;
     FILE *f = fopen(path, "r");
     char hash[128] = "";
     if (!f || !fgets(hash, sizeof hash, f)) { fprintf(stderr, "pwfs-golden: %s: cannot read\n", path); return 2; }
@@ -889,5 +1044,20 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_tile_checks), cmocka_unit_test(test_flux_plane), cmocka_unit_test(test_bad_arguments),
         cmocka_unit_test(test_latency),
     };
-    return cmocka_run_group_tests(tests, NULL, NULL);
+    const int failed = cmocka_run_group_tests(tests, NULL, NULL);
+    char kernels[64] = "", paths[128] = "";
+    for (int vi = 0; vi < N_VARIANTS; vi++)
+        if (supported(VARIANTS[vi]))
+            snprintf(kernels + strlen(kernels), sizeof kernels - strlen(kernels), " %s", variant_name(VARIANTS[vi]));
+    for (int p = 0; p < PWFSREC_N_PATHS; p++)
+        if (pwfsrec_n_modes(MODEL, (pwfsrec_path)p) > 0)
+            snprintf(paths + strlen(paths), sizeof paths - strlen(paths), " %s", PATH_NAMES[p]);
+    if (failed == 0)
+        printf("pwfs-golden: PASS: model '%s' build %.16s%s%s%s: paths%s bit-exact with the golden vectors, kernels%s, "
+               "1 and 2 threads\n", MODEL->name, MODEL->hash_hex, g_library[0] ? ", linked from " : "", g_library,
+               g_library[0] ? " (its SHA-256 as installed)" : "", paths, kernels);
+    else
+        printf("pwfs-golden: FAIL: %d of %d checks failed (above), model '%s' build %.16s\n", failed,
+               (int)(sizeof tests / sizeof tests[0]), MODEL->name, MODEL->hash_hex);
+    return failed ? 1 : 0;
 }
