@@ -167,6 +167,20 @@ install: $(RT_LIB) $(BUILD)/bin/pwfs-reconstruct $(GOLDEN_DEPS) $(GOLDEN_DEFAULT
 	    echo "library $$(sha256sum < $(DESTDIR)$(PREFIX)/lib/libpwfsrec.a | cut -c1-64) ../../../../lib/libpwfsrec.a"; \
 	    for x in $$files; do echo "file $$(sha256sum < $$d/$$x | cut -c1-64) $$x"; done; } > $$d/manifest.txt
 
+# ---- The install proved from its prefix alone (tests/install_check.sh; in tests.mk's TEST_PARTS) -
+# `make install` into a temporary prefix, its vectors taken from a private copy of the default set
+# (mtimes kept, so nothing is regenerated) that is then removed, so the installed pwfs-golden has
+# nothing but the prefix to read. A copy rather than moving $(GOLDEN_DEFAULT) away: under make -j,
+# golden_default and example read that while this runs.
+INSTALL_TEST := $(BUILD)/install-test
+.PHONY: test-install
+test-install: $(GOLDEN_DEFAULT)/build_hash.txt $(GOLDEN_SIM)/.stamp $(RT_LIB) $(BUILD)/bin/pwfs-reconstruct $(GOLDEN_DEPS)
+	rm -rf $(INSTALL_TEST) && mkdir -p $(INSTALL_TEST)/golden
+	cp -a $(GOLDEN_DEFAULT) $(GOLDEN_SIM) $(INSTALL_TEST)/golden/
+	$(MAKE) --no-print-directory install PREFIX=$(abspath $(INSTALL_TEST))/prefix GOLDEN_ROOT=$(INSTALL_TEST)/golden > /dev/null
+	rm -rf $(INSTALL_TEST)/golden
+	tests/install_check.sh $(abspath $(INSTALL_TEST))/prefix
+
 # ---- The example, against the installed library -------------------------------------------------
 .PHONY: example
 example: $(BUILD)/example/rtc_loop

@@ -2,14 +2,15 @@
 #   make test       what CI runs, ~7 min on 2 idle cores from a clean clone: the build-order check,
 #                   the C units and golden sets, pytest (tests marked `slow` skipped), ASan/UBSan,
 #                   TSan and valgrind on the simulator and the runtime, the -O0 build, the example
-#                   against the installed library, a 15 s fuzz run.
+#                   against the installed library, the installed pwfs-golden on its installed
+#                   vectors, a 15 s fuzz run.
 #   make test-long  on top of it (CI runs it when its time budget allows): the `slow` pytest tests
 #                   (the paper's full grid, DDP training) and a longer fuzz run (FUZZ_LONG_SECONDS).
 # Every part tests a configuration fixed by the source tree (the Makefile's DEFAULT_MODEL: the
 # released model or a seeded random one; the golden sets and smoke runs build their own, each in its
 # own directory), never what an earlier `make demo` or `make calibrate` left in $(BUILD).
 TEST_PARTS := check-deps-order test-c test-py test-sanitize test-valgrind-sim test-tsan-sim \
-  test-runtime-sanitize example test-o0 test-fuzz
+  test-runtime-sanitize example test-install test-o0 test-fuzz
 LONG_PARTS := test-py-slow test-fuzz-long
 .PHONY: test-long test-py-slow test-fuzz-long check-deps-order
 test: $(TEST_PARTS)
