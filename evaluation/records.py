@@ -14,7 +14,7 @@ PAPER = {"headline": {"magnitude": 8, "linear_nm": (71.0, 9.0), "cnn_nm": (44.0,
          "efficiency_gain": 0.10}
 WINDOW = 21
 HEADLINE_WINDOW = (145.0, 150.0 + 5.0)
-TOLERANCE_NM = 0.01           # C library vs PyTorch, every frame (issue 4)
+TOLERANCE_NM = 0.01           # C library vs PyTorch, every frame (nm RSS)
 FEW_FRAMES = 30               # fewer frames than this in the 150 nm window: said plainly
 
 LABELS = {"cnn": "CNN", "cnn_torch": "CNN (PyTorch)", "cnn_c": "CNN (C library)",

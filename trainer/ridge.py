@@ -1,5 +1,5 @@
 """Ridge regression from reduced intensities to KL coefficients: a linear baseline the paper lacks,
-fitted on the CNN's own training set (issue 4, section 4).
+fitted on the CNN's own training set.
 
     python -m trainer.ridge --train DIR --calib DIR --out RIDGE.npz [--val DIR] [--n-modes 400]
 

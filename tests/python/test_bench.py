@@ -1,5 +1,5 @@
 """Smoke run of `make bench` (bench/): a few hundred calls per kernel into build/bench-smoke, then only
-the shape of its output is checked: latency.json parses and has the keys issue 5 gives (machine,
+the shape of its output is checked: latency.json parses and has the keys bench/README.md lists (machine,
 kernels, peers, histograms), latency.md and the histogram PNGs exist; the shipped entry (the smoke's
 stand-in for a released model: codegen's random quadrant CNN with a linear base and a residual
 output) ran the hybrid path and its ONNX Runtime peer computes the same modes. Never a timing

@@ -2,7 +2,7 @@
 
 Skipped by `make test`; run with `pytest --run-slow tests/python/test_sim_paper_grid.py` (the full
 calibration takes several minutes on 2 cores; point PWFS_PAPER_CALIB at an existing default
-calibration directory to reuse it). These are the statements of issue 2 at the real grid where the
+calibration directory to reuse it). These are the simulator's statements at the real grid where the
 reduced-grid tests can only use proportional counts."""
 import os
 from pathlib import Path
