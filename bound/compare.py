@@ -15,23 +15,25 @@ not computed where the bound is not below the slopes reconstructor by more than 
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 from collections import Counter
 
 import numpy as np
 
+from evaluation.clib import run_c
+from evaluation.records import InputError
+
 
 def run_path(cli, frames, path, tmp):
-    src, out = os.path.join(tmp, "frames.npy"), os.path.join(tmp, f"{path}.npy")
+    """The C library's estimates of the frames on one path (evaluation's runner), float64."""
+    src = os.path.join(tmp, "frames.npy")
     if not os.path.exists(src):
         np.save(src, frames)
-    r = subprocess.run([cli, "--frames", src, "--out", out, "--path", path, "--threads", "2"],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        raise SystemExit(f"bound.compare: {cli} --path {path}: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
-    return np.load(out).astype(np.float64)
+    try:
+        return run_c(cli, src, path, 2, tmp)[0]
+    except InputError as e:
+        raise SystemExit(f"bound.compare: {e}") from None
 
 
 def rss(est, truth):

@@ -1,0 +1,58 @@
+"""bound.compare on constructed numbers: a stand-in pwfs-reconstruct returns the truth plus a known
+error per path, so each bin's residuals and the gap share (slopes - path) / (slopes - bound) are
+known exactly."""
+import json
+import os
+import stat
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+from bound import compare  # noqa: E402
+
+# Per path, the error added to every mode of the truth (RSS over M modes = err * sqrt(M)).
+ERR = {"slopes": 4.0, "slopes_gc": 3.0, "hybrid": 2.0}
+M = 16
+
+
+def fake_cli(tmp):
+    p = tmp / "fake-reconstruct"
+    p.write_text(f"""#!{sys.executable}
+import sys, numpy as np
+a = dict(zip(sys.argv[1::2], sys.argv[2::2]))
+truth = np.load({str(tmp / 'coeffs.npy')!r})[:, :{M}]
+err = {ERR!r}[a["--path"]]
+np.save(a["--out"], (truth + err).astype(np.float32))
+np.save(a["--status-out"], np.zeros(len(truth), np.int32))
+""")
+    p.chmod(p.stat().st_mode | stat.S_IEXEC)
+    return p
+
+
+def test_bins_and_gap_share(tmp_path):
+    n = 40
+    rng = np.random.default_rng(1)
+    rms = np.linspace(1, 99, n).astype(np.float32)
+    coeffs = rng.normal(size=(n, 30)).astype(np.float32)
+    np.save(tmp_path / "coeffs.npy", coeffs)
+    np.save(tmp_path / "rms_nm.npy", rms)
+    np.save(tmp_path / "frames.npy", np.ones((n, 4, 4), np.uint16))
+    bound = coeffs[:, :M] + 1.0                      # the bound: error 1 per mode
+    np.save(tmp_path / "b.npy", bound)
+    (tmp_path / "b.json").write_text(json.dumps({"kind": "test", "frames": [
+        {"index": i, "iterations": i % 7, "reason": "gtol"} for i in range(n)]}))
+    cli = fake_cli(tmp_path)
+    out = tmp_path / "out"
+    assert compare.main(["--data", str(tmp_path), "--bound", str(tmp_path / "b.npy"), "--cli", str(cli),
+                         "--out", str(out)]) == 0
+    c = json.loads((out / "compare.json").read_text())
+    s = np.sqrt(M)
+    assert [b["n"] for b in c["bins"]] == [10, 10, 10, 10] and c["n_frames"] == n and c["n_modes"] == M
+    for b in c["bins"]:
+        assert abs(b["slopes_nm"] - 4 * s) < 1e-4 and abs(b["bound_nm"] - s) < 1e-4
+        assert abs(b["gap_share_slopes_gc"] - 1 / 3) < 1e-5 and abs(b["gap_share_hybrid"] - 2 / 3) < 1e-5
+    assert c["stop_reasons"] == {"gtol": n} and c["bound_worse_than_slopes_frames"] == 0
+    assert os.path.getsize(out / "compare.png") > 0 and "| all | 40 |" in (out / "compare.md").read_text()
