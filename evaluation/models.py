@@ -42,7 +42,7 @@ class CNN:
                 x = torch.from_numpy(self.pre(f)).to(device)
                 out[i:i + batch] = self.module(x).double().cpu().numpy()
                 if self.base is not None:
-                    out[i:i + batch] += self.base.apply(self.lin(torch.from_numpy(f.astype(np.float32)))).double().numpy()
+                    out[i:i + batch] += self.base.apply(*self.lin.with_scale(torch.from_numpy(f.astype(np.float32)))).double().numpy()
         return out
 
 
@@ -88,7 +88,9 @@ def manifest_table(manifest, arrays):
     lb = manifest.get("linear_base")
     if not lb:
         return None
-    return GainTable(np.asarray(lb["rss_edges_nm"], np.float64), np.asarray(arrays[lb["gains"]], np.float32))
+    fe = lb.get("flux_scale_edges")
+    return GainTable(np.asarray(lb["rss_edges_nm"], np.float64), np.asarray(arrays[lb["gains"]], np.float32),
+                     None if fe is None else np.asarray(fe, np.float32))
 
 
 def train_dirs(pv_train):

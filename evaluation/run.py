@@ -171,8 +171,12 @@ def evaluate(args):
             def lin_est(f):
                 return np.concatenate([lin(torch.from_numpy(np.asarray(f[i:i + 256], np.float32))).numpy()
                                        for i in range(0, len(f), 256)])
+
+            def sched_est(f):      # the table's flux axis (if any) needs each frame's slopes scale
+                return np.concatenate([g_sched.apply(*lin.with_scale(torch.from_numpy(np.asarray(f[i:i + 256], np.float32))))
+                                       .numpy() for i in range(0, len(f), 256)])
             chat = masked(lin_est)
-            est["gain_sched"] = g_sched.apply(chat.astype(np.float32)).astype(np.float64)
+            est["gain_sched"] = masked(sched_est).astype(np.float64)
             if g_mode is not None:
                 est["gain_mode"] = g_mode.apply(chat.astype(np.float32)).astype(np.float64)
         has_frame_r = os.path.isfile(os.path.join(args.calib, "reconstructor_frame.npy"))

@@ -141,22 +141,28 @@ def calibration_fingerprint(ck, calib_dir, n_modes):
 def with_linear_base(manifest, ck, tensors, n_modes):
     """A network trained on the residual of the gain-scheduled slopes estimate (train.py
     target=residual) carries its base: "linear_base" (the gain table linear_gains.npy, float32
-    [B, n_modes], and the B-1 RSS bin edges) and "cnn_output": "residual", right after "n_modes"."""
+    [B, n_modes], and the B-1 RSS bin edges; with a flux axis "flux_scale_edges", [F, B, n_modes]
+    gains and one row of RSS edges per flux bin) and "cnn_output": "residual", right after "n_modes"."""
     lb = ck.get("linear_base")
     if ck["config"].get("target", "modes") != "residual" or not lb:
         return manifest
     sched = lb["scheduled"]
     g = np.asarray(sched["gains"], np.float32)
-    if g.shape != (len(sched["edges"]) + 1, n_modes) or lb["n_modes"] != n_modes:
+    edges = np.asarray(sched["edges"], np.float64)
+    fe = sched.get("flux_edges")
+    want = (edges.shape[-1] + 1, n_modes) if fe is None else (len(fe) + 1, edges.shape[-1] + 1, n_modes)
+    if g.shape != want or edges.ndim != (1 if fe is None else 2) or lb["n_modes"] != n_modes:
         raise ValueError(f"the checkpoint's gain table {g.shape} does not fit {n_modes} modes")
     tensors["linear_gains.npy"] = g
+    base = {"reconstructor": "slopes", "n_modes": n_modes}
+    if fe is not None:
+        base["flux_scale_edges"] = [float(np.float32(e)) for e in fe]
+    base.update({"rss_edges_nm": edges.tolist(), "gains": "linear_gains.npy"})
     out = {}
     for k, v in manifest.items():
         out[k] = v
         if k == "n_modes":
-            out["linear_base"] = {"reconstructor": "slopes", "n_modes": n_modes,
-                                  "rss_edges_nm": [float(e) for e in sched["edges"]],
-                                  "gains": "linear_gains.npy"}
+            out["linear_base"] = base
             out["cnn_output"] = "residual"
     return out
 
@@ -256,7 +262,8 @@ def write_onnx(model_dir, path):
 def numpy_linear_base(model_dir, calib_dir, frames):
     """The gain-scheduled slopes estimate (N, n_modes) float64 of raw frames (N, H, W) from an exported
     model's linear_base (None when it has none): docs/optics.md slopes, rows 0..n-1 of the
-    calibration's reconstructor_slopes.npy, bin b = number of edges <= the estimate's RSS."""
+    calibration's reconstructor_slopes.npy, bin b = number of edges <= the estimate's RSS (within the
+    flux bin of the frame's slopes scale RN32(n_valid / valid-pixel sum) when it has flux_scale_edges)."""
     manifest, arrays = load_exported(model_dir)
     lb = manifest.get("linear_base")
     if lb is None:
@@ -269,8 +276,16 @@ def numpy_linear_base(model_dir, calib_dir, frames):
     n = (i1 + i2 + i3 + i4).mean(1, keepdims=True)
     s = np.concatenate([(i1 - i2 + i4 - i3) / n, (i1 - i4 + i2 - i3) / n], 1) - ref
     chat = s @ r.T
-    b = (np.sqrt((chat ** 2).sum(1))[:, None] >= np.asarray(lb["rss_edges_nm"])[None, :]).sum(1)
-    return chat * arrays[lb["gains"]].astype(np.float64)[b]
+    g = arrays[lb["gains"]].astype(np.float64)
+    edges = np.asarray(lb["rss_edges_nm"], np.float64)
+    fe = lb.get("flux_scale_edges")
+    if fe is None:
+        fb, edges, g = np.zeros(len(f), np.int64), edges[None], g[None]
+    else:
+        scale = np.float32(valid.shape[1]) / (i1 + i2 + i3 + i4).sum(1).astype(np.float32)
+        fb = (scale[:, None] >= np.asarray(fe, np.float32)[None, :]).sum(1)
+    b = (np.sqrt((chat ** 2).sum(1))[:, None] >= edges[fb]).sum(1)
+    return chat * g[fb, b]
 
 
 def numpy_forward(model_dir, frames, calib_dir=None):

@@ -13,6 +13,16 @@ high RMS. Two corrections, fitted by least squares of the true coefficients c on
   controller knows), bin edges e_1..e_{B-1} nm at the quantiles k/B of that RSS on the fitting set;
   frame -> bin b = number of k with rss >= e_k; estimate g[b] * chat.
 The scheduled table with B = 1 is the per-mode one.
+- with a flux axis: F flux bins of the frame's slopes scale s = RN32(n_valid / sum of the valid
+  pixels) = 1 / (mean valid-pixel ADU), the number the slopes preprocessing divides by (the runtime
+  has it for free): flux bin f = number of k with s >= fe_k (bin 0 the brightest), edges at the
+  quantiles of s on the fitting set; each flux bin then has its own B RSS bins and tables. Why: at a
+  faint star the estimate carries photon noise, and the least-squares gain of a noisy mode is smaller
+  (a Wiener shrinkage); one table for every magnitude is right at one flux only.
+Optionally the least squares are weighted per frame (w = b^rms, the paper's sample weights' shape):
+the RSS bins mix frames of different true RMS, and an unweighted fit in a bin is pulled by its large
+aberrations towards gains that amplify the small ones (measured: it then loses to the plain
+slopes reconstructor at 50-100 nm).
 """
 import os
 from dataclasses import dataclass
@@ -37,18 +47,31 @@ class SlopesLinear:
         self.ref = torch.from_numpy(ref.copy()).to(device)
         self.R = torch.from_numpy(np.array(r[:n_modes], np.float64)).to(device)   # (n, 2 n_valid)
 
-    def slopes(self, frames):
+    def _slopes_total(self, frames):
         f = frames.reshape(frames.shape[0], -1).double()
         i1, i2, i3, i4 = (f[:, self.valid[k]] for k in range(4))                  # (B, n_valid)
         total = (i1 + i2 + i3 + i4).sum(1, keepdim=True)
         inv_n = torch.where(total > 0, self.n_valid / total, torch.zeros_like(total))
         sx = ((i1 - i2 + i4 - i3) * inv_n).float()
         sy = ((i1 - i4 + i2 - i3) * inv_n).float()
-        return torch.cat([sx, sy], 1) - self.ref                                  # (B, 2 n_valid) float32
+        return torch.cat([sx, sy], 1) - self.ref, total[:, 0]                     # (B, 2 n_valid) float32
+
+    def slopes(self, frames):
+        return self._slopes_total(frames)[0]
+
+    def flux_scale(self, total):
+        """s = RN32(RN32(n_valid) / RN32(total)) per frame (float32), as the runtime's slopes
+        preprocessing computes it for a uint16 frame (docs/arithmetic.md section 5)."""
+        return torch.tensor(float(self.n_valid), dtype=torch.float32, device=total.device) / total.float()
 
     def __call__(self, frames):
         """(B, n_modes) float32 nm."""
         return (self.slopes(frames).double() @ self.R.T).float()
+
+    def with_scale(self, frames):
+        """(chat (B, n_modes) float32 nm, s (B,) float32 flux scale): what a GainTable applies to."""
+        sl, total = self._slopes_total(frames)
+        return (sl.double() @ self.R.T).float(), self.flux_scale(total)
 
 
 def bin_index(rss, edges):
@@ -61,42 +84,97 @@ def bin_index(rss, edges):
 
 @dataclass
 class GainTable:
-    edges: np.ndarray      # (B-1,) float64 nm, increasing
-    gains: np.ndarray      # (B, n_modes) float32
+    edges: np.ndarray      # (B-1,) float64 nm, increasing; with a flux axis (F, B-1), one row per flux bin
+    gains: np.ndarray      # (B, n_modes) float32; with a flux axis (F, B, n_modes)
+    flux_edges: np.ndarray = None  # (F-1,) float32 slopes-scale edges, increasing; None: no flux axis
 
-    def apply(self, chat):
-        """g[b(rss(chat))] * chat for a (N, n) torch tensor or NumPy array."""
-        if isinstance(chat, torch.Tensor):
-            rss = chat.double().pow(2).sum(1).sqrt()
-            g = torch.as_tensor(self.gains, device=chat.device)[bin_index(rss, self.edges)]
-            return chat * g
-        chat = np.asarray(chat)
-        rss = np.sqrt((chat.astype(np.float64) ** 2).sum(1))
-        return (chat * self.gains[bin_index(rss, self.edges)]).astype(np.float32)
+    @property
+    def n_flux(self):
+        return 1 if self.flux_edges is None else len(self.flux_edges) + 1
+
+    def _tables(self, scale, n):
+        """[(rows, edges, gains)] per flux bin for n frames of slopes scale `scale`."""
+        if self.flux_edges is None:
+            return [(slice(None), self.edges, self.gains)]
+        if scale is None:
+            raise ValueError("this gain table has a flux axis: apply it with the frames' slopes scale")
+        s = scale.cpu().numpy() if isinstance(scale, torch.Tensor) else np.asarray(scale)
+        if s.dtype != np.float32 or s.shape != (n,):
+            raise ValueError(f"the slopes scale must be float32 of shape ({n},), not {s.dtype} {s.shape}")
+        fb = bin_index(s, self.flux_edges)
+        return [(np.flatnonzero(fb == k), self.edges[k], self.gains[k]) for k in range(self.n_flux)]
+
+    def apply(self, chat, scale=None):
+        """g[f(scale)][b(rss(chat))] * chat for a (N, n) torch tensor or NumPy array; scale (N,) float32
+        (SlopesLinear.with_scale) is needed when the table has a flux axis."""
+        torch_in = isinstance(chat, torch.Tensor)
+        out = chat.clone() if torch_in else np.array(chat, np.float32)
+        for rows, edges, g in self._tables(scale, len(chat)):
+            if torch_in:
+                idx = rows if isinstance(rows, slice) else torch.as_tensor(rows, device=chat.device)
+                c = chat[idx]
+                rss = c.double().pow(2).sum(1).sqrt()
+                out[idx] = c * torch.as_tensor(g, device=chat.device)[bin_index(rss, edges)]
+            else:
+                c = np.asarray(chat)[rows]
+                rss = np.sqrt((c.astype(np.float64) ** 2).sum(1))
+                out[rows] = (c * g[bin_index(rss, edges)]).astype(np.float32)
+        return out
 
     def state_dict(self):
-        return {"edges": [float(e) for e in self.edges], "gains": self.gains.tolist()}
+        d = {"edges": np.asarray(self.edges, np.float64).tolist(), "gains": self.gains.tolist()}
+        if self.flux_edges is not None:
+            d["flux_edges"] = [float(e) for e in self.flux_edges]
+        return d
 
     @classmethod
     def from_state(cls, s):
-        return cls(np.asarray(s["edges"], np.float64), np.asarray(s["gains"], np.float32))
+        fe = s.get("flux_edges")
+        return cls(np.asarray(s["edges"], np.float64), np.asarray(s["gains"], np.float32),
+                   None if fe is None else np.asarray(fe, np.float32))
 
 
-def fit_gains(chat, truth, n_bins):
-    """GainTable of n_bins RSS bins (edges at the quantiles of rss(chat)) from estimates chat and
-    true coefficients truth, both (N, n)."""
-    if n_bins < 1:
-        raise ValueError(f"gain bins must be >= 1, not {n_bins}")
-    chat, truth = np.asarray(chat, np.float64), np.asarray(truth, np.float64)
-    if chat.shape != truth.shape or len(chat) < 2 * n_bins:
-        raise ValueError(f"fitting {n_bins} gain bins needs at least {2 * n_bins} frames of matching "
-                         f"shape, got {chat.shape} and {truth.shape}")
+def _fit_rss(chat, truth, w, n_bins):
+    """(edges, gains) of n_bins RSS bins on float64 chat, truth (N, n) with frame weights w (N,)."""
     rss = np.sqrt((chat ** 2).sum(1))
     edges = np.quantile(rss, np.arange(1, n_bins) / n_bins) if n_bins > 1 else np.zeros(0)
     b = bin_index(rss, edges)
     gains = np.ones((n_bins, chat.shape[1]))
     for k in range(n_bins):
         sel = b == k
-        den = (chat[sel] ** 2).sum(0)
-        gains[k] = np.where(den > 0, (truth[sel] * chat[sel]).sum(0) / np.where(den > 0, den, 1), 1.0)
-    return GainTable(edges, gains.astype(np.float32))
+        ww = w[sel][:, None]
+        den = (ww * chat[sel] ** 2).sum(0)
+        gains[k] = np.where(den > 0, (ww * truth[sel] * chat[sel]).sum(0) / np.where(den > 0, den, 1), 1.0)
+    return edges, gains.astype(np.float32)
+
+
+def fit_gains(chat, truth, n_bins, scale=None, n_flux=1, weights=None):
+    """GainTable of n_bins RSS bins (edges at the quantiles of rss(chat)) from estimates chat and
+    true coefficients truth, both (N, n); with n_flux > 1, first n_flux bins of the slopes scale
+    `scale` ((N,) float32, edges at its quantiles), each with its own RSS bins. weights (N,): per-frame
+    weights of the least squares (None: equal)."""
+    if n_bins < 1 or n_flux < 1:
+        raise ValueError(f"gain bins and flux bins must be >= 1, not {n_bins} and {n_flux}")
+    chat, truth = np.asarray(chat, np.float64), np.asarray(truth, np.float64)
+    if chat.shape != truth.shape or len(chat) < 2 * n_bins * n_flux:
+        raise ValueError(f"fitting {n_flux} x {n_bins} gain bins needs at least {2 * n_bins * n_flux} frames "
+                         f"of matching shape, got {chat.shape} and {truth.shape}")
+    w = np.ones(len(chat)) if weights is None else np.asarray(weights, np.float64)
+    if w.shape != (len(chat),) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError(f"gain fit weights must be finite, >= 0 and one per frame ({len(chat)}), not {w.shape}")
+    if n_flux == 1:
+        return GainTable(*_fit_rss(chat, truth, w, n_bins))
+    s = np.asarray(scale)
+    if s.dtype != np.float32 or s.shape != (len(chat),):
+        raise ValueError(f"a flux axis needs the frames' slopes scale, float32 ({len(chat)},)")
+    # float32 edges (what the runtime compares), strictly ascending: else the bins cannot be told apart
+    fe = np.quantile(s.astype(np.float64), np.arange(1, n_flux) / n_flux).astype(np.float32)
+    if not np.all(np.diff(fe) > 0):
+        raise ValueError(f"the frames' fluxes do not spread over {n_flux} flux bins (edges {fe.tolist()})")
+    fb = bin_index(s, fe)
+    counts = np.bincount(fb, minlength=n_flux)
+    if counts.min() < 2 * n_bins:
+        raise ValueError(f"the frames' fluxes do not spread over {n_flux} flux bins (frames per bin "
+                         f"{counts.tolist()}, edges {fe.tolist()})")
+    fits = [_fit_rss(chat[fb == k], truth[fb == k], w[fb == k], n_bins) for k in range(n_flux)]
+    return GainTable(np.stack([f[0] for f in fits]), np.stack([f[1] for f in fits]), fe)

@@ -79,6 +79,8 @@ class TrainConfig:
     gain_bins: int = 5
     gain_fit_draws: int = 1
     gain_fit_mag: float = 0.0     # > 0: fit the gains at this magnitude alone (0: the training range)
+    gain_flux_bins: int = 1       # > 1: that many bins of the frame's flux, each with its own RSS bins
+    gain_fit_decay: float = 1.0   # weight b^rms per frame in the gain fit (1: unweighted; gains.py)
     # Optimisation (paper: AdamW, lr 8e-5, weight decay 1e-5, batch 256, MSE, early stopping).
     lr: float = 8e-5
     weight_decay: float = 1e-5    # decoupled, as AdamW in Keras and PyTorch: p -= lr * wd * p
@@ -140,8 +142,11 @@ def check_config(cfg):
     """One-line ValueError for settings that cannot run."""
     if cfg.target not in ("modes", "residual"):
         raise ValueError(f"--target must be modes or residual, not {cfg.target!r}")
-    if cfg.gain_bins < 1 or cfg.gain_fit_draws < 1:
-        raise ValueError(f"--gain_bins ({cfg.gain_bins}) and --gain_fit_draws ({cfg.gain_fit_draws}) must be >= 1")
+    if cfg.gain_bins < 1 or cfg.gain_fit_draws < 1 or cfg.gain_flux_bins < 1:
+        raise ValueError(f"--gain_bins ({cfg.gain_bins}), --gain_flux_bins ({cfg.gain_flux_bins}) and "
+                         f"--gain_fit_draws ({cfg.gain_fit_draws}) must be >= 1")
+    if not (0 < cfg.gain_fit_decay <= 1):
+        raise ValueError(f"--gain_fit_decay must be in (0, 1], not {cfg.gain_fit_decay}")
     if not (-5 <= cfg.mag_min <= cfg.mag_max <= 30):
         raise ValueError(f"the magnitude range [{cfg.mag_min}, {cfg.mag_max}] must be increasing, within "
                          f"[-5, 30] (as pwfs-sim's)")
@@ -159,6 +164,9 @@ def check_config(cfg):
         raise ValueError(f"--gain_fit_mag must be 0 (the training range) or within [-5, 30], not {cfg.gain_fit_mag}")
     if cfg.frames not in ("auto", "noisy", "noiseless"):
         raise ValueError(f"--frames must be auto, noisy or noiseless, not {cfg.frames!r}")
+    if cfg.gain_flux_bins > 1 and (cfg.gain_fit_mag > 0 or cfg.mag_min == cfg.mag_max or not cfg.fresh_noise):
+        raise ValueError("--gain_flux_bins > 1 fits gains over a range of fluxes: it needs --fresh_noise=true, "
+                         "a magnitude range (mag_min < mag_max) and --gain_fit_mag=0")
     return cfg
 
 
@@ -330,37 +338,46 @@ def flux_reference_adu(det, calib, magnitude):
 
 @torch.no_grad()
 def linear_estimates(sets, lin, cfg, det, device, draws):
-    """(chat (N, n), truth (N, n)) of the training set: the linear estimate of each noisy frame, or
-    of `draws` noise draws of each noiseless one (magnitudes from the configured range)."""
-    chat, truth = [], []
+    """(chat (N, n), truth (N, n), slopes scale (N,), map RMS (N,) nm) of the training set: the
+    linear estimate of each noisy frame, or of `draws` noise draws of each noiseless one (magnitudes
+    from the configured range)."""
+    chat, truth, scale, rms = [], [], [], []
     mags = (cfg.gain_fit_mag,) * 2 if cfg.gain_fit_mag > 0 else (cfg.mag_min, cfg.mag_max)
     for d in range(draws):
         for i, fr in sets.chunks("frames", 256):
             f = torch.from_numpy(fr)
             if cfg.fresh_noise:
                 f, _ = noise.noisy_batch(f, det, mags, seed_of(cfg.seed, 2, d, i), device)
-            chat.append(lin(f.to(device).float()).cpu().numpy())
-            truth.append(sets.rows("coeffs", np.arange(i, i + len(fr)))[:, :cfg.n_modes])
-    return np.concatenate(chat), np.concatenate(truth).astype(np.float32)
+            c, sc = lin.with_scale(f.to(device).float())
+            chat.append(c.cpu().numpy())
+            scale.append(sc.cpu().numpy())
+            rows = np.arange(i, i + len(fr))
+            truth.append(sets.rows("coeffs", rows)[:, :cfg.n_modes])
+            rms.append(sets.rows("rms_nm", rows))
+    return (np.concatenate(chat), np.concatenate(truth).astype(np.float32), np.concatenate(scale),
+            np.concatenate(rms).astype(np.float64))
 
 
 def fit_linear_base(sets, lin, cfg, det, device):
     """The checkpoint's "linear_base": the scheduled table (cfg.gain_bins bins) the residual target
     uses, and the per-mode table (one bin) for the evaluation's baselines."""
-    chat, truth = linear_estimates(sets, lin, cfg, det, device, cfg.gain_fit_draws if cfg.fresh_noise else 1)
-    sched, per_mode = gains.fit_gains(chat, truth, cfg.gain_bins), gains.fit_gains(chat, truth, 1)
+    chat, truth, scale, rms = linear_estimates(sets, lin, cfg, det, device,
+                                               cfg.gain_fit_draws if cfg.fresh_noise else 1)
+    w = cfg.gain_fit_decay ** rms if cfg.gain_fit_decay < 1 else None
+    sched = gains.fit_gains(chat, truth, cfg.gain_bins, scale, cfg.gain_flux_bins, w)
+    per_mode = gains.fit_gains(chat, truth, 1)
     res = lambda est: float(np.sqrt(((est - truth) ** 2).sum(1)).mean())  # noqa: E731
     return {"reconstructor": "slopes", "n_modes": cfg.n_modes, "scheduled": sched.state_dict(),
             "per_mode": per_mode.state_dict(), "n_fit": len(chat),
             "fit_rss_nm": {"linear": res(chat), "per_mode": res(per_mode.apply(chat)),
-                           "scheduled": res(sched.apply(chat))}}
+                           "scheduled": res(sched.apply(chat, scale))}}
 
 
 @torch.no_grad()
 def base_of(frames_iter, lin, table, device):
     """Gain-scheduled linear estimates of fixed frames, (N, n) float32."""
-    return np.concatenate([table.apply(lin(torch.from_numpy(np.asarray(f, np.float32)).to(device))).cpu().numpy()
-                           for f in frames_iter])
+    return np.concatenate([table.apply(*lin.with_scale(torch.from_numpy(np.asarray(f, np.float32)).to(device)))
+                           .cpu().numpy() for f in frames_iter])
 
 
 def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
@@ -435,7 +452,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
             r = linear_base["fit_rss_nm"]
             print(f"train: linear base fitted on {linear_base['n_fit']} frames, mean residual RSS "
                   f"{r['linear']:.2f} (slopes) -> {r['per_mode']:.2f} (per-mode gains) -> "
-                  f"{r['scheduled']:.2f} nm ({cfg.gain_bins} RSS bins)", file=sys.stderr)
+                  f"{r['scheduled']:.2f} nm ({cfg.gain_flux_bins} flux x {cfg.gain_bins} RSS bins)", file=sys.stderr)
         mask = data.mask_indices(calib.valid_pixels, calib.frame_shape, cfg.layout)
         c, h, w = data.layout_shape(calib.frame_shape, cfg.layout, cfg.flux_input)
         mcfg = ModelConfig(in_channels=c, height=h, width=w, channels=cfg.channels, depth=cfg.depth,
@@ -510,7 +527,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         idx = bb[keep.cpu().numpy()]
         y = torch.from_numpy(np.array(tr.rows("coeffs", idx)[:, :cfg.n_modes], np.float32)).to(device)
         rms = torch.from_numpy(np.array(tr.rows("rms_nm", idx), np.float32)).to(device)
-        base = table.apply(lin(adu)) if table is not None else None
+        base = table.apply(*lin.with_scale(adu)) if table is not None else None
         return inputs(adu), y, rms, base
 
     def snapshot():

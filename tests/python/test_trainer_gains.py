@@ -82,3 +82,55 @@ def test_scheduled_gains_on_sim_frames(calib, noisy_set):
     lin = gains.SlopesLinear(calib.path, c.shape[1])
     est = t5.apply(lin(torch.from_numpy(frames[test]))).numpy()
     assert np.abs(est - t5.apply(chat[test])).max() < 1e-3
+
+
+def test_flux_axis_shrinks_noisy_gains():
+    """Constructed: the same coefficients seen bright (little noise) and faint (much noise); the flux
+    axis fits a gain per flux bin, and the faint bin's least-squares gain is the Wiener shrinkage
+    var(c) / (var(c) + var(noise)), which one table for both cannot be. Edges are float32 quantiles
+    of the slopes scale, bin 0 the brightest (smallest scale)."""
+    rng = np.random.default_rng(1)
+    n = 8000
+    c = rng.normal(size=(n, 3)) * 10.0
+    faint = np.arange(n) >= n // 2
+    sigma = np.where(faint, 10.0, 1.0)[:, None]                    # noise RMS per mode, nm
+    chat = c + rng.normal(size=c.shape) * sigma
+    scale = np.where(faint, 4e-3, 1e-3).astype(np.float32) * rng.uniform(0.9, 1.1, n).astype(np.float32)
+    t = gains.fit_gains(chat, c, 1, scale, 2)
+    assert t.n_flux == 2 and t.flux_edges.dtype == np.float32 and 1e-3 * 1.1 < t.flux_edges[0] < 4e-3 * 0.9
+    assert t.gains.shape == (2, 1, 3) and t.edges.shape == (2, 0)
+    assert np.allclose(t.gains[0, 0], 100 / 101, atol=0.01) and np.allclose(t.gains[1, 0], 0.5, atol=0.03)
+    one = gains.fit_gains(chat, c, 1)
+    res = lambda est: np.sqrt(((est - c) ** 2).sum(1)).mean()  # noqa: E731
+    assert res(t.apply(chat, scale)) < 0.97 * res(one.apply(chat))
+    # Round trip, torch twin, and the scale it needs.
+    back = gains.GainTable.from_state(t.state_dict())
+    assert np.array_equal(back.apply(chat.astype(np.float32), scale), t.apply(chat.astype(np.float32), scale))
+    tt = t.apply(torch.from_numpy(chat.astype(np.float32)), torch.from_numpy(scale)).numpy()
+    assert np.allclose(tt, t.apply(chat.astype(np.float32), scale), rtol=1e-6)
+    with pytest.raises(ValueError, match="slopes scale"):
+        t.apply(chat)
+    with pytest.raises(ValueError, match="slopes scale"):
+        t.apply(chat, scale.astype(np.float64))
+    with pytest.raises(ValueError, match="flux bins"):
+        gains.fit_gains(chat, c, 1, np.full(n, 1e-3, np.float32), 2)
+
+
+def test_weighted_fit_follows_the_weights():
+    """Weights pick which frames the least squares serves: frames with weight 0 do not move the gain."""
+    rng = np.random.default_rng(2)
+    c = rng.normal(size=(4000, 2))
+    chat = np.concatenate([c[:2000] * 0.5, c[2000:] * 2.0])      # true gain 2 for the first half, 0.5 after
+    w = np.r_[np.ones(2000), np.zeros(2000)]
+    assert np.allclose(gains.fit_gains(chat, c, 1, weights=w).gains, 2.0, rtol=1e-6)
+    with pytest.raises(ValueError, match="weights"):
+        gains.fit_gains(chat, c, 1, weights=-w)
+
+
+def test_flux_scale_is_the_runtimes():
+    """s = RN32(RN32(n_valid) / RN32(valid-pixel sum)): float32 division, as the C slopes path."""
+    lin = gains.SlopesLinear.__new__(gains.SlopesLinear)
+    lin.n_valid = 2808
+    total = torch.tensor([1366004.0, 3.0, 16777217.0], dtype=torch.float64)
+    want = np.float32(2808) / total.numpy().astype(np.float32)
+    assert np.array_equal(lin.flux_scale(total).numpy(), want) and lin.flux_scale(total).dtype == torch.float32

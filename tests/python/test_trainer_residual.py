@@ -159,6 +159,12 @@ BAD = [
     (["--flux_input=true", "--fresh_noise=false", "--frames=noiseless"], "reads the flux of noisy frames"),
     (["--gain_fit_mag=40"], "--gain_fit_mag"),
     (["--flux_input=false"], "--flux_weight weighs by the flux plane"),
+    (["--gain_flux_bins=0"], "--gain_flux_bins (0)"),
+    (["--gain_fit_decay=0"], "--gain_fit_decay must be in (0, 1]"),
+    (["--gain_fit_decay=1.5"], "--gain_fit_decay must be in (0, 1]"),
+    (["--gain_flux_bins=4"], "--gain_flux_bins > 1 fits gains over a range of fluxes"),   # ship fits at m8
+    (["--gain_flux_bins=4", "--gain_fit_mag=0", "--mag_min=8", "--mag_max=8"],
+     "--gain_flux_bins > 1 fits gains over a range of fluxes"),
 ]
 
 
