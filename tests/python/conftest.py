@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +28,8 @@ import pytest
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 SIM = Path(os.environ.get("PWFS_SIM", ROOT / "build" / "bin" / "pwfs-sim"))
-sys.path.insert(0, str(HERE))
 
-import pwfs_numpy_optics as npo  # noqa: E402
+import pwfs_numpy_optics as npo
 
 # The reduced geometry (see pwfs_params_validate: even pupil_det_px and detector_px, the detector
 # spans detector_px * pupil_px / pupil_det_px = 120 <= fft_px simulation px, fft_px >= 2 pupil_px,

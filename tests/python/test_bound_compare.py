@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-from bound import compare  # noqa: E402
+from bound import compare
 
 # Per path, the error added to every mode of the truth (RSS over M modes = err * sqrt(M)).
 ERR = {"slopes": 4.0, "slopes_gc": 3.0, "hybrid": 2.0}

@@ -12,9 +12,8 @@ import torch
 
 from conftest import ROOT, make_dataset
 
-sys.path.insert(0, str(ROOT))
-from bound.estimate import DetectorModel, Estimator, prior_variances  # noqa: E402
-from bound.optics import params_of, read_metadata  # noqa: E402
+from bound.estimate import DetectorModel, Estimator, prior_variances
+from bound.optics import params_of, read_metadata
 
 N_FRAMES = 6
 

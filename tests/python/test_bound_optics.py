@@ -4,7 +4,6 @@ Frames: max |torch - C| / max(C) <= 1e-4 (float64) on random maps up to 200 nm R
 shared calibrations (reduced integer grid, non-integer grid without a field stop, the paper's grid);
 float32 within 1e-3. The interaction matrix of a few modes, by the simulator's push-pull, against
 interaction_frame.npy; the hand-written adjoint against autograd."""
-import sys
 
 import numpy as np
 import pytest
@@ -13,8 +12,7 @@ import torch
 import pwfs_numpy_optics as npo
 from conftest import ROOT
 
-sys.path.insert(0, str(ROOT))
-from bound.optics import PyramidOptics, photons, params_of, read_metadata  # noqa: E402
+from bound.optics import PyramidOptics, photons, params_of, read_metadata
 
 TOL64 = 1e-4
 TOL32 = 1e-3

@@ -175,3 +175,20 @@ def test_library_objects_never_allocate():
     assert "fmaf" in undefined            # sanity: the listing is real
     for sym in ("malloc", "calloc", "realloc", "free", "posix_memalign", "aligned_alloc", "memalign"):
         assert sym not in undefined, f"libpwfsrec.a references {sym}"
+
+
+def test_generator_runs_without_torch(small, tmp_path):
+    """The code generator and the golden model need numpy and jinja2 only (pyproject.toml's base
+    dependencies): with torch made unimportable they still write the same C and golden outputs."""
+    block = "import sys; sys.modules['torch'] = None; "
+    r = subprocess.run([sys.executable, "-c", block + "from codegen.__main__ import main; sys.exit(main(sys.argv[1:]))",
+                        "generate", "--model", str(small / "m"), "--calib", str(small / "cal"), "--out", str(tmp_path / "g")],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    ref = codegen("generate", "--model", small / "m", "--calib", small / "cal", "--out", tmp_path / "ref")
+    assert ref.returncode == 0, ref.stderr
+    for f in sorted(os.listdir(tmp_path / "ref")):
+        assert (tmp_path / "g" / f).read_bytes() == (tmp_path / "ref" / f).read_bytes(), f
+    r = subprocess.run([sys.executable, "-c", block + "import codegen.golden, codegen.golden_vectors, codegen.fingerprint"],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -5,7 +5,6 @@ ONNX graph of a flux model against the golden hybrid. Bit-exactness of the C run
 golden model is the golden sets' job (`quad` and `hyb` have a flux plane: runtime_c/runtime.mk)."""
 import json
 import math
-import sys
 
 import numpy as np
 import pytest
@@ -170,7 +169,6 @@ def test_bench_onnx_graph_has_the_flux_plane(flux, tmp_path):
     hybrid's modes to float32 rounding; without the plane it would not."""
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
-    sys.path.insert(0, ROOT)
     from bench.models import preprocess, shipped_onnx
 
     model, cal = str(flux["dir"] / "m"), str(flux["dir"] / "cal")

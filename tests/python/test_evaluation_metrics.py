@@ -1,12 +1,10 @@
 """evaluation/metrics.py: the paper's metrics on hand-made numbers."""
 import os
-import sys
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from evaluation import metrics  # noqa: E402
+from evaluation import metrics
 
 
 def test_rss_residual_uses_first_modes():

@@ -16,13 +16,12 @@ import pytest
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
-sys.path.insert(0, ROOT)
-from evaluation.__main__ import main as evaluate_main  # noqa: E402
-from evaluation.metrics import rss_residual, strehl_gain, window_stats  # noqa: E402
-from evaluation.models import frame_reconstructor_numpy  # noqa: E402
-from evaluation.records import TOLERANCE_NM  # noqa: E402
-from trainer import data, export, ridge, synth  # noqa: E402
-from trainer.train import TrainConfig, train  # noqa: E402
+from evaluation.__main__ import main as evaluate_main
+from evaluation.metrics import rss_residual, strehl_gain, window_stats
+from evaluation.models import frame_reconstructor_numpy
+from evaluation.records import TOLERANCE_NM
+from trainer import data, export, ridge, synth
+from trainer.train import TrainConfig, train
 
 torch.set_num_threads(2)
 N_MODES = 8                 # the models' modes; the synthetic calibration has 10

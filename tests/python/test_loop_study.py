@@ -14,9 +14,8 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PY = sys.executable
-sys.path.insert(0, ROOT)
 
-from loop.study import best_gain, compare  # noqa: E402
+from loop.study import best_gain, compare
 
 STUDY = [PY, "-m", "loop.study"]
 GRID = {"seeing_arcsec": [0.6, 1.0], "magnitudes": [8], "reconstructors": ["slopes", "hybrid"], "gains": [0.3, 0.6],

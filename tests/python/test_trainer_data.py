@@ -2,13 +2,11 @@
 import json
 import math
 import os
-import sys
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from trainer import data, synth  # noqa: E402
+from trainer import data, synth
 
 
 @pytest.fixture(scope="module")

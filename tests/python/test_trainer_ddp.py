@@ -9,9 +9,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-from trainer import synth  # noqa: E402
-from trainer.train import TrainConfig, train  # noqa: E402
+from trainer import synth
+from trainer.train import TrainConfig, train
 
 SMALL = dict(channels=4, depth=1, n_modes=8, batch_size=32, lr=1e-2, max_epochs=2, threads=1)
 

@@ -3,7 +3,6 @@ is sqrt(F / total) capped, the same in NumPy (evaluation, export) and torch (tra
 expected total of a flat frame at the reference magnitude, and a trained network's export carries
 the plane so that the NumPy forward of the manifest is the torch network."""
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +10,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-from trainer import data, export, noise, train as T  # noqa: E402
+from trainer import data, export, noise, train as T
 
 FLUX = {"reference_total_adu": 1.25e6, "max": 4.0}
 

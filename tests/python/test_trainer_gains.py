@@ -1,7 +1,6 @@
 """trainer/gains.py: the torch slopes reconstructor against pwfs-sim's linear_slopes.npy (float32
 rounding), the bin rule, the least-squares gains, and the optical-gain loss the scheduled table
 corrects on real frames (the conftest's reduced-grid calibration)."""
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -9,8 +8,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-from trainer import gains  # noqa: E402
+from trainer import gains
 
 
 @pytest.fixture(scope="module")

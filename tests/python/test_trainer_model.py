@@ -1,15 +1,13 @@
 """trainer/model.py: the paper CNN's shape and parameter count, the pupil-mask layer, BatchNorm folding."""
 import os
-import sys
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from trainer import data, synth  # noqa: E402
-from trainer.export import fold_batchnorm  # noqa: E402
-from trainer.model import (ModelConfig, PWFSNet, PupilMask, count_parameters,  # noqa: E402
+from trainer import data, synth
+from trainer.export import fold_batchnorm
+from trainer.model import (ModelConfig, PWFSNet, PupilMask, count_parameters,
                            parameter_formula)
 
 torch.set_num_threads(2)

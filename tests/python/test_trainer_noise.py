@@ -3,7 +3,6 @@ calibration): per-pixel means and variances over thousands of draws of one frame
 histograms of a bright and a dark pixel, agree within 1 %; the photon count per magnitude is the
 simulator's; the bright pixel follows the EMCCD's mean and excess-noise variance."""
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +10,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-from trainer import noise  # noqa: E402
+from trainer import noise
 
 N_REPEAT = 3000      # draws of one real frame (per-pixel moments)
 N_POOL = 4000        # frames of alternating bright / dark pixels (histograms: 3.2 M draws each)

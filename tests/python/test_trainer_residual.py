@@ -12,9 +12,8 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-from evaluation.__main__ import main as evaluate_main  # noqa: E402
-from trainer import data, export, gains, noise, train as T  # noqa: E402
+from evaluation.__main__ import main as evaluate_main
+from trainer import data, export, gains, noise, train as T
 
 N_MODES = 30
 

@@ -3,7 +3,6 @@ writes open, the calibration check uses its ids, the masks fit its valid pixels,
 run exports a model whose NumPy forward matches torch. Skipped when build/bin/pwfs-sim is not built."""
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,9 +10,8 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-from trainer import data, export  # noqa: E402
-from trainer.train import TrainConfig, train  # noqa: E402
+from trainer import data, export
+from trainer.train import TrainConfig, train
 
 SIM = Path(os.environ.get("PWFS_SIM", ROOT / "build" / "bin" / "pwfs-sim"))
 # 48 px pupil, 40 x 40 detector with 16 px pupil images, 100 KL modes: ~1 s to calibrate.

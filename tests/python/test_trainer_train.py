@@ -3,15 +3,13 @@ learning, resume after an interruption, export round trip (NumPy and ONNX), dete
 import filecmp
 import json
 import os
-import sys
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from trainer import data, export, synth  # noqa: E402
-from trainer.train import TrainConfig, load_config, main, train  # noqa: E402
+from trainer import data, export, synth
+from trainer.train import TrainConfig, load_config, main, train
 
 torch.set_num_threads(2)
 # Small enough for ~1 s per epoch on 2 shared cores; lr raised so a few epochs learn something.
