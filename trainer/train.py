@@ -425,6 +425,15 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         old = {k: v for k, v in saved.items() if k not in RUN_CONTROL}
         new = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_CONTROL}
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        # A larger epoch bound extends a run (the plateau schedule does not depend on it); the
+        # checkpoint then records the new bound and "extended_from_max_epochs" the first one.
+        if diff == ["max_epochs"] and new["max_epochs"] > old["max_epochs"]:
+            if main:
+                print(f"train: extending {ckpt_path} from {old['max_epochs']} to {new['max_epochs']} epochs",
+                      file=sys.stderr)
+            provenance["extended_from_max_epochs"] = ck["provenance"].get("extended_from_max_epochs",
+                                                                          old["max_epochs"])
+            diff = []
         if diff:
             raise SystemExit(f"train: {ckpt_path} is a run with other settings ({', '.join(diff)}); "
                              f"use another --out")
@@ -473,6 +482,8 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
               file=sys.stderr)
     log = {"config": dataclasses.asdict(cfg), "model_args": dataclasses.asdict(mcfg),
            "n_parameters": count_parameters(model), "provenance": provenance, "state": st}
+    if st["status"] == "done" and st["epoch"] < cfg.max_epochs and st["bad_epochs"] < cfg.patience:
+        st["status"] = "running"                 # a finished run whose epoch bound was raised
     if st["status"] == "done":
         if main:
             print(f"train: {out_dir} is already done (best epoch {st['best_epoch']})", file=sys.stderr)

@@ -81,9 +81,28 @@ def test_resume_gives_identical_weights(dirs, tmp_path):
     export.export_model(str(tmp_path / "a" / "best.pt"), str(tmp_path / "ma"), onnx=False)
     export.export_model(str(tmp_path / "b" / "best.pt"), str(tmp_path / "mb"), onnx=False)
     assert export.model_hash(tmp_path / "ma") == export.model_hash(tmp_path / "mb")
-    # A different config in the same out dir is refused.
+    # A different config in the same out dir is refused (a smaller epoch bound too).
     with pytest.raises(SystemExit, match="other settings"):
-        run(dirs, tmp_path / "b", max_epochs=3, batchnorm=True)
+        run(dirs, tmp_path / "b", max_epochs=2, batchnorm=True, lr=2e-2)
+    with pytest.raises(SystemExit, match="other settings"):
+        run(dirs, tmp_path / "b", max_epochs=1, batchnorm=True)
+
+
+def test_raising_the_epoch_bound_extends_a_run(dirs, tmp_path):
+    """A finished run given a larger max_epochs continues, and ends where a run with that bound from
+    the start ends (the schedule does not depend on the bound); the log records the first bound."""
+    kw = dict(lr_decay=0.5, lr_patience=1)
+    a = run(dirs, tmp_path / "a", max_epochs=3, **kw)
+    b = run(dirs, tmp_path / "b", max_epochs=2, **kw)
+    assert b["status"] == "done" and len(b["curves"]) == 2
+    b = run(dirs, tmp_path / "b", max_epochs=3, **kw)
+    assert b["status"] == "done" and len(b["curves"]) == 3
+    strip = lambda c: [{k: v for k, v in r.items() if k != "seconds"} for r in c]  # noqa: E731
+    assert strip(a["curves"]) == strip(b["curves"])
+    ca = torch.load(tmp_path / "a" / "ckpt.pt", weights_only=False)
+    cb = torch.load(tmp_path / "b" / "ckpt.pt", weights_only=False)
+    assert all(torch.equal(v, cb["model"][k]) for k, v in ca["model"].items())
+    assert cb["config"]["max_epochs"] == 3 and cb["provenance"]["extended_from_max_epochs"] == 2
 
 
 @pytest.mark.parametrize("layout,bn,fast", [("full", False, False), ("quadrants", True, True)])
