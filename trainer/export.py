@@ -354,3 +354,41 @@ def main(argv=None):
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def init_from_exported(model, model_dir):
+    """Load an exported model's weights into a fresh PWFSNet of the same architecture (a warm start):
+    conv{i} -> blocks[i-1].conv (the last conv -> proj), fc -> fc. The network's first conv may see
+    more input channels than the exported one (a flux plane added): the extra channels' taps start at
+    zero, so the warm-started network computes the exported one's function. Returns the model hash.
+    ValueError (one line) when the architectures or pupil masks differ."""
+    manifest, arrays = load_exported(model_dir)
+    convs = [layer for layer in manifest["layers"] if layer["type"] == "conv2d"]
+    fcs = [layer for layer in manifest["layers"] if layer["type"] == "linear"]
+    gathers = [layer for layer in manifest["layers"] if layer["type"] == "pupil_gather"]
+    targets = [blk.conv for blk in model.blocks] + [model.proj]
+    if any(blk.bn is not None for blk in model.blocks):
+        raise ValueError(f"--init_from {model_dir}: a warm start needs batchnorm off (the export folded it)")
+    if len(convs) != len(targets) or len(fcs) != 1 or len(gathers) != 1:
+        raise ValueError(f"--init_from {model_dir}: {len(convs)} convs and {len(fcs)} linear layers, "
+                         f"this network has {len(targets)} convs and 1")
+    idx = np.asarray(arrays[gathers[0]["indices"]]).ravel()
+    if not np.array_equal(idx, model.mask.indices.cpu().numpy()):
+        raise ValueError(f"--init_from {model_dir}: its pupil mask differs from this calibration's")
+    with torch.no_grad():
+        for i, (layer, conv) in enumerate(zip(convs, targets)):
+            w, b = arrays[layer["weight"]], arrays[layer["bias"]]
+            o, cin, kh, kw = conv.weight.shape
+            if (w.shape[0], w.shape[2], w.shape[3]) != (o, kh, kw) or w.shape[1] > cin or \
+                    (i > 0 and w.shape[1] != cin) or b.shape != (o,):
+                raise ValueError(f"--init_from {model_dir}: {layer['name']} is {tuple(w.shape)}, this "
+                                 f"network's is {tuple(conv.weight.shape)}")
+            conv.weight.zero_()
+            conv.weight[:, :w.shape[1]] = torch.from_numpy(np.asarray(w, np.float32))
+            conv.bias.copy_(torch.from_numpy(np.asarray(b, np.float32)))
+        w = arrays[fcs[0]["weight"]]
+        if w.shape != tuple(model.fc.weight.shape):
+            raise ValueError(f"--init_from {model_dir}: fc is {tuple(w.shape)}, this network's is "
+                             f"{tuple(model.fc.weight.shape)}")
+        model.fc.weight.copy_(torch.from_numpy(np.asarray(w, np.float32)))
+    return model_hash(model_dir)

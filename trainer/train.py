@@ -81,6 +81,9 @@ class TrainConfig:
     gain_fit_mag: float = 0.0     # > 0: fit the gains at this magnitude alone (0: the training range)
     gain_flux_bins: int = 1       # > 1: that many bins of the frame's flux, each with its own RSS bins
     gain_fit_decay: float = 1.0   # weight b^rms per frame in the gain fit (1: unweighted; gains.py)
+    # Warm start: an exported model directory whose weights initialise the network (same
+    # architecture; a flux plane the exported model lacks starts with zero taps). "": seeded init.
+    init_from: str = ""
     # Optimisation (paper: AdamW, lr 8e-5, weight decay 1e-5, batch 256, MSE, early stopping).
     lr: float = 8e-5
     weight_decay: float = 1e-5    # decoupled, as AdamW in Keras and PyTorch: p -= lr * wd * p
@@ -162,6 +165,8 @@ def check_config(cfg):
         raise ValueError("--flux_input reads the flux of noisy frames: not with noiseless frames and no fresh noise")
     if not (cfg.gain_fit_mag == 0 or -5 <= cfg.gain_fit_mag <= 30):
         raise ValueError(f"--gain_fit_mag must be 0 (the training range) or within [-5, 30], not {cfg.gain_fit_mag}")
+    if cfg.init_from and not os.path.isfile(os.path.join(cfg.init_from, "manifest.json")):
+        raise ValueError(f"--init_from {cfg.init_from}: not an exported model directory (no manifest.json)")
     if cfg.frames not in ("auto", "noisy", "noiseless"):
         raise ValueError(f"--frames must be auto, noisy or noiseless, not {cfg.frames!r}")
     if cfg.gain_flux_bins > 1 and (cfg.gain_fit_mag > 0 or cfg.mag_min == cfg.mag_max or not cfg.fresh_noise):
@@ -468,6 +473,13 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
                            kernel=cfg.kernel, batchnorm=cfg.batchnorm, n_mask=len(mask),
                            n_modes=cfg.n_modes, layout=cfg.layout)
         model = init_seeded(mcfg, mask, cfg.seed)
+        if cfg.init_from:
+            from . import export
+            try:
+                h = export.init_from_exported(model, cfg.init_from)
+            except ValueError as e:
+                raise SystemExit(f"train: {e}") from None
+            provenance["init_from"] = {"dir": os.path.abspath(cfg.init_from), "model_sha256": h}
         st = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val_mse": float("inf"),
               "best_val_rss_nm": float("inf"), "best_epoch": -1, "bad_epochs": 0, "curves": [],
               "epoch_loss_sum": 0.0, "status": "running"}

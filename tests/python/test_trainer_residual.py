@@ -158,6 +158,7 @@ BAD = [
     (["--flux_input=true", "--fresh_noise=false", "--frames=noiseless"], "reads the flux of noisy frames"),
     (["--gain_fit_mag=40"], "--gain_fit_mag"),
     (["--flux_input=false"], "--flux_weight weighs by the flux plane"),
+    (["--init_from=/nonexistent"], "not an exported model directory"),
     (["--gain_flux_bins=0"], "--gain_flux_bins (0)"),
     (["--gain_fit_decay=0"], "--gain_fit_decay must be in (0, 1]"),
     (["--gain_fit_decay=1.5"], "--gain_fit_decay must be in (0, 1]"),

@@ -166,3 +166,29 @@ def test_config_presets_and_overrides():
     assert d.layout == "quadrants" and d.lr == 2e-3 and d.bf16 is False and d.max_epochs == 3
     with pytest.raises(SystemExit):
         load_config("paper", ["--no_such=1"])
+
+
+def test_warm_start_from_an_exported_model(dirs, tmp_path):
+    """--init_from: the warm-started network computes the exported model's function (float32 against
+    the float64 NumPy forward), a network with one more input plane too (its taps start at zero), and
+    another architecture is refused in one line."""
+    from trainer.model import ModelConfig, PWFSNet
+    run(dirs, tmp_path / "run", max_epochs=1)
+    export.export_model(str(tmp_path / "run" / "best.pt"), str(tmp_path / "m"), onnx=False)
+    ck = torch.load(tmp_path / "run" / "best.pt", weights_only=False)
+    mcfg = ModelConfig(**ck["model_args"])
+    mask = ck["model"]["mask.indices"].numpy()
+    va = data.open_dataset(dirs[2], data.open_calibration(dirs[0]))
+    frames = np.asarray(va.frames[:8])
+    want = export.numpy_forward(str(tmp_path / "m"), frames)
+    x = torch.from_numpy(data.Preprocess.from_state(ck["preprocess"])(frames))
+    for extra in (0, 1):
+        net = PWFSNet(ModelConfig(**{**vars(mcfg), "in_channels": mcfg.in_channels + extra}), mask)
+        h = export.init_from_exported(net, str(tmp_path / "m"))
+        assert h == export.model_hash(tmp_path / "m")
+        xin = torch.cat([x, torch.full_like(x[:, :1], 3.0)], 1) if extra else x
+        got = net(xin).detach().double().numpy()
+        assert np.abs(got - want).max() <= 1e-5 * max(1.0, np.abs(want).max())
+    other = PWFSNet(ModelConfig(**{**vars(mcfg), "channels": mcfg.channels + 1}), mask)
+    with pytest.raises(ValueError, match="init_from"):
+        export.init_from_exported(other, str(tmp_path / "m"))
