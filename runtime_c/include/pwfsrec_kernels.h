@@ -80,12 +80,15 @@ pwfsrec_status pwfsrec_mvm_f32_avx2(const pwfsrec_op *op, const float *x, float 
 pwfsrec_status pwfsrec_mvm_f16_avx2(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
 pwfsrec_status pwfsrec_mvm_bf16_avx2(const pwfsrec_op *op, const float *x, float *y, int part, int n_parts);
 
-/* GAIN (gain-scheduled modal gains, pwfsrec_model.h): every part computes rss2 over all
- * op->u.gain.n_values inputs and the bin, then writes its share of out = gains[bin] * in (unit = values).
- * `bin_out` (may be NULL) receives the bin, 0 .. n_bins-1. Portable C99 only: one 400-step chain
- * and 400 multiplies, nothing to vectorise differently. out must not overlap in. */
-pwfsrec_status pwfsrec_gain_f32(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts,
-                                int32_t *bin_out);
+/* GAIN (gain-scheduled modal gains, pwfsrec_model.h): every part picks the flux bin fb from
+ * `flux_scale` (the program's PRE_SLOPES scale of this frame, n_valid / valid pixels' sum, 1/ADU;
+ * ignored when the op has one flux bin), computes rss2 over all op->u.gain.n_values inputs and the
+ * RSS bin, then writes its share of out = gains[fb][bin] * in (unit = values). `bin_out` (may be
+ * NULL) receives the gain table used, fb * n_bins + bin (0 .. nf * n_bins - 1; with one flux bin
+ * the RSS bin). Portable C99 only: one 400-step chain and 400 multiplies, nothing to vectorise
+ * differently. out must not overlap in. */
+pwfsrec_status pwfsrec_gain_f32(const pwfsrec_op *op, const float *in, float *out, float flux_scale, int part,
+                                int n_parts, int32_t *bin_out);
 /* ADD: out[i] = a[i] + b[i] for this part's share of op->u.add.n_values (unit = values). */
 pwfsrec_status pwfsrec_add_f32(const pwfsrec_op *op, const float *a, const float *b, float *out, int part,
                                int n_parts);

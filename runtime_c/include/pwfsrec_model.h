@@ -17,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 6u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 7u      /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
 #define PWFSREC_MAX_PRE_OPS 2     /* preprocessing ops per program: the hybrid has PRE_SLOPES and PRE_CNN */
@@ -130,20 +130,31 @@ typedef struct {
 } pwfsrec_linear_args;
 
 /* GAIN (u.gain; docs/arithmetic.md section 6): the modal optical-gain compensation of a linear
- * estimate, scheduled on its size. Why: a PWFS's optical gain falls as the wavefront grows, so a
- * linear reconstructor under-estimates large aberrations by a mode-dependent factor; one gain table
- * per band of the estimate's RSS undoes most of it. v = in[0 .. n_values-1], modes in nm.
+ * estimate, scheduled on its size and on the star's flux. Why: a PWFS's optical gain falls as the
+ * wavefront grows, so a linear reconstructor under-estimates large aberrations by a mode-dependent
+ * factor; one gain table per band of the estimate's RSS undoes most of it. At faint stars the best
+ * modal gains are smaller (the noise in the estimate is shrunk away), so the tables can also be
+ * chosen by the frame's flux. v = in[0 .. n_values-1], modes in nm; s = the flux scale of the
+ * program's PRE_SLOPES op for this frame, n_valid / (valid pixels' sum) = 1 / (mean valid-pixel
+ * flux, ADU), so faint frames have a large s.
+ *   fb   = number of k in 0 .. nf-2 with s >= flux_edges[k]               (0 .. nf-1, 0 = brightest)
  *   rss2 = fma chain from +0 over i = 0 .. n_values-1 of v[i] * v[i]    (nm^2; one chain, never
  *          split: with two parts each computes the whole chain, same bits)
- *   bin  = number of k in 0 .. n_bins-2 with rss2 >= edge2[k]           (0 .. n_bins-1)
- *   out[i] = gains[bin * n_values + i] * v[i]                           (one f32 multiply)
+ *   bin  = number of k in 0 .. n_bins-2 with rss2 >= edge2[fb * (n_bins-1) + k]   (0 .. n_bins-1)
+ *   out[i] = gains[(fb * n_bins + bin) * n_values + i] * v[i]          (one f32 multiply)
+ * with nf = n_flux_bins (0 counts as 1: a zero-initialised descriptor, or one generated for a
+ * model without flux bins, which leaves the two flux fields out, schedules on the RSS alone).
+ * A GAIN op with nf > 1 must follow a PRE_SLOPES op in its program (pwfsrec_init checks it).
  * `out` must not overlap `in` (the other part still reads all of `in` for rss2). Unit = values. */
 typedef struct {
     int32_t n_values;         /* values in and out, >= 1 */
-    int32_t n_bins;           /* gain tables, >= 1 */
-    const float *edge2;       /* [n_bins - 1] RN32(rss_edges_nm[k]^2), nm^2, strictly ascending,
-                               * finite, > 0; NULL when n_bins == 1 (a plain per-mode gain) */
-    const float *gains;       /* [n_bins][n_values], finite, dimensionless */
+    int32_t n_bins;           /* RSS bins (gain tables per flux bin), >= 1 */
+    const float *edge2;       /* [nf][n_bins - 1] RN32(rss_edges_nm[fb][k]^2), nm^2, each row strictly
+                               * ascending, finite, > 0; NULL when n_bins == 1 */
+    const float *gains;       /* [nf][n_bins][n_values], finite, dimensionless */
+    int32_t n_flux_bins;      /* nf, flux bins, >= 0 (0 and 1: one flux bin) */
+    const float *flux_edges;  /* [nf - 1] RN32(flux_scale_edges[k]), 1/ADU, strictly ascending,
+                               * finite, > 0; NULL when nf <= 1 */
 } pwfsrec_gain_args;
 
 /* ADD (u.add): out[i] = in[i] + in2[i] (one f32 add), i < n_values; the hybrid's linear estimate

@@ -47,6 +47,22 @@ static int tiles_ok(const pwfsrec_conv_args *a)
     return 1;
 }
 
+/* A GAIN op's flux bins: 0 counts as 1, so a descriptor that leaves the field zero (one generated
+ * for a model without flux bins) schedules on the RSS alone. */
+static int32_t gain_flux_bins(const pwfsrec_gain_args *a)
+{
+    return a->n_flux_bins > 1 ? a->n_flux_bins : 1;
+}
+
+/* e[0 .. n-1] finite, > 0 and strictly ascending (the kernels count edges below a value, which is
+ * a bin index only for ascending edges); n <= 0 needs nothing. */
+static int ascending_positive(const float *e, int32_t n)
+{
+    for (int32_t k = 0; k < n; k++)
+        if (!(e[k] > 0.0f) || !isfinite(e[k]) || (k > 0 && !(e[k] > e[k - 1]))) return 0;
+    return 1;
+}
+
 /* The last float an op touches, to check the generator's plan against workspace_bytes; and every
  * range its argument struct documents (pwfsrec_model.h), so the kernels need no checks. */
 static int op_fits(const pwfsrec_op *op, size_t ws_floats)
@@ -111,11 +127,15 @@ static int op_fits(const pwfsrec_op *op, size_t ws_floats)
     }
     case PWFSREC_OP_GAIN: {
         const pwfsrec_gain_args *a = &op->u.gain;
-        if (a->gains == NULL || a->n_values <= 0 || a->n_bins < 1 || (a->n_bins > 1 && a->edge2 == NULL))
+        const int32_t nf = gain_flux_bins(a);
+        if (a->gains == NULL || a->n_values <= 0 || a->n_bins < 1 || a->n_flux_bins < 0 ||
+            (a->n_bins > 1 && a->edge2 == NULL) || (nf > 1 && a->flux_edges == NULL))
             return 0;
-        for (int32_t k = 0; k + 1 < a->n_bins; k++)     /* finite, > 0, strictly ascending */
-            if (!(a->edge2[k] > 0.0f) || !isfinite(a->edge2[k]) || (k > 0 && !(a->edge2[k] > a->edge2[k - 1])))
+        /* each flux bin's RSS edges and the flux edges: finite, > 0, strictly ascending */
+        for (int32_t f = 0; f < nf; f++)
+            if (!ascending_positive(a->edge2 ? a->edge2 + (size_t)f * (size_t)(a->n_bins - 1) : NULL, a->n_bins - 1))
                 return 0;
+        if (!ascending_positive(a->flux_edges, nf - 1)) return 0;
         in_end = op->in + (int64_t)a->n_values;
         out_end = op->out + (int64_t)a->n_values;
         /* out must not overlap in: the other part reads all of in for rss2 while this one writes */
@@ -146,9 +166,14 @@ static int model_ok(const pwfsrec_model *m)
         const int32_t t0 = g->ops[0].type;
         if (t0 != PWFSREC_OP_PRE_CNN && t0 != PWFSREC_OP_PRE_FRAME && t0 != PWFSREC_OP_PRE_SLOPES) return 0;
         int n_pre = 0;      /* the first op preprocesses; the hybrid has a second one (its CNN's) */
+        int have_slopes = 0;
         for (int32_t k = 0; k < g->n_ops; k++) {
-            if (!op_fits(&g->ops[k], ws_floats)) return 0;
-            if (g->ops[k].type <= PWFSREC_OP_PRE_SLOPES && ++n_pre > PWFSREC_MAX_PRE_OPS) return 0;
+            const pwfsrec_op *op = &g->ops[k];
+            if (!op_fits(op, ws_floats)) return 0;
+            if (op->type <= PWFSREC_OP_PRE_SLOPES && ++n_pre > PWFSREC_MAX_PRE_OPS) return 0;
+            have_slopes |= op->type == PWFSREC_OP_PRE_SLOPES;
+            /* flux bins are chosen by a PRE_SLOPES op's scale: without one there is none to use */
+            if (op->type == PWFSREC_OP_GAIN && gain_flux_bins(&op->u.gain) > 1 && !have_slopes) return 0;
         }
     }
     return 1;
@@ -183,7 +208,8 @@ static void prefault_model(const pwfsrec_model *m)
                 prefault(a->w_oihw, nw);
                 prefault(a->w_blocked, nw);
             } else if (op->type == PWFSREC_OP_GAIN) {
-                prefault(op->u.gain.gains, (size_t)op->u.gain.n_bins * (size_t)op->u.gain.n_values * sizeof(float));
+                prefault(op->u.gain.gains, (size_t)gain_flux_bins(&op->u.gain) * (size_t)op->u.gain.n_bins *
+                                           (size_t)op->u.gain.n_values * sizeof(float));
             }
         }
     }

@@ -115,6 +115,20 @@ static pwfsrec_status frame_scales(const pwfsrec_ctx *ctx, const pwfsrec_program
     return st;
 }
 
+/* The scale op k of a program runs with: a preprocessing op's own (scales[*j], the j-th
+ * preprocessing op's, then j moves on), and for the ops after a PRE_SLOPES op that op's (the GAIN
+ * op's flux bin is chosen by it: the frame's 1 / mean valid-pixel flux, as the slopes are scaled),
+ * kept in *slopes_scale. Every part computes the same, so no communication. */
+static float op_scale(const pwfsrec_op *op, const float scales[PWFSREC_MAX_PRE_OPS], int *j, float *slopes_scale)
+{
+    if (op->type <= PWFSREC_OP_PRE_SLOPES && *j < PWFSREC_MAX_PRE_OPS) {
+        const float sc = scales[(*j)++];
+        if (op->type == PWFSREC_OP_PRE_SLOPES) *slopes_scale = sc;
+        return sc;
+    }
+    return *slopes_scale;
+}
+
 /* The dispatcher: ctx->kernels (fixed at init) picks the variant of each vectorised kernel. */
 #define PICK(k, name, ...)                                                                          \
     ((k) == PWFSREC_KERNELS_AVX512 ? name##_avx512(__VA_ARGS__)                                     \
@@ -144,8 +158,8 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
         return pwfsrec_relu_f32(op, ws + op->in, part, n_parts);
     case PWFSREC_OP_GATHER:
         return pwfsrec_gather_f32(op, ws + op->in, ws + op->out, part, n_parts);
-    case PWFSREC_OP_GAIN:
-        return pwfsrec_gain_f32(op, ws + op->in, ws + op->out, part, n_parts, NULL);
+    case PWFSREC_OP_GAIN:   /* scale: the PRE_SLOPES op's, the frame's 1 / mean valid-pixel ADU */
+        return pwfsrec_gain_f32(op, ws + op->in, ws + op->out, scale, part, n_parts, NULL);
     case PWFSREC_OP_ADD:
         return pwfsrec_add_f32(op, ws + op->in, ws + op->u.add.in2, ws + op->out, part, n_parts);
     case PWFSREC_OP_LINEAR:
@@ -173,9 +187,10 @@ pwfsrec_status pwfsrec_run_program(pwfsrec_ctx *ctx, pwfsrec_path path, const vo
     const int32_t n_ops = (n_ops_limit > 0 && n_ops_limit < prog->n_ops) ? n_ops_limit : prog->n_ops;
     pwfsrec_status op_st = PWFSREC_OK;
     int j = 0;
+    float slopes_scale = 0.0f;
     for (int32_t k = 0; k < n_ops; k++) {
         const pwfsrec_op *op = &prog->ops[k];
-        const float scale = (op->type <= PWFSREC_OP_PRE_SLOPES && j < PWFSREC_MAX_PRE_OPS) ? scales[j++] : 0.0f;
+        const float scale = op_scale(op, scales, &j, &slopes_scale);
         const pwfsrec_status s = run_op(ctx, op, frame, is_f32, scale, part, n_parts);
         if (s != PWFSREC_OK && op_st == PWFSREC_OK) op_st = s;   /* keep the barrier count equal */
         pwfsrec_barrier(ctx, part, n_parts);
@@ -274,16 +289,23 @@ const float *pwfsrec_debug_run_ops(pwfsrec_ctx *ctx, const pwfsrec_model *model,
     const pwfsrec_program *prog = (s == PWFSREC_OK) ? pwfsrec_program_of(model, path) : NULL;
     if (s == PWFSREC_OK && (op_begin < 0 || op_end <= op_begin || op_end > prog->n_ops || ctx->have_worker))
         s = PWFSREC_E_ARG;
-    /* only preprocessing ops read the frame and a scale: a range holding one (the hybrid's
-     * PRE_CNN) validates the frame for it first, as a call does */
+    /* only preprocessing ops and a flux-binned GAIN read the frame's scales: a range holding a
+     * preprocessing op (the hybrid's PRE_CNN) validates the frame for it first, as a call does; one
+     * holding a flux-binned GAIN takes the scales from the program's first op on (its PRE_SLOPES
+     * comes before it), computed, not run */
     float scales[PWFSREC_MAX_PRE_OPS] = {0.0f, 0.0f};
-    int n_pre = 0;
-    for (int k = op_begin; s == PWFSREC_OK && k < op_end; k++) n_pre += prog->ops[k].type <= PWFSREC_OP_PRE_SLOPES;
-    if (s == PWFSREC_OK && n_pre) s = frame_scales(ctx, prog, op_begin, op_end, frame, 0, scales);
-    for (int k = op_begin, j = 0; s == PWFSREC_OK && k < op_end; k++) {
+    int n_pre = 0, k_first = op_begin;
+    for (int k = op_begin; s == PWFSREC_OK && k < op_end; k++) {
         const pwfsrec_op *op = &prog->ops[k];
-        const float scale = (op->type <= PWFSREC_OP_PRE_SLOPES && j < PWFSREC_MAX_PRE_OPS) ? scales[j++] : 0.0f;
-        s = run_op(ctx, op, frame, 0, scale, 0, 1);
+        n_pre += op->type <= PWFSREC_OP_PRE_SLOPES;
+        if (op->type == PWFSREC_OP_GAIN && op->u.gain.n_flux_bins > 1) k_first = 0;
+    }
+    if (s == PWFSREC_OK && (n_pre || k_first < op_begin)) s = frame_scales(ctx, prog, k_first, op_end, frame, 0, scales);
+    float slopes_scale = 0.0f;
+    for (int k = k_first, j = 0; s == PWFSREC_OK && k < op_end; k++) {
+        const pwfsrec_op *op = &prog->ops[k];
+        const float scale = op_scale(op, scales, &j, &slopes_scale);
+        if (k >= op_begin) s = run_op(ctx, op, frame, 0, scale, 0, 1);
     }
     if (st) *st = s;
     return (s == PWFSREC_OK) ? ctx->ws + prog->ops[op_end - 1].out : NULL;
