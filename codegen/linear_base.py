@@ -39,11 +39,56 @@ def edge2_f32(edges_nm):
     return np.array(out, np.float32)
 
 
+def _check_edges(edges, where):
+    """One list of RSS edges (nm, doubles) -> its edge2 (float32 [B-1]): finite, > 0, strictly
+    ascending, also once squared in float32. `where` names the list in the messages."""
+    if not isinstance(edges, list) or any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in edges):
+        raise InputError(f"{where} must be a list of numbers ([] for one gain table), not {edges!r}")
+    for k, e in enumerate(edges):
+        if not math.isfinite(e) or e <= 0:
+            raise InputError(f"{where}[{k}] is {e!r}: edges must be finite and > 0 nm")
+        if k and not e > edges[k - 1]:
+            raise InputError(f"{where} must be strictly ascending: [{k - 1}] = {edges[k - 1]!r}, [{k}] = {e!r}")
+    edge2 = edge2_f32(edges)
+    for k, e2 in enumerate(edge2):
+        if not np.isfinite(e2) or not e2 > 0 or (k and not e2 > edge2[k - 1]):
+            raise InputError(f"{where}[{k}] = {edges[k]!r}: its square in float32 ({float(e2)!r}) is "
+                             f"not finite, > 0 and above the previous edge's")
+    return edge2
+
+
+def flux_edges_f32(edges):
+    """[RN32(f)] for the double values f: each rounded once to float32 (NumPy's conversion rounds
+    to nearest, ties to even)."""
+    with np.errstate(over="ignore"):
+        return np.array([float(f) for f in edges], np.float64).astype(np.float32)
+
+
+def _check_flux_edges(fe, where):
+    """flux_scale_edges (1/ADU, doubles) -> float32 [F-1]: at least one, each finite and > 0, and
+    their float32 values finite, > 0 and strictly ascending (the runtime compares in float32)."""
+    if (not isinstance(fe, list) or not fe
+            or any(isinstance(f, bool) or not isinstance(f, (int, float)) for f in fe)):
+        raise InputError(f"{where} must be a non-empty list of numbers (F - 1 edges for F >= 2 flux bins), "
+                         f"not {fe!r}")
+    f32 = flux_edges_f32(fe)
+    for k, f in enumerate(fe):
+        if not math.isfinite(f) or f <= 0:
+            raise InputError(f"{where}[{k}] is {f!r}: flux edges must be finite and > 0 (1/ADU)")
+        if not np.isfinite(f32[k]) or not f32[k] > 0 or (k and not f32[k] > f32[k - 1]):
+            raise InputError(f"{where}[{k}] = {f!r}: its float32 value ({float(f32[k])!r}) is not finite, > 0 "
+                             f"and above the previous edge's")
+    return f32
+
+
 def load_linear_base(d, n_modes):
     """-> None when the manifest has no linear_base (and cnn_output is "modes" or absent), else a dict
-    with n_modes, rss_edges_nm (list), edge2 (float32 [B-1]), gains (float32 [B, n]), n_bins,
-    cnn_output. Checks the keys, the edges (finite, > 0, strictly ascending, also once squared in
-    float32), the gains (float32 [B, n], finite) and, for a residual network, n == n_modes."""
+    with n_modes, rss_edges_nm, edge2, gains, n_bins, n_flux_bins, flux_scale_edges, flux_edges,
+    cnn_output. Without flux_scale_edges (n_flux_bins 1): rss_edges_nm a list, edge2 float32 [B-1],
+    gains float32 [B, n], flux_edges None. With it (F >= 2 flux bins): rss_edges_nm F lists,
+    edge2 float32 [F, B-1], gains float32 [F, B, n], flux_edges float32 [F-1] (RN32 of the edges).
+    Checks the keys, the edges (finite, > 0, strictly ascending, also once squared or rounded in
+    float32), the gains (shape, finite) and, for a residual network, n == n_modes."""
     mpath = os.path.join(d, "manifest.json")
     with open(mpath) as f:
         m = json.load(f)
@@ -60,33 +105,45 @@ def load_linear_base(d, n_modes):
     lw = f"{w}: linear_base"
     if not isinstance(lb, dict):
         raise InputError(f"{lw} must be an object")
-    unknown = sorted(set(lb) - {"reconstructor", "n_modes", "rss_edges_nm", "gains"})
+    keys = ("reconstructor", "n_modes", "rss_edges_nm", "flux_scale_edges", "gains")
+    unknown = sorted(set(lb) - set(keys))
     if unknown:
-        raise InputError(f"{lw}: unknown key {unknown[0]!r} (keys: reconstructor, n_modes, rss_edges_nm, gains)")
+        raise InputError(f"{lw}: unknown key {unknown[0]!r} (keys: {', '.join(keys)})")
     if lb.get("reconstructor") != "slopes":
         raise InputError(f"{lw}.reconstructor must be \"slopes\", not {lb.get('reconstructor')!r}")
     n = _int(lb.get("n_modes"), f"{lw}.n_modes")
     edges = lb.get("rss_edges_nm")
-    if not isinstance(edges, list) or any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in edges):
-        raise InputError(f"{lw}.rss_edges_nm must be a list of numbers ([] for one gain table), not {edges!r}")
-    for k, e in enumerate(edges):
-        if not math.isfinite(e) or e <= 0:
-            raise InputError(f"{lw}.rss_edges_nm[{k}] is {e!r}: edges must be finite and > 0 nm")
-        if k and not e > edges[k - 1]:
-            raise InputError(f"{lw}.rss_edges_nm must be strictly ascending: [{k - 1}] = {edges[k - 1]!r}, "
-                             f"[{k}] = {e!r}")
-    edge2 = edge2_f32(edges)
-    for k, e2 in enumerate(edge2):
-        if not np.isfinite(e2) or not e2 > 0 or (k and not e2 > edge2[k - 1]):
-            raise InputError(f"{lw}.rss_edges_nm[{k}] = {edges[k]!r}: its square in float32 ({float(e2)!r}) is "
-                             f"not finite, > 0 and above the previous edge's")
-    n_bins = len(edges) + 1
-    gains = _load(_npy_name(d, lb.get("gains"), f"{lw}.gains"), f"{lw}.gains", np.float32, shape=(n_bins, n))
+    nested = isinstance(edges, list) and any(isinstance(e, list) for e in edges)
+    if "flux_scale_edges" not in lb:
+        if nested:
+            raise InputError(f"{lw}.rss_edges_nm is a list of lists (one per flux bin) but there is no "
+                             f"linear_base.flux_scale_edges: give the flux edges, or one flat list of RSS edges")
+        edge2 = _check_edges(edges, f"{lw}.rss_edges_nm")
+        n_flux, flux_scale_edges, flux_edges = 1, [], None
+        n_bins = len(edges) + 1
+        shape = (n_bins, n)
+        rss_edges = [float(e) for e in edges]
+    else:
+        flux_edges = _check_flux_edges(lb["flux_scale_edges"], f"{lw}.flux_scale_edges")
+        flux_scale_edges = [float(f) for f in lb["flux_scale_edges"]]
+        n_flux = len(flux_scale_edges) + 1
+        if not isinstance(edges, list) or not all(isinstance(e, list) for e in edges) or len(edges) != n_flux:
+            raise InputError(f"{lw}.rss_edges_nm must be a list of {n_flux} lists of RSS edges (one per flux bin: "
+                             f"linear_base.flux_scale_edges has {n_flux - 1} edges), not {edges!r}"[:400])
+        if len({len(e) for e in edges}) != 1:
+            raise InputError(f"{lw}.rss_edges_nm: every flux bin needs the same number of RSS edges, not "
+                             f"{[len(e) for e in edges]}")
+        edge2 = np.stack([_check_edges(e, f"{lw}.rss_edges_nm[{fb}]") for fb, e in enumerate(edges)]).astype(np.float32)
+        n_bins = len(edges[0]) + 1
+        shape = (n_flux, n_bins, n)
+        rss_edges = [[float(x) for x in e] for e in edges]
+    gains = _load(_npy_name(d, lb.get("gains"), f"{lw}.gains"), f"{lw}.gains", np.float32, shape=shape)
     if out_kind == "residual" and n != n_modes:
         raise InputError(f"{lw}.n_modes is {n} but the network predicts {n_modes} modes: a residual network's "
                          f"output is added mode by mode, so they must be equal")
-    return {"n_modes": n, "rss_edges_nm": [float(e) for e in edges], "edge2": edge2, "gains": gains,
-            "n_bins": n_bins, "cnn_output": out_kind}
+    return {"n_modes": n, "rss_edges_nm": rss_edges, "edge2": edge2, "gains": gains, "n_bins": n_bins,
+            "n_flux_bins": n_flux, "flux_scale_edges": flux_scale_edges, "flux_edges": flux_edges,
+            "cnn_output": out_kind}
 
 
 def plan_slopes_gc(base, calib, slopes_tables, arr, storage, ws_base, model_dir, calib_dir):
@@ -104,10 +161,22 @@ def plan_slopes_gc(base, calib, slopes_tables, arr, storage, ws_base, model_dir,
     gain_out = L.align(lin_out + nb * L.LANES)
     end = gain_out + L.align(n)
     edges = base["rss_edges_nm"]
-    e2 = (arr.add("slopes_gc_edge2", base["edge2"],
-                  f"linear_base: RN32(rss_edges_nm^2), nm^2, edges {', '.join(f'{e:g}' for e in edges)} nm")
-          if base["n_bins"] > 1 else None)
-    g = arr.add("slopes_gc_gains", base["gains"], f"linear_base gains: [{base['n_bins']}][{n}]")
+    nf, nbins = base["n_flux_bins"], base["n_bins"]
+    fmt = lambda es: ", ".join(f"{e:g}" for e in es)  # noqa: E731
+    if nf == 1:
+        e2 = (arr.add("slopes_gc_edge2", base["edge2"], f"linear_base: RN32(rss_edges_nm^2), nm^2, edges {fmt(edges)} nm")
+              if nbins > 1 else None)
+        g = arr.add("slopes_gc_gains", base["gains"], f"linear_base gains: [{nbins}][{n}]")
+        edge_note, fe = fmt(edges) or "none", None
+    else:
+        e2 = (arr.add("slopes_gc_edge2", base["edge2"],
+                      f"linear_base: RN32(rss_edges_nm[fb][k]^2), nm^2, [{nf}][{nbins - 1}]; edges (nm) per flux bin: "
+                      + "; ".join(fmt(e) for e in edges)) if nbins > 1 else None)
+        g = arr.add("slopes_gc_gains", base["gains"], f"linear_base gains: [{nf}][{nbins}][{n}]")
+        fe = arr.add("slopes_gc_flux_edges", base["flux_edges"],
+                     f"linear_base: RN32(flux_scale_edges), 1/ADU (the slopes' flux scale, 1 / mean valid-pixel "
+                     f"ADU), edges {fmt(base['flux_scale_edges'])}")
+        edge_note = "; ".join(fmt(e) or "none" for e in edges)
     pre = {"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_SLOPES", "name": "preprocess_slopes", "torch": None,
            "in": 0, "out": x_off, "ref": slopes_tables["ref"], "valid": slopes_tables["valid"],
            "n_valid": calib["n_valid"], "scale": "0x1p+0f"}
@@ -116,8 +185,10 @@ def plan_slopes_gc(base, calib, slopes_tables, arr, storage, ws_base, model_dir,
            "w_rows16": slopes_tables["R"], "lin_bias": None,
            "note": f"rows 0..{n - 1} of reconstructor_slopes.npy (the first {nb} blocks of the slopes path's table)"}
     gain = {"tpl": "op_gain", "type": "PWFSREC_OP_GAIN", "name": "gain_schedule", "torch": None,
-            "in": lin_out, "out": gain_out, "n_values": n, "n_bins": base["n_bins"], "edge2": e2, "gains": g,
-            "edges": ", ".join(f"{e:g}" for e in edges) or "none"}
+            "in": lin_out, "out": gain_out, "n_values": n, "n_bins": nbins, "edge2": e2, "gains": g,
+            "edges": edge_note, "n_flux_bins": nf, "flux_edges": fe,
+            "flux_edges_note": fmt(base["flux_scale_edges"]),
+            "n_flux_name": f"{arr.prefix.upper()}_GAIN_FLUX_BINS", "n_bins_name": f"{arr.prefix.upper()}_GAIN_RSS_BINS"}
     return {"ops": [pre, lin, gain], "out": gain_out, "n_out": n, "end": end}
 
 
