@@ -141,18 +141,33 @@ def edge_squares(edges_nm):
     return np.array([rn32_exact(Fraction(float(e)) ** 2) for e in edges_nm], np.float32)
 
 
-def gain_schedule(v, edge2, gains):
-    """GAIN (section 6) over the rows of v [N, n]: rss2 = fma chain of v[i]^2 from +0 in increasing
-    i, bin = #{k : rss2 >= edge2[k]}, out = RN32(gains[bin] * v). -> (out [N, n], bin [N])."""
+def gain_schedule(v, edge2, gains, flux_scale=None, flux_edges=None):
+    """GAIN (section 6) over the rows of v [N, n]. Without flux edges: edge2 [B-1], gains [B, n].
+    With them: flux_scale [N] (the slopes' f32 inv_n of each frame, 1 / mean valid-pixel ADU),
+    flux_edges [F-1], edge2 [F, B-1], gains [F, B, n], and fb = #{k : flux_scale >= flux_edges[k]}
+    (a NaN scale compares false: bin 0). rss2 = fma chain of v[i]^2 from +0 in increasing i,
+    bin = #{k : rss2 >= edge2[fb][k]}, out = RN32(gains[fb][bin] * v).
+    -> (out [N, n], table [N]: fb * B + bin)."""
     v = np.asarray(v, np.float32)
     rss2 = np.zeros(v.shape[0], np.float32)
     for i in range(v.shape[1]):
         rss2 = fmaf(v[:, i], v[:, i], rss2)
-    e2 = np.asarray(edge2, np.float32).reshape(-1)
-    b = (rss2[:, None] >= e2[None, :]).sum(axis=1) if e2.size else np.zeros(v.shape[0], np.int64)
+    g = np.asarray(gains, np.float32)
+    if flux_edges is None:
+        g = g[None]
+        e2 = np.asarray(edge2, np.float32).reshape(1, -1)
+        fb = np.zeros(v.shape[0], np.int64)
+    else:
+        fe = np.asarray(flux_edges, np.float32).reshape(-1)
+        sc = np.asarray(flux_scale, np.float32).reshape(-1)
+        with np.errstate(invalid="ignore"):
+            fb = (sc[:, None] >= fe[None, :]).sum(axis=1).astype(np.int64)
+        e2 = np.asarray(edge2, np.float32).reshape(g.shape[0], g.shape[1] - 1)
+    n_bins = g.shape[1]
+    b = (rss2[:, None] >= e2[fb]).sum(axis=1) if n_bins > 1 else np.zeros(v.shape[0], np.int64)
     with np.errstate(over="ignore", invalid="ignore"):
-        out = np.multiply(np.asarray(gains, np.float32)[b], v, dtype=np.float32)
-    return out, b
+        out = np.multiply(g[fb, b], v, dtype=np.float32)
+    return out, fb * n_bins + b
 
 
 def flux_plane_value(scale, flux_k, flux_max):
@@ -194,8 +209,16 @@ class Golden:
                 "k": np.float32(float(fc["reference_total_adu"]) / scale), "max": np.float32(float(fc["max"]))}
             lb = self.model.get("linear_base")
             self.linear_base = None if lb is None else {
-                "n": int(lb["n_modes"]), "edge2": edge_squares(lb["rss_edges_nm"]),
-                "gains": np.load(os.path.join(model_dir, lb["gains"])).astype(np.float32)}
+                "n": int(lb["n_modes"]), "gains": np.load(os.path.join(model_dir, lb["gains"])).astype(np.float32)}
+            if lb is not None and "flux_scale_edges" in lb:
+                # section 6: flux_edge[k] = RN32(f_k) of the JSON doubles; one edge2 row per flux bin
+                self.linear_base["flux_edges"] = np.array([np.float32(float(f)) for f in lb["flux_scale_edges"]],
+                                                          np.float32)
+                self.linear_base["edge2"] = np.array([edge_squares(e) for e in lb["rss_edges_nm"]],
+                                                     np.float32).reshape(len(lb["rss_edges_nm"]), -1)
+            elif lb is not None:
+                self.linear_base["flux_edges"] = None
+                self.linear_base["edge2"] = edge_squares(lb["rss_edges_nm"])
         self.calib = None
         if calib_dir is not None:
             ld = lambda n: np.load(os.path.join(calib_dir, n + ".npy"))  # noqa: E731
@@ -353,6 +376,11 @@ class Golden:
 
     def slopes_vector(self, frames):
         """s [N, 2 n_valid] and status (section 5)."""
+        s, _, status = self.slopes_vector_scaled(frames)
+        return s, status
+
+    def slopes_vector_scaled(self, frames):
+        """slopes_vector, with each frame's f32 inv_n of step 3 too (0 where refused): (s, inv_n, status)."""
         c = self.calib
         v = c["valid"]
         n_valid = v.shape[1]
@@ -384,7 +412,7 @@ class Golden:
         inv_n = np.where(ok, inv_n, np.float32(0)).astype(np.float32)
         num = np.where(ok[:, None], np.concatenate([nx, ny], axis=1), 0).astype(np.float32)
         s = fmaf(num, inv_n[:, None], -c["ref_slopes"][None, :])
-        return s, status
+        return s, inv_n, status
 
     def slopes(self, frames):
         s, status = self.slopes_vector(frames)
@@ -392,11 +420,17 @@ class Golden:
 
     def slopes_gc_raw(self, frames):
         """Section 6 before the output check: the first n rows of R_slopes, then GAIN. -> (y, status)."""
-        lb = self.linear_base
-        s, status = self.slopes_vector(frames)
-        lin = linear_chain(self.calib["R_slopes"][: lb["n"]], s)
-        y, _ = gain_schedule(lin, lb["edge2"], lb["gains"])
+        y, _, status = self.slopes_gc_tables(frames)
         return y, status
+
+    def slopes_gc_tables(self, frames):
+        """slopes_gc_raw, with the gain table each frame used (fb * B + bin): (y, table, status). The
+        flux bin comes from the slopes' own inv_n, the frame's 1 / mean valid-pixel flux."""
+        lb = self.linear_base
+        s, inv_n, status = self.slopes_vector_scaled(frames)
+        lin = linear_chain(self.calib["R_slopes"][: lb["n"]], s)
+        y, table = gain_schedule(lin, lb["edge2"], lb["gains"], inv_n, lb["flux_edges"])
+        return y, table, status
 
     def slopes_gc(self, frames):
         y, status = self.slopes_gc_raw(frames)

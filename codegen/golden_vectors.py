@@ -118,6 +118,11 @@ def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", s
             ok = st == "OK"
             summary[f"flux_{kind}"] = {"frames": int(ok.sum()), "at_max": int((v[ok] == g.flux["max"]).sum()),
                                        "min": float(v[ok].min()), "max": float(v[ok].max())}
+    if g.has_path("slopes_gc"):
+        # the gain tables (flux bin * RSS bins + RSS bin) the accepted frames use, for the record
+        for kind, frames in (("u16", u16), ("f32", f32)):
+            _, table, st = g.slopes_gc_tables(frames)
+            summary[f"gain_tables_{kind}"] = sorted(set(table[st == "OK"].tolist()))
     bh = make_build_hash(model_hash(model_dir), calib_hash(calib_dir) if calib_dir else None,
                          options_line(prefix, storage, saturation_adu))
     with open(os.path.join(out, "build_hash.txt"), "w") as f:
