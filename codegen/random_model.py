@@ -44,7 +44,7 @@ def _mask_indices(layout, det_px, pupil_px, valid):
 
 def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_modes=400, calib=None,
                 det_px=140, pupil_px=60, offset_px=35, bias_linear=False, proj_relu=False, name=None,
-                linear_base=0, residual=False, edge_frames=6, flux_channel=False, flux_max=4.0):
+                linear_base=0, residual=False, edge_frames=6, flux_channel=False, flux_max=4.0, flux_bins=1):
     rng = np.random.default_rng(seed)
     if calib is not None:
         i0 = np.load(os.path.join(calib, "reference_frame.npy"))
@@ -93,11 +93,19 @@ def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_mod
     if linear_base:
         if calib is None:
             raise ValueError("--linear-base needs --calib (the slopes reconstructor it scales)")
-        edges = _rss_edges(calib, n_modes, linear_base, edge_frames)
-        files["linear_gains.npy"] = rng.uniform(0.5, 1.5, (linear_base, n_modes)).astype(np.float32)
-        base = {"reconstructor": "slopes", "n_modes": n_modes, "rss_edges_nm": edges, "gains": "linear_gains.npy"}
+        if flux_bins > 1:
+            flux_edges, edges = _flux_rss_edges(calib, n_modes, flux_bins, linear_base, edge_frames)
+            files["linear_gains.npy"] = rng.uniform(0.5, 1.5, (flux_bins, linear_base, n_modes)).astype(np.float32)
+            base = {"reconstructor": "slopes", "n_modes": n_modes, "rss_edges_nm": edges,
+                    "flux_scale_edges": flux_edges, "gains": "linear_gains.npy"}
+        else:
+            edges = _rss_edges(calib, n_modes, linear_base, edge_frames)
+            files["linear_gains.npy"] = rng.uniform(0.5, 1.5, (linear_base, n_modes)).astype(np.float32)
+            base = {"reconstructor": "slopes", "n_modes": n_modes, "rss_edges_nm": edges, "gains": "linear_gains.npy"}
     elif residual:
         raise ValueError("--residual needs --linear-base")
+    elif flux_bins > 1:
+        raise ValueError("--flux-bins needs --linear-base")
     manifest = {
         "format": "pwfs-model", "version": 1,
         "name": name or f"random_{layout}_s{seed}",
@@ -131,23 +139,67 @@ def _flux_channel(i0, flux_max):
     return {"reference_total_adu": float(f"{total:.6g}"), "max": float(flux_max)}
 
 
-def _rss_edges(calib, n_modes, n_bins, n_frames):
-    """n_bins - 1 ascending edges (nm) splitting the golden frames' base-estimate RSS into bins."""
-    if n_bins == 1:
-        return []
+def _golden_frame_rss2(calib, n_modes, n_frames):
+    """(flux scale, rss2) of the golden frames' base estimate (codegen.golden_vectors' synthetic
+    frames, seed 0), the frames the slopes accept only: the slopes' f32 inv_n (1 / mean
+    valid-pixel ADU) and the fma chain of the estimate's squares (nm^2), both float32 [N]."""
+    from .fma import fmaf
     from .golden import Golden, linear_chain
     from .golden_vectors import synthetic_frames
     g = Golden(calib_dir=calib)
     i0 = np.load(os.path.join(calib, "reference_frame.npy"))
-    s, st = g.slopes_vector(synthetic_frames(i0, n_frames, 0, 65535, g.calib["valid"]))
+    s, inv_n, st = g.slopes_vector_scaled(synthetic_frames(i0, n_frames, 0, 65535, g.calib["valid"]))
     if g.calib["R_slopes"].shape[0] < n_modes:
         raise ValueError(f"--n-modes {n_modes} exceeds the calibration's {g.calib['R_slopes'].shape[0]} modes")
-    lin = linear_chain(g.calib["R_slopes"][:n_modes], s[st == "OK"])
+    ok = st == "OK"
+    lin = linear_chain(g.calib["R_slopes"][:n_modes], s[ok])
     rss2 = np.zeros(lin.shape[0], np.float32)
-    from .fma import fmaf
     for i in range(n_modes):
         rss2 = fmaf(lin[:, i], lin[:, i], rss2)
-    r = np.unique(rss2.astype(np.float64))
+    return inv_n[ok], rss2
+
+
+def _flux_rss_edges(calib, n_modes, n_flux, n_bins, n_frames):
+    """(flux_scale_edges [n_flux - 1], rss_edges_nm [n_flux][n_bins - 1]) for the golden frames: the
+    flux edges at quantiles of their flux scales (geometric means of neighbours; the middle one
+    exactly at a frame's float32 scale, so that frame tests the `>=` and lands in the bin above),
+    then each flux bin's RSS edges from its own frames as _rss_edges places them (spread over the
+    range where a bin has fewer frames than RSS bins). Every flux bin gets frames (asserted)."""
+    scale, rss2 = _golden_frame_rss2(calib, n_modes, n_frames)
+    u = np.unique(scale.astype(np.float64))
+    if u.size < n_flux:
+        raise ValueError(f"{u.size} distinct frame flux scales cannot place {n_flux - 1} flux edges")
+    picks = [int(round(k * u.size / n_flux)) for k in range(1, n_flux)]
+    fe = [float(np.sqrt(u[p - 1] * u[p])) for p in picks]
+    mid = (n_flux - 1) // 2
+    fe[mid] = float(u[picks[mid]])
+    f32 = np.array(fe, np.float64).astype(np.float32)
+    fb = (scale[:, None] >= f32[None, :]).sum(axis=1)
+    hit = np.bincount(fb, minlength=n_flux)
+    assert (np.diff(f32) > 0).all() and (hit > 0).all(), f"flux bins without a golden frame: {hit.tolist()}"
+    edges = []
+    for b in range(n_flux):
+        r = np.unique(rss2[fb == b].astype(np.float64))
+        if r.size >= n_bins:
+            edges.append(_place_edges(r, n_bins))
+        else:      # fewer frames than bins: an edge between each two, the rest above them (bins left empty)
+            e = [float(np.sqrt(0.5 * (r[k - 1] + r[k]))) for k in range(1, r.size)]
+            edges.append(e + [float(np.sqrt(r[-1])) * (1.5 + 0.5 * k) for k in range(n_bins - 1 - len(e))])
+    return fe, edges
+
+
+def _rss_edges(calib, n_modes, n_bins, n_frames):
+    """n_bins - 1 ascending edges (nm) splitting the golden frames' base-estimate RSS into bins."""
+    if n_bins == 1:
+        return []
+    _, rss2 = _golden_frame_rss2(calib, n_modes, n_frames)
+    return _place_edges(np.unique(rss2.astype(np.float64)), n_bins)
+
+
+def _place_edges(r, n_bins):
+    """n_bins - 1 edges (nm) between the sorted distinct rss2 values r (nm^2)."""
+    if n_bins == 1:
+        return []
     if r.size < n_bins:
         raise ValueError(f"{r.size} distinct frame RSS values cannot place {n_bins - 1} edges")
     # edges between sorted frame values; the middle one exactly at a frame's rss2: RN32(e^2) is that
@@ -182,13 +234,18 @@ def main(argv=None):
     ap.add_argument("--linear-base", type=int, default=0, metavar="B",
                     help="add a gain-scheduled linear base with B gain tables (needs --calib)")
     ap.add_argument("--residual", action="store_true", help="cnn_output \"residual\" (needs --linear-base)")
+    ap.add_argument("--flux-bins", type=int, default=1, metavar="F",
+                    help="with --linear-base: F >= 2 flux bins (linear_base.flux_scale_edges), B RSS bins each")
+    ap.add_argument("--edge-frames", type=int, default=6, metavar="N",
+                    help="the golden set's synthetic frames (golden_vectors --frames) the edges are placed on")
     ap.add_argument("--flux-channel", action="store_true", help="input.flux_channel: a flux plane after the frame's")
     ap.add_argument("--flux-max", type=float, default=4.0, metavar="M", help="its cap (default 4.0)")
     a = ap.parse_args(argv)
     try:
         m = write_model(a.out, a.seed, a.layout, a.channels, a.blocks, a.kernel, a.n_modes, a.calib,
                         a.detector_px, a.pupil_px, a.offset_px, a.bias_linear, a.proj_relu, a.name,
-                        a.linear_base, a.residual, flux_channel=a.flux_channel, flux_max=a.flux_max)
+                        a.linear_base, a.residual, edge_frames=a.edge_frames, flux_channel=a.flux_channel,
+                        flux_max=a.flux_max, flux_bins=a.flux_bins)
     except (ValueError, OSError, AssertionError) as e:
         print(f"random_model: {e}", file=sys.stderr)
         return 2

@@ -131,6 +131,10 @@ $(eval $(call GOLDEN_SET,quad,--seed 5 --detector-px 48 --pupil-px 18 --offset-p
 $(eval $(call GOLDEN_SET,f16,--seed 7 $(SMALL_CALIB),--seed 8 --channels 16 --blocks 1 --kernel 7 --n-modes 33,fp16,4))
 # slopes_gc and hybrid: a gain-scheduled linear base (5 gain tables) and a residual network
 $(eval $(call GOLDEN_SET,hyb,--seed 9 $(SMALL_CALIB),--seed 10 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 5 --residual --flux-channel,fp32,6))
+# gain tables by flux too (linear_base.flux_scale_edges): 4 flux bins x 3 RSS bins, a residual network
+# with a flux plane; 12 synthetic frames (the edges are placed on them: --edge-frames) so that every
+# flux bin holds golden frames, one exactly on a flux edge, and each of them several RSS bins
+$(eval $(call GOLDEN_SET,hflux,--seed 11 $(SMALL_CALIB),--seed 12 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 3 --flux-bins 4 --edge-frames 12 --residual --flux-channel,fp32,12))
 EXTRA_C_TESTS += $(GOLDEN_TESTS)
 
 # ---- The core as plain C99, without the POSIX layer (part of `make test` through EXTRA_C_TESTS) ---

@@ -210,8 +210,8 @@ static void edited_free(edited_model *e, void *mem)
 /* init and a call with an edited copy of the model whose slopes_gc GAIN op (and the hybrid's) gets
  * `gains` / `edge2`; returns the init status, or the call's on frame `i` when init passed (out
  * must then still hold SENTINEL on error). */
-static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off, int threads, const uint16_t *frame,
-                         float *out, int n_modes)
+static int gain_edit_run_flux(const float *gains, const float *edge2, const float *flux_edges, int32_t out_off,
+                              int threads, const uint16_t *frame, float *out, int n_modes)
 {
     edited_model e;
     edited_copy(&e, PWFSREC_PATH_SLOPES_GC, PWFSREC_PATH_HYBRID);
@@ -220,6 +220,7 @@ static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off
             if (e.ops[p][k].type == PWFSREC_OP_GAIN) {
                 if (gains) e.ops[p][k].u.gain.gains = gains;
                 if (edge2) e.ops[p][k].u.gain.edge2 = edge2;
+                if (flux_edges) e.ops[p][k].u.gain.flux_edges = flux_edges;
                 if (out_off >= 0) e.ops[p][k].out = out_off;
             }
     void *mem = NULL;
@@ -232,9 +233,16 @@ static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off
     return (int)st;
 }
 
+static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off, int threads, const uint16_t *frame,
+                         float *out, int n_modes)
+{
+    return gain_edit_run_flux(gains, edge2, NULL, out_off, threads, frame, out, n_modes);
+}
+
 /* The GAIN op's contract beyond the golden vectors: an infinite gain table gives
- * E_NONFINITE_OUTPUT with the output untouched (1 and 2 threads); init refuses edges that are not
- * strictly ascending or not > 0, and an output overlapping the input; the gains as generated pass. */
+ * E_NONFINITE_OUTPUT with the output untouched (1 and 2 threads); init refuses RSS edges (in any
+ * flux bin's row) and flux edges that are not strictly ascending or not > 0, and an output
+ * overlapping the input; the gains as generated pass. */
 static void test_gain_op(void **s)
 {
     (void)s;
@@ -251,29 +259,44 @@ static void test_gain_op(void **s)
     assert_true(i < fr.shape[0]);
     const uint16_t *frame = (const uint16_t *)fr.data + (size_t)i * MODEL->frame_h * MODEL->frame_w;
     const int n = op->u.gain.n_values, nb = op->u.gain.n_bins;
+    const int nf = op->u.gain.n_flux_bins > 1 ? op->u.gain.n_flux_bins : 1;
+    const size_t n_tables = (size_t)nf * (size_t)nb;
     float *out = malloc((size_t)n * sizeof *out);
-    float *gains = malloc((size_t)nb * n * sizeof *gains);
-    memcpy(gains, op->u.gain.gains, (size_t)nb * n * sizeof *gains);
+    float *gains = malloc(n_tables * n * sizeof *gains);
+    memcpy(gains, op->u.gain.gains, n_tables * n * sizeof *gains);
     assert_int_equal(gain_edit_run(gains, NULL, -1, 1, frame, out, n), PWFSREC_OK);
     /* a gain table the generator would refuse: Inf times any nonzero mode is not finite */
-    for (size_t k = 0; k < (size_t)nb * n; k++) gains[k] = INFINITY;
+    for (size_t k = 0; k < n_tables * n; k++) gains[k] = INFINITY;
     for (int threads = 1; threads <= 2; threads++) {
         assert_int_equal(gain_edit_run(gains, NULL, -1, threads, frame, out, n), PWFSREC_E_NONFINITE_OUTPUT);
         for (int k = 0; k < n; k++) assert_true(out[k] == SENTINEL);
     }
-    if (nb >= 3) {
-        float *e2 = malloc((size_t)(nb - 1) * sizeof *e2);
-        memcpy(e2, op->u.gain.edge2, (size_t)(nb - 1) * sizeof *e2);
-        e2[1] = e2[0];                                                /* not strictly ascending */
+    if (nb >= 3) {      /* in the last flux bin's row, so every row is checked */
+        const size_t ne = (size_t)nf * (size_t)(nb - 1), last = (size_t)(nf - 1) * (size_t)(nb - 1);
+        float *e2 = malloc(ne * sizeof *e2);
+        memcpy(e2, op->u.gain.edge2, ne * sizeof *e2);
+        e2[last + 1] = e2[last];                                      /* not strictly ascending */
         assert_int_equal(gain_edit_run(NULL, e2, -1, 1, frame, out, n), PWFSREC_E_MODEL);
-        memcpy(e2, op->u.gain.edge2, (size_t)(nb - 1) * sizeof *e2);
-        e2[0] = 0.0f;                                                 /* not > 0 */
+        memcpy(e2, op->u.gain.edge2, ne * sizeof *e2);
+        e2[last] = 0.0f;                                              /* not > 0 */
         assert_int_equal(gain_edit_run(NULL, e2, -1, 1, frame, out, n), PWFSREC_E_MODEL);
         free(e2);
     }
+    if (nf >= 3) {
+        float *fe = malloc((size_t)(nf - 1) * sizeof *fe);
+        memcpy(fe, op->u.gain.flux_edges, (size_t)(nf - 1) * sizeof *fe);
+        fe[1] = fe[0];                                                /* not strictly ascending */
+        assert_int_equal(gain_edit_run_flux(NULL, NULL, fe, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        memcpy(fe, op->u.gain.flux_edges, (size_t)(nf - 1) * sizeof *fe);
+        fe[0] = -fe[0];                                               /* not > 0 */
+        assert_int_equal(gain_edit_run_flux(NULL, NULL, fe, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        fe[0] = NAN;
+        assert_int_equal(gain_edit_run_flux(NULL, NULL, fe, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        free(fe);
+    }
     assert_int_equal(gain_edit_run(NULL, NULL, op->in + 1, 1, frame, out, n), PWFSREC_E_MODEL);   /* overlap */
-    print_message("  gain: overflowing gains give E_NONFINITE_OUTPUT, outputs untouched; bad edges and an "
-                  "overlapping output refused at init\n");
+    print_message("  gain: overflowing gains give E_NONFINITE_OUTPUT, outputs untouched; bad edges%s and an "
+                  "overlapping output refused at init\n", nf >= 3 ? " (RSS and flux)" : "");
     free(out); free(gains); free(fr.data); free(stx.data);
 }
 
