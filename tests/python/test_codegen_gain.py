@@ -2,6 +2,9 @@
 (docs/arithmetic.md section 6): the golden model's GAIN bin selection on constructed cases, the exact
 squares of the edges, the hybrid as slopes_gc + cnn, one-line errors for bad manifests, the model
 hash over the gains, and the generated wrappers of a B = 1 (plain gain) model through the C library.
+Flux bins (`linear_base.flux_scale_edges`): the golden model's flux bin on constructed cases and as a
+composition of unbinned models, one-line errors for each bad key, no flux fields in the C of a model
+without them, and flux-binned models through the C library against the golden model.
 
 The C check links against `$PWFS_BUILD/lib/libpwfsrec_core.a` (default build/, made by `make`)."""
 import json
@@ -248,3 +251,160 @@ def test_generated_wrappers_one_gain_table_and_hybrid_in_c(hyb, tmp_path):
     want = np.concatenate([ga[0], gb.slopes_gc(frame[None])[0][0], gb.hybrid(frame[None])[0][0]])
     assert y.size == 12 + 10 + 10
     assert np.array_equal(y.view(np.uint32), want.view(np.uint32))
+
+
+# -- flux bins (linear_base.flux_scale_edges) ---------------------------------------------------------
+def test_flux_bin_selection_at_an_edge_nan_and_per_bin_edges():
+    v = np.array([[3.0, 4.0]] * 5, f32)                             # rss2 = 25 for every frame
+    gains = np.arange(1, 7, dtype=f32).reshape(3, 2, 1) * np.ones((1, 1, 2), f32)   # table t: t + 1
+    edge2 = np.array([[30.0], [25.0], [10.0]], f32)                 # flux bin 0: 25 below its edge
+    fe = np.array([0.5, 2.0], f32)
+    s = np.array([0.25, 0.5, 1.0, 2.0, np.nan], f32)                # s == edge: the bin above; NaN: bin 0
+    out, table = gain_schedule(v, edge2, gains, s, fe)
+    assert table.tolist() == [0, 3, 3, 5, 0]
+    assert np.array_equal(out, (np.float32(1) + table[:, None].astype(f32)) * v)
+
+
+def _flux_model(hyb, d, n_flux=3, n_bins=2, seed=24):
+    write_model(str(d), seed, channels=3, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
+                linear_base=n_bins, residual=True, flux_bins=n_flux)
+    return json.loads((d / "manifest.json").read_text())
+
+
+def test_flux_bins_compose_per_frame_and_every_bin_is_hit(hyb, tmp_path):
+    """The flux-binned golden slopes_gc is, frame by frame, the unbinned one of the model made of
+    that frame's flux bin (its RSS edges and tables), the bin picked from the slopes' inv_n."""
+    from codegen.golden_vectors import synthetic_frames
+    m = _flux_model(hyb, tmp_path / "f")
+    lb = m["linear_base"]
+    assert len(lb["flux_scale_edges"]) == 2 and [len(e) for e in lb["rss_edges_nm"]] == [1, 1, 1]
+    g = Golden(str(tmp_path / "f"), str(hyb / "cal"))
+    frames = synthetic_frames(np.load(hyb / "cal" / "reference_frame.npy"), 6, 0, 65535, g.calib["valid"])
+    y, table, st = g.slopes_gc_tables(frames)
+    ok = st == "OK"
+    assert set((table[ok] // 2).tolist()) == {0, 1, 2}           # random_model placed the edges so
+    _, inv_n, _ = g.slopes_vector_scaled(frames)
+    fe = np.array(lb["flux_scale_edges"], np.float64).astype(f32)
+    assert np.array_equal(table[ok] // 2, (inv_n[ok, None] >= fe[None, :]).sum(axis=1))
+    gains = np.load(tmp_path / "f" / "linear_gains.npy")
+    for fb in range(3):
+        d = tmp_path / f"one{fb}"
+        import shutil
+        shutil.copytree(tmp_path / "f", d)
+        m1 = json.loads((d / "manifest.json").read_text())
+        m1["linear_base"]["rss_edges_nm"] = lb["rss_edges_nm"][fb]
+        del m1["linear_base"]["flux_scale_edges"]
+        (d / "manifest.json").write_text(json.dumps(m1))
+        np.save(d / "linear_gains.npy", gains[fb])
+        y1, st1 = Golden(str(d), str(hyb / "cal")).slopes_gc(frames)
+        sel = ok & (table // 2 == fb)
+        assert np.array_equal(y[sel].view(np.uint32), y1[sel].view(np.uint32))
+
+
+def _edit_flux(hyb, tmp_path, edit):
+    d = tmp_path / "badf"
+    m = _flux_model(hyb, d)
+    edit(m, d)
+    (d / "manifest.json").write_text(json.dumps(m))
+    return d
+
+
+LB = "linear_base"
+
+
+@pytest.mark.parametrize("edit, phrase", [
+    (lambda m, d: m[LB].update(flux_scale_edges=[]), "linear_base.flux_scale_edges must be a non-empty list"),
+    (lambda m, d: m[LB].update(flux_scale_edges="0.1"), "linear_base.flux_scale_edges must be a non-empty list"),
+    (lambda m, d: m[LB].update(flux_scale_edges=[True, 0.1]), "linear_base.flux_scale_edges must be a non-empty list"),
+    (lambda m, d: m[LB]["flux_scale_edges"].__setitem__(0, -1e-3), "flux_scale_edges[0] is -0.001: flux edges must be finite and > 0"),
+    (lambda m, d: m[LB]["flux_scale_edges"].__setitem__(0, 0), "flux_scale_edges[0] is 0: flux edges must be"),
+    (lambda m, d: m[LB]["flux_scale_edges"].__setitem__(1, 1e300), "flux_scale_edges[1] = 1e+300: its float32 value (inf)"),
+    (lambda m, d: m[LB]["flux_scale_edges"].__setitem__(0, 1e-50), "flux_scale_edges[0] = 1e-50: its float32 value (0.0)"),
+    (lambda m, d: m[LB]["flux_scale_edges"].reverse(), "flux_scale_edges[1] = "),
+    (lambda m, d: m[LB].update(flux_scale_edges=[0.25, 0.25 + 2.0 ** -40]), "flux_scale_edges[1] = 0.25"),
+    (lambda m, d: m[LB].update(rss_edges_nm=m[LB]["rss_edges_nm"][0]), "rss_edges_nm must be a list of 3 lists"),
+    (lambda m, d: m[LB].update(rss_edges_nm=m[LB]["rss_edges_nm"][:2]), "rss_edges_nm must be a list of 3 lists"),
+    (lambda m, d: m[LB]["rss_edges_nm"][1].append(1e4), "every flux bin needs the same number of RSS edges"),
+    (lambda m, d: m[LB]["rss_edges_nm"][2].__setitem__(0, -1.0), "linear_base.rss_edges_nm[2][0] is -1.0"),
+    (lambda m, d: m[LB].pop("flux_scale_edges"), "rss_edges_nm is a list of lists (one per flux bin) but there is no"),
+    (lambda m, d: _gains(d, np.ones((2, 10), f32)), "has shape (2, 10), expected (3, 2, 10)"),
+    (lambda m, d: _gains(d, np.ones((3, 3, 10), f32)), "has shape (3, 3, 10), expected (3, 2, 10)"),
+])
+def test_bad_flux_bins_give_one_line_and_no_output(hyb, tmp_path, edit, phrase):
+    d = _edit_flux(hyb, tmp_path, edit)
+    out = tmp_path / "gen"
+    r = codegen("generate", "--model", d, "--calib", hyb / "cal", "--out", out)
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("codegen: ") and phrase in lines[0], r.stderr
+    assert not out.exists()
+
+
+def test_flat_model_generates_no_flux_fields_and_a_flux_model_names_them(hyb, tmp_path):
+    """Without flux_scale_edges the GAIN op is written as before the key existed (no flux field:
+    n_flux_bins stays 0, which the runtime counts as one flux bin), so existing models generate
+    byte-identical C; with it the header names the bin counts and the op uses those names."""
+    r = codegen("generate", "--model", hyb / "m", "--calib", hyb / "cal", "--out", tmp_path / "flat")
+    assert r.returncode == 0, r.stderr
+    c = (tmp_path / "flat" / "pwfsnet.c").read_text()
+    h = (tmp_path / "flat" / "pwfsnet.h").read_text()
+    assert "flux_edges" not in c and "n_flux_bins" not in c and "GAIN_FLUX_BINS" not in h
+    ops = [ln for ln in c.splitlines() if ".u.gain" in ln]
+    assert len(ops) == 2 and all(ln.strip() == ".u.gain = { .n_values = 10, .n_bins = 5, .edge2 = "
+                                 "pwfsnet_slopes_gc_edge2, .gains = pwfsnet_slopes_gc_gains }," for ln in ops)
+    _flux_model(hyb, tmp_path / "f")
+    r = codegen("generate", "--model", tmp_path / "f", "--calib", hyb / "cal", "--out", tmp_path / "fg")
+    assert r.returncode == 0, r.stderr
+    c = (tmp_path / "fg" / "pwfsnet.c").read_text()
+    h = (tmp_path / "fg" / "pwfsnet.h").read_text()
+    assert "#define PWFSNET_GAIN_FLUX_BINS 3 " in h and "#define PWFSNET_GAIN_RSS_BINS 2 " in h
+    assert c.count(".n_flux_bins = PWFSNET_GAIN_FLUX_BINS, .flux_edges = pwfsnet_slopes_gc_flux_edges") == 2
+    assert "static const float pwfsnet_slopes_gc_flux_edges[2]" in c
+    assert "static const float pwfsnet_slopes_gc_gains[60]" in c and "pwfsnet_slopes_gc_edge2[3]" in c
+
+
+def test_random_model_flux_bins_need_a_linear_base(tmp_path):
+    with pytest.raises(ValueError, match="--flux-bins needs --linear-base"):
+        write_model(str(tmp_path / "x"), 1, channels=2, blocks=1, kernel=3, n_modes=4, flux_bins=3)
+
+
+def test_flux_binned_models_through_the_c_library_match_the_golden_model(hyb, tmp_path):
+    """slopes_gc of a flux-binned model without a network's residual and slopes_gc and hybrid of one
+    with it, generated, compiled and run through the library on the golden frames (every flux bin):
+    bit for bit the golden model's (the golden set hflux checks the same on every kernel variant)."""
+    from codegen.golden_vectors import synthetic_frames
+    core = os.path.join(BUILD, "lib", "libpwfsrec_core.a")
+    if not os.path.isfile(core):
+        pytest.fail(f"{core} is missing: run make first")
+    write_model(str(tmp_path / "a"), 25, channels=2, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
+                linear_base=2, flux_bins=3)
+    _flux_model(hyb, tmp_path / "b")
+    objs = []
+    for prefix, m in (("a_net", tmp_path / "a"), ("b_net", tmp_path / "b")):
+        r = codegen("generate", "--model", m, "--calib", hyb / "cal", "--out", tmp_path / "gen", "--prefix", prefix)
+        assert r.returncode == 0, r.stderr
+        for src in (f"{prefix}.c", f"{prefix}_weights.S"):
+            o = tmp_path / (src + ".o")
+            subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
+                            f"-I{ROOT}/runtime_c/include", f"-Wa,-I{tmp_path / 'gen'}", "-c",
+                            str(tmp_path / "gen" / src), "-o", str(o)], check=True)
+            objs.append(str(o))
+    (tmp_path / "main.c").write_text(WRAPPERS_C)
+    exe = tmp_path / "w"
+    subprocess.run(["gcc", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Wextra", "-Werror", "-pedantic",
+                    f"-I{ROOT}/runtime_c/include", f"-I{tmp_path / 'gen'}", str(tmp_path / "main.c"), *objs,
+                    core, "-lm", "-pthread", "-o", str(exe)], check=True)
+    ga, gb = Golden(str(tmp_path / "a"), str(hyb / "cal")), Golden(str(tmp_path / "b"), str(hyb / "cal"))
+    frames = synthetic_frames(np.load(hyb / "cal" / "reference_frame.npy"), 6, 0, 65535, ga.calib["valid"])
+    _, ta, sa = ga.slopes_gc_tables(frames)
+    _, tb, sb = gb.slopes_gc_tables(frames)
+    ok = np.flatnonzero((sa == "OK") & (sb == "OK") & (gb.hybrid(frames)[1] == "OK"))
+    assert set((ta[ok] // 2).tolist()) == {0, 1, 2} and set((tb[ok] // 2).tolist()) == {0, 1, 2}
+    for i in ok:
+        frames[i].tofile(tmp_path / "frame.bin")
+        r = subprocess.run([str(exe), str(tmp_path / "frame.bin")], capture_output=True)
+        assert r.returncode == 0, (i, r.returncode)
+        y = np.frombuffer(r.stdout, np.float32)
+        want = np.concatenate([ga.slopes_gc(frames[i:i + 1])[0][0], gb.slopes_gc(frames[i:i + 1])[0][0],
+                               gb.hybrid(frames[i:i + 1])[0][0]])
+        assert np.array_equal(y.view(np.uint32), want.view(np.uint32)), i
