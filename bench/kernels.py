@@ -49,6 +49,17 @@ def make_ring(h, w, n, frames_from, calib, seed, saturation=65535):
 
 
 
+def _linear_base_entry(lb):
+    """The shipped entry's linear base: its modes and gain tables (flux bins x RSS bins, with the two
+    counts too when linear_base.flux_scale_edges makes flux bins; rss_edges_nm is then one list of
+    RSS edges per flux bin)."""
+    edges = lb["rss_edges_nm"]
+    if not lb.get("flux_scale_edges"):
+        return {"n_modes": lb["n_modes"], "gain_tables": len(edges) + 1}
+    n_flux, n_rss = len(lb["flux_scale_edges"]) + 1, len(edges[0]) + 1
+    return {"n_modes": lb["n_modes"], "gain_tables": n_flux * n_rss, "flux_bins": n_flux, "rss_bins": n_rss}
+
+
 class KernelRuns:
     """Methods of bench.Bench (they use its command line self.a, raw folder self.raw, ring self.ring_path,
     the floors of system.FloorRuns and, for the shipped entry, the ONNX Runtime peer of
@@ -147,8 +158,7 @@ class KernelRuns:
             "preempted_fraction": round(u.get("calls_preempted", 0) / e["calls"], 6) if u else None,
             "model_dir": os.path.relpath(a.shipped_model, ROOT), "calib": os.path.relpath(a.shipped_calib, ROOT),
             "cnn_output": man.get("cnn_output", "modes"), "input_layout": man["input"]["layout"],
-            "linear_base": ({"n_modes": man["linear_base"]["n_modes"],
-                             "gain_tables": len(man["linear_base"]["rss_edges_nm"]) + 1} if residual else None),
+            "linear_base": (_linear_base_entry(man["linear_base"]) if residual else None),
         })
         log(f"shipped ({path}): floor {floor:.1f} us = convs {conv_floor:.1f} + weights {bw_floor:.1f} us "
             f"(x{e['p50_over_floor']:.2f}); p99.9 unpreempted {e['p999_unpreempted_us']} us, preempted "

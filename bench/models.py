@@ -88,9 +88,10 @@ def shipped_onnx(model_dir, calib, out_path):
     (x = I 1000 / sum I - 1000 I0 / sum I0, re-laid per input.layout, and with input.flux_channel
     the plane of min(sqrt((1000 / sum I) (F / 1000)), M) after the frame's) and, for a model with a
     linear_base and cnn_output "residual", the hybrid's linear part (docs/arithmetic.md sections 5-6):
-    the slopes of the valid pixels, the first n rows of the calibration's slopes reconstructor, the
-    estimate's rss2, its bin among the squared edges, that bin's gains, and the sum with the network's
-    output. In float32 ONNX ops, not the runtime's exact chains, so it agrees with the C to rounding."""
+    the slopes of the valid pixels, the first n rows of the calibration's slopes reconstructor, with
+    linear_base.flux_scale_edges the flux bin of the slopes' inv_n (1 / mean valid-pixel flux) among
+    the flux edges, the estimate's rss2, its bin among (that flux bin's) squared edges, that table's
+    gains, and the sum with the network's output. In float32 ONNX ops, not the runtime's exact chains, so it agrees with the C to rounding."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -166,22 +167,40 @@ def shipped_onnx(model_dir, calib, out_path):
         nxy = node("Reshape", [nxy, const("lb.row_shape", np.array([1, 2 * nv], np.int64))], "lb.nxy_row")
         s_ = node("Sub", [node("Mul", [nxy, inv_n], "lb.sn"), const("lb.ref_slopes", ref_s)], "lb.s")
         v = node("Gemm", [s_, const("lb.R", r)], "lb.v", transB=1)                        # [1, n]
-        if gains.shape[0] > 1:
-            from codegen.linear_base import edge2_f32
+        from codegen.linear_base import edge2_f32, flux_edges_f32
 
+        def count_ge(x, edges, name):
+            """#{k : x >= edges[k]} as an int64 scalar (x a scalar, edges a 1-D constant or tensor)."""
+            ge = node("Cast", [node("GreaterOrEqual", [x, edges], name + ".ge")], name + ".ge_i", to=TensorProto.INT64)
+            return node("ReduceSum", [ge], name, keepdims=0)
+
+        fse = lb.get("flux_scale_edges")
+        if fse:
+            # flux bins: the frame's 1 / mean valid-pixel flux (the slopes' inv_n, from the valid
+            # pixels' sum as the C takes it) picks the bin, then that bin's RSS edges and tables
+            n_flux, n_bins = gains.shape[0], gains.shape[1]
+            fb = count_ge(inv_n, const("lb.flux_edges", flux_edges_f32(fse)), "lb.fbin")
+            table = fb
+            if n_bins > 1:
+                e2 = np.stack([edge2_f32(e) for e in lb["rss_edges_nm"]]).astype(np.float32)
+                rss2 = node("ReduceSumSquare", [v], "lb.rss2", keepdims=0)
+                e2_row = node("Gather", [const("lb.edge2", e2), fb], "lb.edge2_row", axis=0)
+                b = count_ge(rss2, e2_row, "lb.bin")
+                table = node("Add", [node("Mul", [fb, const("lb.nb", np.int64(n_bins))], "lb.fb_nb"), b], "lb.table")
+            g = node("Gather", [const("lb.gains", gains.reshape(n_flux * n_bins, n)), table], "lb.g", axis=0)
+        elif gains.shape[0] > 1:
             e2 = np.asarray(edge2_f32(lb["rss_edges_nm"]), np.float32)
             rss2 = node("ReduceSumSquare", [v], "lb.rss2", keepdims=0)
-            ge = node("Cast", [node("GreaterOrEqual", [rss2, const("lb.edge2", e2)], "lb.ge")], "lb.ge_i",
-                      to=TensorProto.INT64)
-            b = node("ReduceSum", [ge], "lb.bin", keepdims=0)
+            b = count_ge(rss2, const("lb.edge2", e2), "lb.bin")
             g = node("Gather", [const("lb.gains", gains), b], "lb.g", axis=0)
         else:
             g = const("lb.gains0", gains[0])
         base = node("Mul", [v, g], "lb.base")
         node("Add", [base, "cnn.out"], "modes")
         what += ("; around it in the same graph: the preprocessing from the raw uint16 frame, the slopes, "
-                 f"the MVM on the first {n} rows of reconstructor_slopes.npy, the {gains.shape[0]}-table "
-                 "gain schedule and the add (ONNX ops)")
+                 f"the MVM on the first {n} rows of reconstructor_slopes.npy, the "
+                 + (f"{gains.shape[0]} x {gains.shape[1]}-table (flux x RSS) " if fse else f"{gains.shape[0]}-table ")
+                 + "gain schedule and the add (ONNX ops)")
     else:
         node("Identity", ["cnn.out"], "modes")
         what += "; the preprocessing from the raw uint16 frame in the same graph (ONNX ops)"

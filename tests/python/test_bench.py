@@ -153,3 +153,33 @@ def test_shipped_onnxruntime_peer(smoke):
     assert 0 < p["session_run_overhead"]["p50_us"] < p["p50_us"]
     md = open(os.path.join(OUT, "latency.md")).read()
     assert "## The shipped reconstructor" in md and "| hybrid | 300 |" in md
+
+
+@pytest.mark.parametrize("flux_bins", [1, 3])
+def test_shipped_onnx_of_a_flux_binned_linear_base(tmp_path, flux_bins):
+    """bench.models.shipped_onnx on a small residual model whose linear base has flux bins (nested
+    rss_edges_nm, gains [F, B, n]) and on one without: ONNX Runtime gives the golden hybrid's modes
+    to float32 rounding on frames in every gain table the golden model uses; no smoke run needed."""
+    import numpy as np
+    import onnxruntime as ort
+
+    from bench.models import shipped_onnx
+    from codegen.golden import Golden
+    from codegen.golden_vectors import synthetic_frames
+    from codegen.random_calib import write_calibration
+    from codegen.random_model import write_model
+    write_calibration(str(tmp_path / "cal"), 21, n_modes=14, det_px=40, pupil_px=16, offset_px=10)
+    write_model(str(tmp_path / "m"), 22, channels=3, blocks=1, kernel=3, n_modes=10, calib=str(tmp_path / "cal"),
+                linear_base=2, residual=True, flux_bins=flux_bins)
+    info = shipped_onnx(str(tmp_path / "m"), str(tmp_path / "cal"), str(tmp_path / "s.onnx"))
+    assert info["path"] == "hybrid" and ("3 x 2-table (flux x RSS)" in info["onnx"]) == (flux_bins == 3)
+    g = Golden(str(tmp_path / "m"), str(tmp_path / "cal"))
+    frames = synthetic_frames(np.load(tmp_path / "cal" / "reference_frame.npy"), 6, 0, 65535, g.calib["valid"])
+    want, st = g.hybrid(frames)
+    _, table, _ = g.slopes_gc_tables(frames)
+    ok = np.flatnonzero(st == "OK")
+    assert len(set(table[ok].tolist())) >= (4 if flux_bins == 3 else 2)
+    sess = ort.InferenceSession(str(tmp_path / "s.onnx"), providers=["CPUExecutionProvider"])
+    for i in ok:
+        y = sess.run(None, {"frame": frames[i]})[0][0]
+        assert np.allclose(y, want[i], rtol=1e-4, atol=1e-4 * np.abs(want[i]).max()), i
