@@ -1,6 +1,7 @@
 """python -m codegen.random_model --out DIR [--layout full|quadrants] [--seed S] [--channels 16]
 [--blocks 3] [--kernel 5] [--n-modes 400] [--calib DIR | --detector-px 140 --pupil-px 60 --offset-px 35]
-[--bias-linear] [--proj-relu] [--linear-base B [--residual]] [--flux-channel [--flux-max M]]
+[--bias-linear] [--proj-relu] [--linear-base B [--residual] [--flux-bins F] [--edge-frames N]]
+[--flux-channel [--flux-max M]]
 
 A seeded random model in the exported model format (docs/model-format.md), shaped like the paper's
 CNN: `blocks` x (conv k x k -> `channels`, bias, ReLU), a projection conv to 1 channel, the pupil-mask
@@ -13,6 +14,11 @@ rows of the slopes reconstructor, B gain tables uniform in [0.5, 1.5], and B - 1
 quantiles of the base estimate's RSS over the golden frames (`codegen.golden_vectors`' synthetic
 frames, seed 0), one of them exactly at a frame's rss2, so the golden sets fill every bin and test
 the `>=` of an edge. --residual marks the network's output as a correction to that base.
+--flux-bins F (F >= 2) gives the base F flux bins (linear_base.flux_scale_edges): F - 1 edges at
+quantiles of the golden frames' flux scales (the slopes' inv_n, 1 / mean valid-pixel ADU), one of
+them exactly at a frame's, with golden frames in every flux bin (asserted), and B RSS bins in each,
+their edges placed on that flux bin's frames; gains [F, B, n]. --edge-frames N is the number of
+synthetic golden frames the edges are placed on (golden_vectors --frames; default 6).
 
 --flux-channel adds input.flux_channel (docs/model-format.md): one more input plane after the frame's,
 reference_total_adu F = the total of a noiseless flat frame at magnitude 8 (the golden frames'
