@@ -81,6 +81,17 @@ def _check_flux_edges(fe, where):
     return f32
 
 
+def _describe(edges):
+    """A short account of a wrong rss_edges_nm for a one-line message."""
+    if not isinstance(edges, list):
+        return repr(edges)[:60]
+    if not edges:
+        return "an empty list"
+    lists = sum(isinstance(e, list) for e in edges)
+    kind = "lists" if lists == len(edges) else "numbers (a flat list)" if lists == 0 else "entries, not all lists"
+    return f"{len(edges)} {kind}"
+
+
 def load_linear_base(d, n_modes):
     """-> None when the manifest has no linear_base (and cnn_output is "modes" or absent), else a dict
     with n_modes, rss_edges_nm, edge2, gains, n_bins, n_flux_bins, flux_scale_edges, flux_edges,
@@ -129,7 +140,7 @@ def load_linear_base(d, n_modes):
         n_flux = len(flux_scale_edges) + 1
         if not isinstance(edges, list) or not all(isinstance(e, list) for e in edges) or len(edges) != n_flux:
             raise InputError(f"{lw}.rss_edges_nm must be a list of {n_flux} lists of RSS edges (one per flux bin: "
-                             f"linear_base.flux_scale_edges has {n_flux - 1} edges), not {edges!r}"[:400])
+                             f"linear_base.flux_scale_edges has {n_flux - 1} edges), not {_describe(edges)}")
         if len({len(e) for e in edges}) != 1:
             raise InputError(f"{lw}.rss_edges_nm: every flux bin needs the same number of RSS edges, not "
                              f"{[len(e) for e in edges]}")
