@@ -37,9 +37,13 @@ ship-data: calibrate
 	done
 
 # Training, export and evaluation of the shipped reconstructor (the `ship` preset of trainer/train.py:
-# quadrant CNN on the residual of the gain-scheduled slopes estimate, fresh detector noise every
-# epoch at magnitudes 7.5-10.5). Resumable like the data: rerun to continue.
+# quadrant CNN on the residual of the flux- and RSS-scheduled slopes estimate, fresh detector noise
+# every epoch at magnitudes 7.5-10.5, warm-started from the committed magnitude-8 model
+# models/hybrid_quadrant). Resumable like the data: rerun to continue. That m8 model itself:
+# `make reproduce SHIP_CONFIG=ship_m8 SHIP_NAME=hybrid_quadrant SHIP=build/ship_m8` (its own run
+# directory; the data are the same, so link or copy build/ship/data and build/ship/test there).
 SHIP_NAME ?= hybrid_quadrant_flux
+SHIP_CONFIG ?= ship
 SHIP_TRAIN_ARGS ?=
 SHIP_TRAIN = $(foreach c,$(shell seq 0 $$(($(SHIP_CHUNKS) - 1))),$(foreach p,$(SHIP_FVALUES),$(SHIP)/data/train_m8_p$(p)_c$(c)))
 SHIP_VAL = $(foreach p,$(SHIP_FVALUES),$(SHIP)/data/val_m8_p$(p)) $(SHIP)/data/val_m9_p2.0 $(SHIP)/data/val_m10_p2.0
@@ -50,7 +54,7 @@ SHIP_TESTS = $(foreach t,m8_p2.0 m9_p2.0 m10_p2.0 m8_p1.8 m8_p2.2,$(SHIP)/test/t
 # evaluation through the C library ($(SHIP)/report). `make ship-release` then copies it to models/.
 reproduce: ship-evaluate
 ship-train: ship-data | $(VENV_STAMP)
-	$(PY) -m trainer.train --config ship --train $(SHIP_TRAIN) --val $(SHIP_VAL) --calib $(CALIB) \
+	$(PY) -m trainer.train --config $(SHIP_CONFIG) --train $(SHIP_TRAIN) --val $(SHIP_VAL) --calib $(CALIB) \
 	  --out $(SHIP)/run $(SHIP_TRAIN_ARGS)
 
 ship-export: ship-train

@@ -37,8 +37,9 @@ $(BUILD)/tests/test_%: tests/c/test_%.c $(SIM_LIB) $(wildcard sim_ref/src/*.h)
 test-c: $(C_TEST_BIN) $(EXTRA_C_TESTS)
 	@set -e; for t in $(C_TEST_BIN) $(EXTRA_C_TESTS); do echo "== $$t"; $$t; done
 
-# The released-model test checks the model the library was built from (RELEASED_MODEL).
-test-py: all $(VENV_STAMP)
+# The released-model test checks the model the library was built from (RELEASED_MODEL); the codegen
+# tests link their own generated models against the runtime-only archive.
+test-py: all $(RT_CORE_LIB) $(VENV_STAMP)
 	PWFS_RELEASED_MODEL=$(RELEASED_MODEL) $(PY) -m pytest -q tests/python $(PYTEST_ARGS)
 
 # The slow pytest tests only (`-m slow`; the full paper calibration takes ~3 min of it on 2 idle

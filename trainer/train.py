@@ -122,12 +122,19 @@ RUN_CONTROL = {"threads", "ckpt_every_steps", "max_steps", "time_limit_min", "ca
 # the result does not depend on the machine's speed.
 # "ship": the shipped model (mk/ship.mk's data: noiseless frames at f-values 1.8, 2.0, 2.2 in
 # chunks, given as several --train directories): the cpu preset's quadrant CNN on the residual of the
-# gain-scheduled slopes reconstructor (gains fitted at magnitude 8), with fresh noise at magnitudes
-# 7.5-10.5 and the flux plane as a fifth input, so that one network serves magnitudes 8-10. Without
-# the flux plane the magnitude range was measured (3,000 frames, 20 epochs) to cost 8 % of the m8
-# residual (26.5 -> 28.7 nm; the gains fitted over the range alone cost 5 %) for 15 % at m10
-# (53.9 -> 45.6 nm): the network cannot tell a faint frame from a bright one. 14 epochs bound the
-# run (~40 min on 2 cores), so `make reproduce` trains the same number on any machine.
+# gain-scheduled slopes reconstructor, with fresh noise at magnitudes 7.5-10.5 and the flux plane as a
+# fifth input, so that one network serves magnitudes 8-10. Measured on the 2,000-frame test sets
+# through the C library (docs/results.md):
+# - the base's tables have a flux axis (4 flux x 8 RSS bins, fitted over the magnitude range with
+#   weights 0.99^rms): the base alone goes from 28.4 / 36.7 / 53.5 nm at m8 / m9 / m10 (one m8
+#   table of 5 bins) to 27.9 / 35.3 / 43.3;
+# - the network starts from the magnitude-8 model (models/hybrid_quadrant, preset "ship_m8", its
+#   flux-plane taps at zero) at lr 3e-4: from a seeded start the network gained 0.1 nm over that base
+#   in 7 epochs (validation 33.53 -> 33.43 nm), warm-started 2.6 nm in 12 (30.96): the mixed
+#   magnitudes leave the bright frames' non-linear correction too few samples to be learnt in the
+#   time, and the m8 model has learnt it. 15 epochs (best at 11; the lr fell to 8e-6), ~24 min on 2
+#   cores, so `make reproduce` trains the same number on any machine.
+# "ship_m8": that magnitude-8 model (fresh noise at m8 alone, 5 RSS bins, seeded start).
 PRESETS = {
     "paper": {"ckpt_every_steps": 20},
     "demo": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
@@ -137,8 +144,11 @@ PRESETS = {
     "cpu": {"layout": "quadrants", "batch_size": 64, "lr": 1e-3, "lr_decay": 0.3, "lr_patience": 2,
             "max_epochs": 200, "patience": 8, "bf16": True, "channels_last": True, "ckpt_every_steps": 100},
 }
+PRESETS["ship_m8"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, max_epochs=14)
 PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_min=7.5, mag_max=10.5,
-                       flux_input=True, flux_ref_mag=8.0, flux_weight=True, gain_fit_mag=8.0, max_epochs=14)
+                       flux_input=True, flux_ref_mag=8.0, flux_weight=True, gain_flux_bins=4, gain_bins=8,
+                       gain_fit_decay=0.99, gain_fit_draws=2, init_from="models/hybrid_quadrant", lr=3e-4,
+                       max_epochs=15)
 
 
 def check_config(cfg):

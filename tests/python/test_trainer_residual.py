@@ -162,7 +162,7 @@ BAD = [
     (["--gain_flux_bins=0"], "--gain_flux_bins (0)"),
     (["--gain_fit_decay=0"], "--gain_fit_decay must be in (0, 1]"),
     (["--gain_fit_decay=1.5"], "--gain_fit_decay must be in (0, 1]"),
-    (["--gain_flux_bins=4"], "--gain_flux_bins > 1 fits gains over a range of fluxes"),   # ship fits at m8
+    (["--gain_fit_mag=8"], "--gain_flux_bins > 1 fits gains over a range of fluxes"),
     (["--gain_flux_bins=4", "--gain_fit_mag=0", "--mag_min=8", "--mag_max=8"],
      "--gain_flux_bins > 1 fits gains over a range of fluxes"),
 ]
@@ -201,13 +201,20 @@ def test_bad_training_sets(sets, calib, tmp_path, capsys, train_dirs, phrase):
 
 def test_ship_preset():
     s = T.load_config("ship")
+    m8 = T.load_config("ship_m8")
     cpu = T.load_config("cpu")
     assert s.target == "residual" and s.fresh_noise and (s.mag_min, s.mag_max) == (7.5, 10.5)
-    assert s.flux_input and s.flux_weight and s.flux_ref_mag == 8.0 and s.gain_fit_mag == 8.0
+    assert s.flux_input and s.flux_weight and s.flux_ref_mag == 8.0 and s.gain_fit_mag == 0.0
+    assert (s.gain_flux_bins, s.gain_bins, s.gain_fit_decay, s.gain_fit_draws) == (4, 8, 0.99, 2)
+    assert s.init_from == "models/hybrid_quadrant" and (ROOT / s.init_from / "manifest.json").is_file()
     own = ("target", "fresh_noise", "mag_min", "mag_max", "max_epochs", "flux_input", "flux_ref_mag",
-           "flux_weight", "gain_fit_mag")
-    assert s.max_epochs == 14        # what the released model trained, so make reproduce repeats it
+           "flux_weight", "gain_flux_bins", "gain_bins", "gain_fit_decay", "gain_fit_draws", "init_from", "lr")
+    assert s.max_epochs == 15 and s.lr == 3e-4    # what the released model trained, so make reproduce repeats it
     assert {k: v for k, v in vars(s).items() if k not in own} == {k: v for k, v in vars(cpu).items() if k not in own}
+    # The magnitude-8 model the shipped one starts from: the cpu preset with fresh noise at m8.
+    assert m8.target == "residual" and m8.fresh_noise and (m8.mag_min, m8.mag_max) == (8.0, 8.0)
+    assert not m8.flux_input and m8.gain_flux_bins == 1 and m8.init_from == "" and m8.max_epochs == 14
+    assert {k: v for k, v in vars(m8).items() if k not in own} == {k: v for k, v in vars(cpu).items() if k not in own}
     d = T.load_config("demo")
     assert d.target == "modes" and not d.fresh_noise
 
