@@ -110,6 +110,7 @@ class Bench(FloorRuns, KernelRuns, PeerRuns):
                         log(f"OpenBLAS ({ct or 'default'}) on {fam} failed: {ex}")
         self.run_shipped(models)
         self.fma()
+        self.refloor_shipped()
         checks = self.bit_exact(a.calib)
         machine["loadavg_end"] = list(os.getloadavg())
         machine["steal_whole_run"] = steal_between(stat0, read_stat())

@@ -115,6 +115,17 @@ class KernelRuns:
             f"max {stats['max_us']:.1f} us, floor {floor:.1f} us ({e['floor_kind']}), x{e['p50_over_floor']:.2f}")
         return e
 
+    def refloor_shipped(self):
+        """The shipped entry's conv floor at the run's final FMA peak: the peak is the best of every
+        FMA measurement, and the one after the kernels may beat the one before them."""
+        if getattr(self, "shipped_entry", None) is None:
+            return
+        e, flops_conv = self.shipped_entry
+        conv_floor = flops_conv / (self.peak_per_core() * 2) * 1e-3
+        floor = conv_floor + e["floor_weights_bandwidth_us"]
+        e.update({"floor_us": round(floor, 3), "floor_convs_compute_us": round(conv_floor, 3),
+                  "p50_over_floor": round(e["p50_us"] / floor, 3)})
+
     def run_shipped(self, models):
         """kernels["shipped"]: the default model as an RTC calls it, raw uint16 frame -> modes on 2
         threads, its hybrid path when it has one (else cnn); floor = its convs at the FMA peak plus
@@ -160,6 +171,7 @@ class KernelRuns:
             "cnn_output": man.get("cnn_output", "modes"), "input_layout": man["input"]["layout"],
             "linear_base": (_linear_base_entry(man["linear_base"]) if residual else None),
         })
+        self.shipped_entry = (e, cost["flops_conv"])
         log(f"shipped ({path}): floor {floor:.1f} us = convs {conv_floor:.1f} + weights {bw_floor:.1f} us "
             f"(x{e['p50_over_floor']:.2f}); p99.9 unpreempted {e['p999_unpreempted_us']} us, preempted "
             f"{e['preempted_fraction']}")
