@@ -112,6 +112,40 @@ def test_hybrid_is_slopes_gc_plus_cnn(hyb):
 
 
 # -- bad manifests --------------------------------------------------------------------------------
+def _assert_refused(model_dir, hyb, tmp_path, phrase):
+    """The generator refuses the model in one line naming `phrase`, exit status 2, nothing written."""
+    out = tmp_path / "gen"
+    r = codegen("generate", "--model", model_dir, "--calib", hyb / "cal", "--out", out)
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("codegen: ") and phrase in lines[0], r.stderr
+    assert not out.exists()
+
+
+def _wrappers_exe(hyb, tmp_path, models):
+    """WRAPPERS_C linked with the generated C of models {prefix: model dir} (prefixes a_net, b_net)
+    and the runtime-only archive: the executable's path."""
+    core = os.path.join(BUILD, "lib", "libpwfsrec_core.a")
+    if not os.path.isfile(core):
+        pytest.fail(f"{core} is missing: run make first")
+    objs = []
+    for prefix, m in models.items():
+        r = codegen("generate", "--model", m, "--calib", hyb / "cal", "--out", tmp_path / "gen", "--prefix", prefix)
+        assert r.returncode == 0, r.stderr
+        for src in (f"{prefix}.c", f"{prefix}_weights.S"):
+            o = tmp_path / (src + ".o")
+            subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
+                            f"-I{ROOT}/runtime_c/include", f"-Wa,-I{tmp_path / 'gen'}", "-c",
+                            str(tmp_path / "gen" / src), "-o", str(o)], check=True)
+            objs.append(str(o))
+    (tmp_path / "main.c").write_text(WRAPPERS_C)
+    exe = tmp_path / "w"
+    subprocess.run(["gcc", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Wextra", "-Werror", "-pedantic",
+                    f"-I{ROOT}/runtime_c/include", f"-I{tmp_path / 'gen'}", str(tmp_path / "main.c"), *objs,
+                    core, "-lm", "-pthread", "-o", str(exe)], check=True)
+    return exe
+
+
 def _edit(hyb, tmp_path, edit):
     d = tmp_path / "bad"
     write_model(str(d), 22, channels=3, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
@@ -144,12 +178,7 @@ def _gains(d, a):
 ])
 def test_bad_linear_base_gives_one_line_and_no_output(hyb, tmp_path, edit, phrase):
     d = _edit(hyb, tmp_path, edit)
-    out = tmp_path / "gen"
-    r = codegen("generate", "--model", d, "--calib", hyb / "cal", "--out", out)
-    assert r.returncode == 2, r.stdout + r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("codegen: ") and phrase in lines[0], r.stderr
-    assert not out.exists()
+    _assert_refused(d, hyb, tmp_path, phrase)
 
 
 def test_old_manifests_stay_valid_and_the_paths_follow_the_keys(hyb, tmp_path):
@@ -219,28 +248,11 @@ int main(int argc, char **argv)
 
 
 def test_generated_wrappers_one_gain_table_and_hybrid_in_c(hyb, tmp_path):
-    core = os.path.join(BUILD, "lib", "libpwfsrec_core.a")
-    if not os.path.isfile(core):
-        pytest.fail(f"{core} is missing: run make first")
     one = tmp_path / "one"
     write_model(str(one), 23, channels=2, blocks=1, kernel=3, n_modes=12, calib=str(hyb / "cal"), linear_base=1)
     assert json.loads((one / "manifest.json").read_text())["linear_base"]["rss_edges_nm"] == []
-    objs = []
-    for prefix, m in (("a_net", one), ("b_net", hyb / "m")):
-        r = codegen("generate", "--model", m, "--calib", hyb / "cal", "--out", tmp_path / "gen", "--prefix", prefix)
-        assert r.returncode == 0, r.stderr
-        for src in (f"{prefix}.c", f"{prefix}_weights.S"):
-            o = tmp_path / (src + ".o")
-            subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
-                            f"-I{ROOT}/runtime_c/include", f"-Wa,-I{tmp_path / 'gen'}", "-c",
-                            str(tmp_path / "gen" / src), "-o", str(o)], check=True)
-            objs.append(str(o))
+    exe = _wrappers_exe(hyb, tmp_path, {"a_net": one, "b_net": hyb / "m"})
     assert ".edge2 = NULL" in (tmp_path / "gen" / "a_net.c").read_text()
-    (tmp_path / "main.c").write_text(WRAPPERS_C)
-    exe = tmp_path / "w"
-    subprocess.run(["gcc", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                    f"-I{ROOT}/runtime_c/include", f"-I{tmp_path / 'gen'}", str(tmp_path / "main.c"), *objs,
-                    core, "-lm", "-pthread", "-o", str(exe)], check=True)
     frame = np.random.default_rng(0).poisson(40, (40, 40)).astype(np.uint16)
     frame.tofile(tmp_path / "frame.bin")
     r = subprocess.run([str(exe), str(tmp_path / "frame.bin")], capture_output=True)
@@ -332,12 +344,7 @@ LB = "linear_base"
 ])
 def test_bad_flux_bins_give_one_line_and_no_output(hyb, tmp_path, edit, phrase):
     d = _edit_flux(hyb, tmp_path, edit)
-    out = tmp_path / "gen"
-    r = codegen("generate", "--model", d, "--calib", hyb / "cal", "--out", out)
-    assert r.returncode == 2, r.stdout + r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("codegen: ") and phrase in lines[0], r.stderr
-    assert not out.exists()
+    _assert_refused(d, hyb, tmp_path, phrase)
 
 
 def test_flat_model_generates_no_flux_fields_and_a_flux_model_names_them(hyb, tmp_path):
@@ -373,27 +380,10 @@ def test_flux_binned_models_through_the_c_library_match_the_golden_model(hyb, tm
     with it, generated, compiled and run through the library on the golden frames (every flux bin):
     bit for bit the golden model's (the golden set hflux checks the same on every kernel variant)."""
     from codegen.golden_vectors import synthetic_frames
-    core = os.path.join(BUILD, "lib", "libpwfsrec_core.a")
-    if not os.path.isfile(core):
-        pytest.fail(f"{core} is missing: run make first")
     write_model(str(tmp_path / "a"), 25, channels=2, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
                 linear_base=2, flux_bins=3)
     _flux_model(hyb, tmp_path / "b")
-    objs = []
-    for prefix, m in (("a_net", tmp_path / "a"), ("b_net", tmp_path / "b")):
-        r = codegen("generate", "--model", m, "--calib", hyb / "cal", "--out", tmp_path / "gen", "--prefix", prefix)
-        assert r.returncode == 0, r.stderr
-        for src in (f"{prefix}.c", f"{prefix}_weights.S"):
-            o = tmp_path / (src + ".o")
-            subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
-                            f"-I{ROOT}/runtime_c/include", f"-Wa,-I{tmp_path / 'gen'}", "-c",
-                            str(tmp_path / "gen" / src), "-o", str(o)], check=True)
-            objs.append(str(o))
-    (tmp_path / "main.c").write_text(WRAPPERS_C)
-    exe = tmp_path / "w"
-    subprocess.run(["gcc", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                    f"-I{ROOT}/runtime_c/include", f"-I{tmp_path / 'gen'}", str(tmp_path / "main.c"), *objs,
-                    core, "-lm", "-pthread", "-o", str(exe)], check=True)
+    exe = _wrappers_exe(hyb, tmp_path, {"a_net": tmp_path / "a", "b_net": tmp_path / "b"})
     ga, gb = Golden(str(tmp_path / "a"), str(hyb / "cal")), Golden(str(tmp_path / "b"), str(hyb / "cal"))
     frames = synthetic_frames(np.load(hyb / "cal" / "reference_frame.npy"), 6, 0, 65535, ga.calib["valid"])
     _, ta, sa = ga.slopes_gc_tables(frames)
