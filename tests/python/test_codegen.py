@@ -15,6 +15,7 @@ import pytest
 from codegen.golden import Golden
 from codegen.random_calib import write_calibration
 from codegen.random_model import write_model
+from generated_link import link_models
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 BUILD = os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build"))
@@ -137,25 +138,8 @@ int main(int argc, char **argv)
 
 
 def test_two_prefixed_models_link_into_one_binary(small, tmp_path):
-    core = os.path.join(BUILD, "lib", "libpwfsrec_core.a")
-    if not os.path.isfile(core):
-        pytest.fail(f"{core} is missing: run make first")
     write_model(str(tmp_path / "m2"), 13, channels=5, blocks=2, kernel=5, n_modes=7, calib=str(small / "cal"))
-    objs = []
-    for prefix, m in (("a_net", small / "m"), ("b_net", tmp_path / "m2")):
-        r = codegen("generate", "--model", m, "--out", tmp_path / "gen", "--prefix", prefix)
-        assert r.returncode == 0, r.stderr
-        for src in (f"{prefix}.c", f"{prefix}_weights.S"):
-            o = tmp_path / (src + ".o")
-            subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
-                            f"-I{ROOT}/runtime_c/include", f"-Wa,-I{tmp_path / 'gen'}", "-c",
-                            str(tmp_path / "gen" / src), "-o", str(o)], check=True)
-            objs.append(str(o))
-    (tmp_path / "main.c").write_text(TWO_MODELS_C)
-    exe = tmp_path / "two"
-    subprocess.run(["gcc", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                    f"-I{ROOT}/runtime_c/include", f"-I{tmp_path / 'gen'}", str(tmp_path / "main.c"), *objs,
-                    core, "-lm", "-pthread", "-o", str(exe)], check=True)
+    exe = link_models(tmp_path, {"a_net": small / "m", "b_net": tmp_path / "m2"}, TWO_MODELS_C, "two")
     frame = np.random.default_rng(0).poisson(40, (40, 40)).astype(np.uint16)
     frame.tofile(tmp_path / "frame.bin")
     r = subprocess.run([str(exe), str(tmp_path / "frame.bin")], capture_output=True)

@@ -21,6 +21,7 @@ from codegen.linear_base import edge2_f32
 from codegen.manifest import model_hash
 from codegen.random_calib import write_calibration
 from codegen.random_model import write_model
+from generated_link import link_models
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 BUILD = os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build"))
@@ -120,30 +121,6 @@ def _assert_refused(model_dir, hyb, tmp_path, phrase):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("codegen: ") and phrase in lines[0], r.stderr
     assert not out.exists()
-
-
-def _wrappers_exe(hyb, tmp_path, models):
-    """WRAPPERS_C linked with the generated C of models {prefix: model dir} (prefixes a_net, b_net)
-    and the runtime-only archive: the executable's path."""
-    core = os.path.join(BUILD, "lib", "libpwfsrec_core.a")
-    if not os.path.isfile(core):
-        pytest.fail(f"{core} is missing: run make first")
-    objs = []
-    for prefix, m in models.items():
-        r = codegen("generate", "--model", m, "--calib", hyb / "cal", "--out", tmp_path / "gen", "--prefix", prefix)
-        assert r.returncode == 0, r.stderr
-        for src in (f"{prefix}.c", f"{prefix}_weights.S"):
-            o = tmp_path / (src + ".o")
-            subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
-                            f"-I{ROOT}/runtime_c/include", f"-Wa,-I{tmp_path / 'gen'}", "-c",
-                            str(tmp_path / "gen" / src), "-o", str(o)], check=True)
-            objs.append(str(o))
-    (tmp_path / "main.c").write_text(WRAPPERS_C)
-    exe = tmp_path / "w"
-    subprocess.run(["gcc", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                    f"-I{ROOT}/runtime_c/include", f"-I{tmp_path / 'gen'}", str(tmp_path / "main.c"), *objs,
-                    core, "-lm", "-pthread", "-o", str(exe)], check=True)
-    return exe
 
 
 def _edit(hyb, tmp_path, edit):
@@ -251,7 +228,7 @@ def test_generated_wrappers_one_gain_table_and_hybrid_in_c(hyb, tmp_path):
     one = tmp_path / "one"
     write_model(str(one), 23, channels=2, blocks=1, kernel=3, n_modes=12, calib=str(hyb / "cal"), linear_base=1)
     assert json.loads((one / "manifest.json").read_text())["linear_base"]["rss_edges_nm"] == []
-    exe = _wrappers_exe(hyb, tmp_path, {"a_net": one, "b_net": hyb / "m"})
+    exe = link_models(tmp_path, {"a_net": one, "b_net": hyb / "m"}, WRAPPERS_C, "w", hyb / "cal")
     assert ".edge2 = NULL" in (tmp_path / "gen" / "a_net.c").read_text()
     frame = np.random.default_rng(0).poisson(40, (40, 40)).astype(np.uint16)
     frame.tofile(tmp_path / "frame.bin")
@@ -383,7 +360,7 @@ def test_flux_binned_models_through_the_c_library_match_the_golden_model(hyb, tm
     write_model(str(tmp_path / "a"), 25, channels=2, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
                 linear_base=2, flux_bins=3)
     _flux_model(hyb, tmp_path / "b")
-    exe = _wrappers_exe(hyb, tmp_path, {"a_net": tmp_path / "a", "b_net": tmp_path / "b"})
+    exe = link_models(tmp_path, {"a_net": tmp_path / "a", "b_net": tmp_path / "b"}, WRAPPERS_C, "w", hyb / "cal")
     ga, gb = Golden(str(tmp_path / "a"), str(hyb / "cal")), Golden(str(tmp_path / "b"), str(hyb / "cal"))
     frames = synthetic_frames(np.load(hyb / "cal" / "reference_frame.npy"), 6, 0, 65535, ga.calib["valid"])
     _, ta, sa = ga.slopes_gc_tables(frames)
