@@ -19,6 +19,8 @@ import hashlib
 
 import numpy as np
 
+from pwfs_formats import calibration_array
+
 VERSION = 1
 N_PROBES = 4
 # |difference| tolerances. Modes are unit RMS, so |d proj| <= RMS(d mode) (Cauchy-Schwarz):
@@ -50,7 +52,7 @@ def _sha(a, dtype):
 
 def fingerprint(calib_dir, n_modes):
     """-> dict (JSON-ready) for the calibration directory's first n_modes modes."""
-    load = lambda n: np.load(f"{calib_dir}/{n}.npy")  # noqa: E731
+    load = lambda n: calibration_array(calib_dir, n)  # noqa: E731
     pupil = load("pupil").astype(bool)
     modes = load("kl_modes")
     if modes.shape[0] < n_modes:

@@ -17,7 +17,7 @@ from . import GENERATOR_VERSION
 from . import layout as L
 from .emit import array_body, c_name, c_string, check_prefix, float_literal
 from .fingerprint import mismatch as fingerprint_mismatch
-from .linear_base import load_linear_base, plan_hybrid, plan_slopes_gc
+from .linear_base import plan_hybrid, plan_slopes_gc
 from .manifest import InputError, load_calibration, load_model
 
 PATHS = ("cnn", "slopes", "frame", "slopes_gc", "hybrid")    # pwfsrec_path order
@@ -65,97 +65,97 @@ def _flux_plane(model, prefix):
     """The PRE_CNN op's flux plane (input.flux_channel), or None: its channel (the last input one,
     after the frame's) and the names and exact literals of its constants (docs/arithmetic.md
     section 2), which the header defines."""
-    fc = model["flux_channel"]
+    fc = model.flux_channel
     if fc is None:
         return None
     P = prefix.upper()
-    return {"plane": model["frame_channels"], "plane_name": f"{P}_FLUX_PLANE",
-            "k": float_literal(fc["k"]), "k_name": f"{P}_FLUX_K", "max": float_literal(fc["max32"]),
-            "max_name": f"{P}_FLUX_MAX", "reference_total_adu": repr(fc["reference_total_adu"]),
-            "max_json": repr(fc["max"]), "scale": repr(model["scale"])}
+    return {"plane": model.frame_channels, "plane_name": f"{P}_FLUX_PLANE",
+            "k": float_literal(fc.k), "k_name": f"{P}_FLUX_K", "max": float_literal(fc.max32),
+            "max_name": f"{P}_FLUX_MAX", "reference_total_adu": repr(fc.reference_total_adu),
+            "max_json": repr(fc.max), "scale": repr(model.scale)}
 
 
 def _plan_cnn(model, arr, storage, prefix):
-    c_in, h, w = model["input"]
-    convs = [l for l in model["layers"] if l["type"] == "conv2d"]
-    halo = max([l["pad"] for l in convs], default=0)
-    c_max = max([c_in] + [l["cout"] for l in convs])
+    c_in, h, w = model.input
+    convs = [l for l in model.layers if l.type == "conv2d"]
+    halo = max([l.pad for l in convs], default=0)
+    c_max = max([c_in] + [l.cout for l in convs])
     g = L.geometry(c_in, h, w, halo)
     tensor_floats = L.align(c_max * g["plane_stride"])
     bufs = [0, tensor_floats]
     vec_base = 2 * tensor_floats
-    vec_cap = max([l.get("n_in", 0) for l in model["layers"]] + [l.get("n_out", 0) + 16 for l in model["layers"]]
-                  + [int(l["indices"].size) for l in model["layers"] if l["type"] == "pupil_gather"])
+    vec_cap = max([(l.n_in or 0) for l in model.layers] + [(l.n_out or 0) + 16 for l in model.layers]
+                  + [int(l.indices.size) for l in model.layers if l.type == "pupil_gather"])
     vec_cap = L.align(vec_cap + 16)
     vecs = [vec_base, vec_base + vec_cap]
     end = vec_base + 2 * vec_cap
 
-    supports = L.conv_supports(model["layers"], (h, w))
-    ref = arr.add("cnn_ref", _ref(model["reference_frame"], model["scale"]),
+    supports = L.conv_supports(model.layers, (h, w))
+    ref = arr.add("cnn_ref", _ref(model.reference_frame, model.scale),
                   "ref_cnn[p] = RN32(1000 I0[p] / fsum(I0)), docs/arithmetic.md section 2")
     ops = [{"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_CNN", "name": "preprocess", "torch": None,
-            "in": 0, "out": bufs[0], "ref": ref, "scale": float_literal(np.float32(model["scale"])),
-            "layout": "PWFSREC_LAYOUT_FULL" if model["layout"] == "full" else "PWFSREC_LAYOUT_QUADRANTS",
+            "in": 0, "out": bufs[0], "ref": ref, "scale": float_literal(np.float32(model.scale)),
+            "layout": "PWFSREC_LAYOUT_FULL" if model.layout == "full" else "PWFSREC_LAYOUT_QUADRANTS",
             "geom": dict(g, c=c_in), "flux": _flux_plane(model, prefix)}]
     cur, cur_kind, cur_c, vi = 0, "tensor", c_in, 0
-    layers = model["layers"]
+    layers = model.layers
     i = 0
     while i < len(layers):
         lay = layers[i]
-        nm = c_name(lay["name"])
-        if lay["type"] == "conv2d":
-            fuse = i + 1 < len(layers) and layers[i + 1]["type"] == "relu"
+        nm = c_name(lay.name)
+        if lay.type == "conv2d":
+            fuse = i + 1 < len(layers) and layers[i + 1].type == "relu"
             out = 1 - cur
-            wo = arr.add(f"{nm}_w_oihw", lay["weight"], f"{lay['name']}: [cout][cin][k][k]")
-            wb = arr.add(f"{nm}_w_blocked", L.conv_blocked(lay["weight"]),
-                         f"{lay['name']}: channel groups {L.channel_groups(lay['cout'])}, [cin][k][k][group]")
-            b = arr.add(f"{nm}_bias", lay["bias"], lay["name"]) if lay["bias"] is not None else None
+            wo = arr.add(f"{nm}_w_oihw", lay.weight, f"{lay.name}: [cout][cin][k][k]")
+            wb = arr.add(f"{nm}_w_blocked", L.conv_blocked(lay.weight),
+                         f"{lay.name}: channel groups {L.channel_groups(lay.cout)}, [cin][k][k][group]")
+            b = arr.add(f"{nm}_bias", lay.bias, lay.name) if lay.bias is not None else None
             offs, masks = L.tile_list(g, supports[i])
             n_sup = int(supports[i].sum())
             sup = (f"support: {n_sup} of {h * w} pixels ({100.0 * n_sup / (h * w):.1f} %), "
                    f"{offs.size} 16-pixel tiles ({L.LANES * offs.size / max(n_sup, 1):.3f} x its pixels in lanes)")
-            to = arr.add(f"{nm}_tile_offset", offs, f"{lay['name']} {sup}: plane offset of each tile")
-            tm = arr.add(f"{nm}_tile_mask", masks, f"{lay['name']} {sup}: bit l set = pixel offset + l is computed")
-            ops.append({"tpl": "op_conv2d", "type": "PWFSREC_OP_CONV2D", "name": lay["name"],
-                        "torch": lay["torch"], "in": bufs[cur], "out": bufs[out], "geom": dict(g, c=lay["cout"]),
-                        "cin": lay["cin"], "cout": lay["cout"], "kernel": lay["kernel"], "pad": lay["pad"],
+            to = arr.add(f"{nm}_tile_offset", offs, f"{lay.name} {sup}: plane offset of each tile")
+            tm = arr.add(f"{nm}_tile_mask", masks, f"{lay.name} {sup}: bit l set = pixel offset + l is computed")
+            ops.append({"tpl": "op_conv2d", "type": "PWFSREC_OP_CONV2D", "name": lay.name,
+                        "torch": lay.torch, "in": bufs[cur], "out": bufs[out], "geom": dict(g, c=lay.cout),
+                        "cin": lay.cin, "cout": lay.cout, "kernel": lay.kernel, "pad": lay.pad,
                         "relu": int(fuse), "w_oihw": wo, "w_blocked": wb, "bias": b, "tile_offset": to,
                         "tile_mask": tm, "n_tiles": int(offs.size), "support": sup,
-                        "relu_name": layers[i + 1]["name"] if fuse else None})
-            cur, cur_c = out, lay["cout"]
+                        "relu_name": layers[i + 1].name if fuse else None})
+            cur, cur_c = out, lay.cout
             i += 2 if fuse else 1
             continue
-        if lay["type"] == "relu":
+        if lay.type == "relu":
             at = bufs[cur] if cur_kind == "tensor" else vecs[vi]
             count = cur_c * g["plane_stride"] if cur_kind == "tensor" else L.align(cur_c)
-            ops.append({"tpl": "op_relu", "type": "PWFSREC_OP_RELU", "name": lay["name"], "torch": lay["torch"],
+            ops.append({"tpl": "op_relu", "type": "PWFSREC_OP_RELU", "name": lay.name, "torch": lay.torch,
                         "in": at, "out": at, "count": count})
-        elif lay["type"] == "pupil_gather" or (lay["type"] == "linear" and cur_kind == "tensor"):
+        elif lay.type == "pupil_gather" or (lay.type == "linear" and cur_kind == "tensor"):
             # a linear straight after a tensor reads it flattened: an implicit gather of every pixel
-            idx = lay["indices"] if lay["type"] == "pupil_gather" else np.arange(cur_c * h * w, dtype=np.int32)
-            gname = lay["name"] if lay["type"] == "pupil_gather" else lay["name"] + "_flatten"
+            idx = lay.indices if lay.type == "pupil_gather" else np.arange(cur_c * h * w, dtype=np.int32)
+            gname = lay.name if lay.type == "pupil_gather" else lay.name + "_flatten"
             tab = arr.add(f"{c_name(gname)}_index", L.padded_offsets(idx, dict(g, c=cur_c)),
                           f"{gname}: offsets into the padded tensor, manifest order")
-            ops.append({"tpl": "op_gather", "type": "PWFSREC_OP_GATHER", "name": gname, "torch": lay["torch"],
+            ops.append({"tpl": "op_gather", "type": "PWFSREC_OP_GATHER", "name": gname, "torch": lay.torch,
                         "in": bufs[cur], "out": vecs[0], "index": tab, "n": int(idx.size)})
             cur_kind, vi, cur_c = "vector", 0, int(idx.size)
-            if lay["type"] == "pupil_gather":
+            if lay.type == "pupil_gather":
                 i += 1
                 continue
-        if lay["type"] == "linear":
+        if lay.type == "linear":
             try:
-                blocked, nb = L.rows16(lay["weight"], storage)
+                blocked, nb = L.rows16(lay.weight, storage)
             except ValueError as e:           # storage range
-                raise InputError(f"{os.path.join(model['dir'], 'manifest.json')}: layer {lay['name']!r}: {e}") from None
-            wn = arr.add(f"{nm}_w_rows16", blocked, f"{lay['name']}: [{nb}][{lay['n_in']}][16] {storage}")
-            b = arr.add(f"{nm}_bias", lay["bias"], lay["name"]) if lay["bias"] is not None else None
-            ops.append({"tpl": "op_linear", "type": "PWFSREC_OP_LINEAR", "name": lay["name"],
-                        "torch": lay["torch"], "in": vecs[vi], "out": vecs[1 - vi], "n_in": lay["n_in"],
-                        "n_out": lay["n_out"], "n_blocks": nb, "wtype": _wtype(storage), "w_rows16": wn,
+                raise InputError(f"{os.path.join(model.dir, 'manifest.json')}: layer {lay.name!r}: {e}") from None
+            wn = arr.add(f"{nm}_w_rows16", blocked, f"{lay.name}: [{nb}][{lay.n_in}][16] {storage}")
+            b = arr.add(f"{nm}_bias", lay.bias, lay.name) if lay.bias is not None else None
+            ops.append({"tpl": "op_linear", "type": "PWFSREC_OP_LINEAR", "name": lay.name,
+                        "torch": lay.torch, "in": vecs[vi], "out": vecs[1 - vi], "n_in": lay.n_in,
+                        "n_out": lay.n_out, "n_blocks": nb, "wtype": _wtype(storage), "w_rows16": wn,
                         "lin_bias": b})
-            vi, cur_c = 1 - vi, lay["n_out"]
+            vi, cur_c = 1 - vi, lay.n_out
         i += 1
-    return {"ops": ops, "out": ops[-1]["out"], "n_out": model["n_modes"], "end": end}
+    return {"ops": ops, "out": ops[-1]["out"], "n_out": model.n_modes, "end": end}
 
 
 def _wtype(storage):
@@ -165,26 +165,26 @@ def _wtype(storage):
 def _plan_linear(kind, calib, arr, storage, base):
     """The linear paths work above `base`, the end of the CNN's region: the CNN keeps the zero halos
     of its padded tensors between calls, so nothing else may write there."""
-    r = calib["reconstructor_" + kind]
+    r = getattr(calib, "reconstructor_" + kind)
     n_modes, n_in = r.shape
     blocked, nb = L.rows16(r, storage)
     x_off = L.align(base)
     out_off = x_off + L.align(n_in)
     wn = arr.add(f"{kind}_R_rows16", blocked, f"reconstructor_{kind}.npy: [{nb}][{n_in}][16] {storage}")
     if kind == "frame":
-        s0 = math.fsum(calib["reference_frame"].astype(np.float64).reshape(-1))
-        ref = arr.add("frame_ref", (calib["reference_frame"].astype(np.float64) / s0).astype(np.float32),
+        s0 = math.fsum(calib.reference_frame.astype(np.float64).reshape(-1))
+        ref = arr.add("frame_ref", (calib.reference_frame.astype(np.float64) / s0).astype(np.float32),
                       "ref_frame[p] = RN32(I0[p] / fsum(I0)), docs/arithmetic.md section 2")
         pre = {"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_FRAME", "name": "preprocess_frame",
                "torch": None, "in": 0, "out": x_off, "ref": ref, "scale": float_literal(np.float32(1.0)),
-               "geom": {"c": 1, "h": calib["reference_frame"].shape[0], "w": calib["reference_frame"].shape[1],
-                        "halo": 0, "row_stride": calib["reference_frame"].shape[1], "plane_stride": 0}}
+               "geom": {"c": 1, "h": calib.reference_frame.shape[0], "w": calib.reference_frame.shape[1],
+                        "halo": 0, "row_stride": calib.reference_frame.shape[1], "plane_stride": 0}}
     else:
-        ref = arr.add("slopes_ref", calib["reference_slopes"], "reference_slopes.npy [Sx..., Sy...]")
-        valid = arr.add("slopes_valid", calib["valid_pixels"], "valid_pixels.npy [4][n_valid], pupils I1..I4")
+        ref = arr.add("slopes_ref", calib.reference_slopes, "reference_slopes.npy [Sx..., Sy...]")
+        valid = arr.add("slopes_valid", calib.valid_pixels, "valid_pixels.npy [4][n_valid], pupils I1..I4")
         pre = {"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_SLOPES", "name": "preprocess_slopes",
                "torch": None, "in": 0, "out": x_off, "ref": ref, "valid": valid,
-               "n_valid": calib["n_valid"], "scale": float_literal(np.float32(1.0))}
+               "n_valid": calib.n_valid, "scale": float_literal(np.float32(1.0))}
     lin = {"tpl": "op_linear", "type": "PWFSREC_OP_LINEAR", "name": f"reconstructor_{kind}", "torch": None,
            "in": x_off, "out": out_off, "n_in": n_in, "n_out": n_modes, "n_blocks": nb,
            "wtype": _wtype(storage), "w_rows16": wn, "lin_bias": None}
@@ -208,9 +208,9 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
     if not (1 <= int(saturation_adu) <= 65536):
         raise InputError(f"--saturation-adu must be in 1..65536, not {saturation_adu}")
     model = load_model(model_dir)
-    calib = load_calibration(calib_dir, (model["frame_h"], model["frame_w"])) if calib_dir else None
-    if calib is not None and model["calibration_fingerprint"] is not None:
-        why = fingerprint_mismatch(model["calibration_fingerprint"], calib_dir)
+    calib = load_calibration(calib_dir, (model.frame_h, model.frame_w)) if calib_dir else None
+    if calib is not None and model.calibration_fingerprint is not None:
+        why = fingerprint_mismatch(model.calibration_fingerprint, calib_dir)
         if why:
             raise InputError(f"{calib_dir} is not the calibration {model_dir} was trained on: {why}; "
                              f"give its CALIB, or recompute it with `make calibrate` from this tree "
@@ -223,20 +223,20 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
                 programs[kind] = _plan_linear(kind, calib, arr, storage, programs["cnn"]["end"])
             except ValueError as e:           # storage range
                 raise InputError(f"{calib_dir}: reconstructor_{kind}: {e}") from None
-    base = load_linear_base(model_dir, model["n_modes"])       # linear_base, cnn_output (validated)
+    base = model.linear_base
     if base is not None and calib is not None:
         programs["slopes_gc"] = plan_slopes_gc(base, calib, programs["slopes"]["tables"], arr, storage,
                                                programs["cnn"]["end"], model_dir, calib_dir)
-        if base["cnn_output"] == "residual":
+        if base.cnn_output == "residual":
             programs["hybrid"] = plan_hybrid(programs["slopes_gc"], programs["cnn"])
     ws_floats = max(p["end"] for p in programs.values())
     options = options_line(prefix, storage, saturation_adu)
-    build_hash = make_build_hash(model["sha256"], calib["sha256"] if calib else None, options)
+    build_hash = make_build_hash(model.model_hash, calib.calib_hash if calib else None, options)
     ctx = {
         "prefix": prefix, "PREFIX": prefix.upper(), "version": GENERATOR_VERSION, "options": options,
         "model": model, "calib": calib, "programs": programs, "arrays": arr, "storage": storage,
         "workspace_bytes": 4 * ws_floats, "saturation_adu": int(saturation_adu), "build_hash": build_hash,
-        "name_literal": c_string(model["name"]), "c_string": c_string, "flux": programs["cnn"]["ops"][0]["flux"],
+        "name_literal": c_string(model.name), "c_string": c_string, "flux": programs["cnn"]["ops"][0]["flux"],
         "n_modes": {k: programs[k]["n_out"] if k in programs else 0 for k in PATHS}, "paths": PATHS,
         "gain_flux": next((o for o in programs["slopes_gc"]["ops"] if o["tpl"] == "op_gain" and o["n_flux_bins"] > 1),
                           None) if "slopes_gc" in programs else None,
@@ -254,7 +254,7 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
         written += _write_if_changed(os.path.join(out_dir, name), text.encode())
     written += _write_if_changed(os.path.join(out_dir, f"{prefix}_weights.bin"), arr.blob_bytes())
     return {"files": sorted(list(files) + [f"{prefix}_weights.bin"]), "written": written,
-            "model_sha256": model["sha256"], "build_hash": build_hash, "workspace_bytes": 4 * ws_floats,
+            "model_sha256": model.model_hash, "build_hash": build_hash, "workspace_bytes": 4 * ws_floats,
             "blob_bytes": len(arr.blob_bytes())}
 
 

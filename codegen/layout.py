@@ -117,22 +117,22 @@ def conv_supports(layers, hw):
     tensor_in, kind = [], "tensor"
     for lay in layers:              # which layers read the tensor (the rest read the vector)
         tensor_in.append(kind == "tensor")
-        if lay["type"] in ("pupil_gather", "linear"):
+        if lay.type in ("pupil_gather", "linear"):
             kind = "vector"
     need, out = np.ones((h, w), bool), {}
     for i in reversed(range(len(layers))):
         lay = layers[i]
         if not tensor_in[i]:
             continue
-        if lay["type"] == "pupil_gather":
+        if lay.type == "pupil_gather":
             need = np.zeros(h * w, bool)
-            need[np.asarray(lay["indices"], np.int64) % (h * w)] = True
+            need[np.asarray(lay.indices, np.int64) % (h * w)] = True
             need = need.reshape(h, w)
-        elif lay["type"] == "linear":
+        elif lay.type == "linear":
             need = np.ones((h, w), bool)
-        elif lay["type"] == "conv2d":
+        elif lay.type == "conv2d":
             out[i] = need
-            need = dilate(need, lay["pad"])
+            need = dilate(need, lay.pad)
     return out
 
 

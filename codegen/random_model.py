@@ -33,6 +33,8 @@ import sys
 
 import numpy as np
 
+from pwfs_formats.quadrant import pupil_indices
+
 from . import GENERATOR_VERSION
 from .synthetic import pupil_local_mask, random_calibration
 
@@ -40,12 +42,8 @@ from .synthetic import pupil_local_mask, random_calibration
 def _mask_indices(layout, det_px, pupil_px, valid):
     if layout == "full":
         return np.sort(valid.reshape(-1)).astype(np.int32)
-    # quadrants: the final tensor is 1 x H/2 x W/2, each pupil centred in its quadrant; the mask is
-    # the union over the four pupils of their pixels in quadrant coordinates.
-    q = det_px // 2
-    flat = valid.reshape(-1)
-    r, c = flat // det_px, flat % det_px
-    return np.unique((r % q) * q + (c % q)).astype(np.int32)
+    # quadrants: the final tensor is 1 x H/2 x W/2, each pupil centred in its quadrant
+    return pupil_indices(valid, (det_px, det_px), layout).astype(np.int32)
 
 
 def write_model(out, seed, layout="full", channels=16, blocks=3, kernel=5, n_modes=400, calib=None,
