@@ -1,159 +1,21 @@
 """Datasets written by `pwfs-sim dataset`, their calibration, and the network input.
 
-Dataset directory (sim_ref/README.md): frames.npy uint16 [N,H,W] (ADU) and/or frames_noiseless.npy
-float32 [N,H,W] (fractions of the entering photons), coeffs.npy float32 [N,n_modes] (true KL
-coefficients, nm), rms_nm.npy float32 [N] (map RMS over the pupil), rss_nm.npy float32 [N] (RSS of the
-coefficients), linear_slopes.npy float32 [N,n_modes], metadata.json.
-Calibration directory: metadata.json, reference_frame.npy float32 [H,W] (I0), valid_pixels.npy int32
-[4,n_valid] (flat detector indices, rows I1..I4), and more that the trainer does not read.
+The directories are read by pwfs_formats (docs/dataset-format.md, docs/calibration-format.md),
+whose readers this module re-exports under the trainer's names; here: several datasets read as one
+(Concat), the preprocessing and the batches.
 
 Everything is memory-mapped: the paper's training set (17,100 x 140 x 140 uint16) is 670 MB and is
 read one batch at a time.
 """
 import hashlib
-import json
 import math
-import os
-from dataclasses import dataclass
 
 import numpy as np
 
-# Parameters a dataset sets on its own without changing the calibration (sim_ref/src/params.h): the
-# wavefront statistics of the maps and the photometry/detector (the calibration is noiseless, in
-# fractions of the entering photons). Every other shared parameter must match.
-DATASET_ONLY_PARAMS = frozenset({
-    "fvalue", "rms_min_nm", "rms_max_nm", "screen_oversize",
-    "zero_point_ph_s_m2_nm", "throughput", "frame_time_s",
-    "em_gain", "read_noise_e", "e_per_adu", "dark_e",
-})
-
-
-class CalibrationMismatch(ValueError):
-    """The dataset was simulated with another calibration than the one given (one-line message)."""
-
-
-def sha256_file(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _read_json(path):
-    with open(path) as f:
-        return json.load(f)
-
-
-def _params(meta):
-    """The simulator parameters recorded in a metadata.json: its "params" object, else its top-level
-    scalars (the exact layout is the simulator's; both are accepted)."""
-    if isinstance(meta.get("params"), dict):
-        return meta["params"]
-    return {k: v for k, v in meta.items() if isinstance(v, (int, float, str, bool))}
-
-
-# ---------------------------------------------------------------------------------------------------
-# Calibration
-
-@dataclass
-class Calibration:
-    dir: str
-    metadata: dict
-    id: str                      # the simulator's calibration_id (FNV-1a of params + code version)
-    sha256: str                  # SHA-256 of metadata.json: the provenance hash of exported models
-    reference_frame: np.ndarray  # (H, W) float32, noiseless flat-wavefront frame I0
-    valid_pixels: np.ndarray     # (4, n_valid) int32, flat detector indices, rows I1..I4
-
-    @property
-    def frame_shape(self):
-        return self.reference_frame.shape
-
-    @property
-    def identities(self):
-        """Every name this calibration goes by: its calibration_id, a sha256 it declares, and the
-        SHA-256 of its metadata.json."""
-        m = self.metadata
-        return {v for v in (self.id, m.get("sha256"), (m.get("calibration") or {}).get("sha256"),
-                            self.sha256) if v}
-
-
-def open_calibration(path):
-    path = os.fspath(path)
-    meta_path = os.path.join(path, "metadata.json")
-    if not os.path.isfile(meta_path):
-        raise FileNotFoundError(f"{path}: not a calibration directory (no metadata.json)")
-    meta = _read_json(meta_path)
-    ref = np.load(os.path.join(path, "reference_frame.npy")).astype(np.float32)
-    valid = np.load(os.path.join(path, "valid_pixels.npy"))
-    if ref.ndim != 2:
-        raise ValueError(f"{path}/reference_frame.npy: expected [H,W], got shape {ref.shape}")
-    if valid.ndim != 2 or valid.shape[0] != 4:
-        raise ValueError(f"{path}/valid_pixels.npy: expected [4,n_valid], got shape {valid.shape}")
-    if valid.min() < 0 or valid.max() >= ref.size:
-        raise ValueError(f"{path}/valid_pixels.npy: indices outside the {ref.shape} frame")
-    return Calibration(path, meta, meta.get("calibration_id") or meta.get("sha256"),
-                       sha256_file(meta_path), ref, valid.astype(np.int32))
-
-
-def check_calibration(ds_meta, ds_dir, calib):
-    """Refuses (CalibrationMismatch, one line) a dataset simulated with another calibration.
-    The dataset's metadata["calibration"] names its calibration by "id" (what pwfs-sim writes: the
-    calibration_id) or "sha256"; when it names one, that decides. Otherwise the parameters are
-    compared: calibration["params"] when recorded, else the dataset's own "params" less
-    DATASET_ONLY_PARAMS (the same list as pwfs-sim's dataset command)."""
-    block = ds_meta.get("calibration") if isinstance(ds_meta.get("calibration"), dict) else {}
-    named = [v for v in (block.get("id"), block.get("sha256")) if v]
-    if named:
-        if set(named) & calib.identities:
-            return
-        raise CalibrationMismatch(
-            f"dataset {ds_dir} was simulated with calibration {named[0][:16]}, but {calib.dir} is "
-            f"calibration {(calib.id or calib.sha256)[:16]}: use the matching --calib or re-simulate")
-    if isinstance(block.get("params"), dict):
-        ds_params, skip = block["params"], frozenset()
-    else:
-        ds_params, skip = _params(ds_meta), DATASET_ONLY_PARAMS
-    cal_params = _params(calib.metadata)
-    shared = sorted((set(ds_params) & set(cal_params)) - skip)
-    if not shared:
-        raise CalibrationMismatch(
-            f"dataset {ds_dir}: metadata.json names no calibration and shares no parameters with "
-            f"{calib.dir}/metadata.json, so the calibration cannot be checked")
-    for k in shared:
-        if ds_params[k] != cal_params[k]:
-            raise CalibrationMismatch(
-                f"dataset {ds_dir} was simulated with {k} = {ds_params[k]!r}, but calibration "
-                f"{calib.dir} has {k} = {cal_params[k]!r}: use the matching --calib or re-simulate")
-
-
-# ---------------------------------------------------------------------------------------------------
-# Dataset
-
-@dataclass
-class Dataset:
-    dir: str
-    metadata: dict
-    metadata_sha256: str
-    frames: np.ndarray         # (N, H, W) uint16 ADU or float32 fractions, memory-mapped
-    frames_kind: str           # "noisy" (frames.npy) or "noiseless" (frames_noiseless.npy)
-    coeffs: np.ndarray         # (N, n_modes_all) float32 nm, memory-mapped
-    rms_nm: np.ndarray         # (N,) float32, map RMS over the pupil (the sample weights use it)
-    rss_nm: np.ndarray         # (N,) float32, RSS of the true coefficients (the paper's x axis)
-    linear_slopes: np.ndarray  # (N, n_modes_all) float32 or None
-
-    def __len__(self):
-        return self.frames.shape[0]
-
-    def describe(self):
-        """What the run log records about this dataset."""
-        return {"dir": os.path.abspath(self.dir), "metadata_sha256": self.metadata_sha256,
-                "frames": self.frames_kind, "n_frames": len(self),
-                "n_modes": int(self.coeffs.shape[1])}
-
-    def rows(self, name, idx):
-        """A copy of rows idx (increasing) of one array: frames, coeffs, rms_nm, rss_nm, linear_slopes."""
-        return np.array(getattr(self, name)[np.asarray(idx)])
+from pwfs_formats import (DATASET_ONLY_PARAMS, Calibration, CalibrationMismatch, Dataset,  # noqa: F401
+                          check_calibration, open_calibration, open_dataset, sha256_file)
+from pwfs_formats.quadrant import layout_shape, to_layout  # noqa: F401
+from pwfs_formats.quadrant import pupil_indices as mask_indices  # noqa: F401
 
 
 class Concat:
@@ -194,40 +56,6 @@ class Concat:
                 "metadata_sha256": hashlib.sha256("\n".join(shas).encode()).hexdigest()}
 
 
-def open_dataset(path, calib, frames="auto"):
-    """frames: "noisy" (frames.npy), "noiseless" (frames_noiseless.npy) or "auto" (noisy when present)."""
-    path = os.fspath(path)
-    meta_path = os.path.join(path, "metadata.json")
-    if not os.path.isfile(meta_path):
-        raise FileNotFoundError(f"{path}: not a dataset directory (no metadata.json)")
-    meta = _read_json(meta_path)
-    check_calibration(meta, path, calib)
-
-    def load(name, required=True):
-        p = os.path.join(path, name)
-        if not os.path.isfile(p):
-            if required:
-                raise FileNotFoundError(f"{path}: missing {name}")
-            return None
-        return np.load(p, mmap_mode="r")
-
-    noisy = os.path.isfile(os.path.join(path, "frames.npy"))
-    kind = {"auto": "noisy" if noisy else "noiseless"}.get(frames, frames)
-    if kind not in ("noisy", "noiseless"):
-        raise ValueError(f"frames must be auto, noisy or noiseless, not {frames!r}")
-    fr = load("frames.npy" if kind == "noisy" else "frames_noiseless.npy")
-    coeffs, rms, rss = load("coeffs.npy"), load("rms_nm.npy"), load("rss_nm.npy")
-    lin = load("linear_slopes.npy", required=False)
-    n = fr.shape[0]
-    if fr.ndim != 3 or fr.shape[1:] != calib.frame_shape:
-        raise ValueError(f"{path}: frames of shape {fr.shape[1:]}, calibration frames are "
-                         f"{calib.frame_shape}")
-    for name, a in (("coeffs", coeffs), ("rms_nm", rms), ("rss_nm", rss), ("linear_slopes", lin)):
-        if a is not None and a.shape[0] != n:
-            raise ValueError(f"{path}: {name}.npy has {a.shape[0]} rows, frames have {n}")
-    return Dataset(path, meta, sha256_file(meta_path), fr, kind, coeffs, rms, rss, lin)
-
-
 # ---------------------------------------------------------------------------------------------------
 # Preprocessing: frame -> reduced intensity -> scaling -> layout
 
@@ -265,43 +93,6 @@ def reduced_intensity(frames, ref, scale):
         raise ValueError(f"frame {int(np.argmax(total <= 0))} has no flux (sum <= 0)")
     s = np.float32(scale) / total.astype(np.float32)                         # (N,) float32
     return fmaf(frames.astype(np.float32), s[:, None, None], -ref)           # (N, H, W)
-
-
-def to_layout(x, layout):
-    """(N, H, W) -> (N, C, h, w). "full": C = 1. "quadrants": C = 4, channel 2*qr + qc holds
-    frame[qr*H/2:(qr+1)*H/2, qc*W/2:(qc+1)*W/2] (docs/model-format.md)."""
-    n, h, w = x.shape
-    if layout == "full":
-        return x[:, None]
-    if layout == "quadrants":
-        if h % 2 or w % 2:
-            raise ValueError(f"quadrants layout needs even frame sides, got {h}x{w}")
-        q = x.reshape(n, 2, h // 2, 2, w // 2)                  # (N, qr, r, qc, c)
-        return np.ascontiguousarray(q.transpose(0, 1, 3, 2, 4)).reshape(n, 4, h // 2, w // 2)
-    raise ValueError(f"layout must be full or quadrants, not {layout!r}")
-
-
-def layout_shape(frame_shape, layout, flux_channel=False):
-    """(C, h, w) of the network input for frames of shape (H, W), with the flux plane or not."""
-    h, w = frame_shape
-    c, h, w = (1, h, w) if layout == "full" else (4, h // 2, w // 2)
-    return (c + bool(flux_channel), h, w)
-
-
-def mask_indices(valid_pixels, frame_shape, layout):
-    """Flat indices into the 1 x h x w output of the last conv that the pupil-mask layer keeps,
-    sorted (row-major, so the gather walks memory forward).
-    "full": the union of the four pupils' valid detector pixels, used as they are.
-    "quadrants": each pupil's pixels moved into its quadrant's local coordinates; the union over the
-    four quadrants (equal sets when the pupil images are placed symmetrically)."""
-    h, w = frame_shape
-    flat = np.asarray(valid_pixels, dtype=np.int64).ravel()
-    if layout == "full":
-        return np.unique(flat)
-    if layout == "quadrants":
-        r, c = np.divmod(flat, w)
-        return np.unique((r % (h // 2)) * (w // 2) + (c % (w // 2)))
-    raise ValueError(f"layout must be full or quadrants, not {layout!r}")
 
 
 class Preprocess:

@@ -10,26 +10,22 @@ timestamps; provenance comes from the checkpoint, not from the time of export).
 A network trained on the residual of the gain-scheduled slopes estimate (train.py target=residual)
 also gets linear_gains.npy and the manifest's "linear_base" and "cnn_output": "residual"; its ONNX
 graph is the network alone (the residual).
-Also here: model_hash (the hash the code generator writes into generated C) and a plain NumPy
+The format itself (reading, writing, model_hash) is pwfs_formats'; also here is a plain NumPy
 forward of an exported model, the reference the tests and the evaluation hold the other paths against.
 """
 import argparse
-import filecmp
-import hashlib
-import json
 import os
-import shutil
 import sys
 
 import numpy as np
 import torch
 
 from codegen.fingerprint import fingerprint
+from pwfs_formats import FORMAT, VERSION, calibration_array, load_exported, model_hash, sha256_file, write_model  # noqa: F401
+from pwfs_formats.quadrant import split as split_quadrants
 
 from .model import ModelConfig, PWFSNet
 from .train import RUN_CONTROL
-
-FORMAT, VERSION = "pwfs-model", 1
 
 
 def fold_batchnorm(conv, bn):
@@ -103,23 +99,8 @@ def export_model(ckpt_path, out_dir, name=None, onnx=True, calib_dir=None):
         },
     }
     manifest = with_linear_base(manifest, ck, tensors, cfg.n_modes)
-    # Write beside, then swap in: never a half-written model directory.
-    out_dir = os.path.abspath(out_dir)
-    tmp = out_dir + ".tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    for fname, a in tensors.items():
-        np.save(os.path.join(tmp, fname), np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")))
-    with open(os.path.join(tmp, "manifest.json"), "w") as f:
-        json.dump(manifest, f, indent=2)
-        f.write("\n")
-    if onnx:
-        write_onnx(tmp, os.path.join(tmp, "model.onnx"))
-    if _same_files(tmp, out_dir):
-        shutil.rmtree(tmp)            # unchanged: keep the old files and their times (no regeneration)
-    else:
-        shutil.rmtree(out_dir, ignore_errors=True)
-        os.replace(tmp, out_dir)
+    write_model(out_dir, manifest, tensors,
+                finish=(lambda tmp: write_onnx(tmp, os.path.join(tmp, "model.onnx"))) if onnx else None)
     return manifest
 
 
@@ -132,9 +113,8 @@ def calibration_fingerprint(ck, calib_dir, n_modes):
     meta = os.path.join(d or "", "metadata.json")
     if not d or not os.path.isfile(meta):
         raise ValueError(f"the calibration the model was trained on ({d}) is not there; give it with --calib")
-    with open(meta, "rb") as f:
-        if hashlib.sha256(f.read()).hexdigest() != rec["sha256"]:
-            raise ValueError(f"{d} is not the calibration the model was trained on (its metadata.json differs)")
+    if sha256_file(meta) != rec["sha256"]:
+        raise ValueError(f"{d} is not the calibration the model was trained on (its metadata.json differs)")
     return fingerprint(d, n_modes)
 
 
@@ -165,49 +145,6 @@ def with_linear_base(manifest, ck, tensors, n_modes):
             out["linear_base"] = base
             out["cnn_output"] = "residual"
     return out
-
-
-def _same_files(a, b):
-    if not os.path.isdir(b) or sorted(os.listdir(a)) != sorted(os.listdir(b)):
-        return False
-    names = os.listdir(a)
-    return filecmp.cmpfiles(a, b, names, shallow=False)[0] == names
-
-
-def referenced_files(obj, out=None):
-    """The .npy names a manifest references, in document order, each once: the model-hash order
-    (the same walk as codegen/manifest.py)."""
-    out = [] if out is None else out
-    if isinstance(obj, dict):
-        for v in obj.values():
-            referenced_files(v, out)
-    elif isinstance(obj, list):
-        for v in obj:
-            referenced_files(v, out)
-    elif isinstance(obj, str) and obj.endswith(".npy") and obj not in out:
-        out.append(obj)
-    return out
-
-
-def model_hash(model_dir):
-    """SHA-256 of manifest.json followed by every referenced .npy file's bytes, in manifest order."""
-    h = hashlib.sha256()
-    with open(os.path.join(model_dir, "manifest.json"), "rb") as f:
-        raw = f.read()
-    h.update(raw)
-    for fname in referenced_files(json.loads(raw)):
-        with open(os.path.join(model_dir, fname), "rb") as f:
-            h.update(f.read())
-    return h.hexdigest()
-
-
-def load_exported(model_dir):
-    with open(os.path.join(model_dir, "manifest.json")) as f:
-        manifest = json.load(f)
-    if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
-        raise ValueError(f"{model_dir}: not a {FORMAT} v{VERSION} model")
-    arrays = {fn: np.load(os.path.join(model_dir, fn)) for fn in referenced_files(manifest)}
-    return manifest, arrays
 
 
 def write_onnx(model_dir, path):
@@ -268,9 +205,9 @@ def numpy_linear_base(model_dir, calib_dir, frames):
     lb = manifest.get("linear_base")
     if lb is None:
         return None
-    load = lambda n: np.load(os.path.join(calib_dir, n))  # noqa: E731
-    valid, ref = load("valid_pixels.npy").astype(np.int64), load("reference_slopes.npy")
-    r = load("reconstructor_slopes.npy")[:lb["n_modes"]].astype(np.float64)
+    load = lambda n: calibration_array(calib_dir, n)  # noqa: E731
+    valid, ref = load("valid_pixels").astype(np.int64), load("reference_slopes")
+    r = load("reconstructor_slopes")[:lb["n_modes"]].astype(np.float64)
     f = np.asarray(frames, np.float64).reshape(len(frames), -1)
     i1, i2, i3, i4 = (f[:, valid[k]] for k in range(4))
     n = (i1 + i2 + i3 + i4).mean(1, keepdims=True)
@@ -297,9 +234,9 @@ def numpy_forward(model_dir, frames, calib_dir=None):
     i0 = arrays[manifest["preprocess"]["reference_frame"]].astype(np.float64)
     f = np.asarray(frames, dtype=np.float64)
     x = f * (scale / f.sum(axis=(1, 2), keepdims=True)) - scale * i0 / i0.sum()       # (N, H, W)
-    n, h, w = x.shape
+    n = x.shape[0]
     if manifest["input"]["layout"] == "quadrants":
-        x = x.reshape(n, 2, h // 2, 2, w // 2).transpose(0, 1, 3, 2, 4).reshape(n, 4, h // 2, w // 2)
+        x = split_quadrants(x)
     else:
         x = x[:, None]                                                                 # (N, C, H, W)
     fc = manifest["input"].get("flux_channel")

@@ -17,6 +17,9 @@ from dataclasses import dataclass
 
 import torch
 
+from pwfs_formats import params
+from pwfs_formats.quadrant import to_layout  # noqa: F401  (works on torch tensors too)
+
 PHOTOMETRY = ("zero_point_ph_s_m2_nm", "bandwidth_nm", "diameter_m", "obstruction_m", "throughput",
               "frame_time_s")
 DETECTOR = ("em_gain", "read_noise_e", "e_per_adu", "dark_e")
@@ -34,7 +37,7 @@ class Detector:
     def from_metadata(cls, meta, where="metadata.json"):
         """From a calibration's or dataset's metadata.json (its "params"). A noisy dataset records
         its magnitude and photons_per_frame: they must agree with the formula (else ValueError)."""
-        p = meta.get("params") if isinstance(meta.get("params"), dict) else {}
+        p = params(meta)
         missing = [k for k in PHOTOMETRY + DETECTOR if not isinstance(p.get(k), (int, float))]
         if missing:
             raise ValueError(f"{where}: params lack {', '.join(missing)}: cannot draw detector noise")
@@ -97,11 +100,3 @@ def reduced_intensity(frames, ref, scale):
         raise ValueError("a frame has no flux (sum <= 0)")
     s = (torch.tensor(float(scale), dtype=torch.float32) / total.float()).double()
     return (frames.double() * s[:, None, None] - ref.double()).float()
-
-
-def to_layout(x, layout):
-    """torch twin of data.to_layout: (B, H, W) -> (B, C, h, w)."""
-    b, h, w = x.shape
-    if layout == "full":
-        return x[:, None]
-    return x.reshape(b, 2, h // 2, 2, w // 2).permute(0, 1, 3, 2, 4).reshape(b, 4, h // 2, w // 2)

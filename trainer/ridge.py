@@ -154,7 +154,7 @@ def fit(train, calib, n_modes=400, val=None, alphas=ALPHAS, chunk=512, max_train
             "pixels": "union of the four pupils' valid pixels (valid_pixels.npy)",
             "train_metadata_sha256": train.metadata_sha256,
             "val_metadata_sha256": val.metadata_sha256 if val is not None else None,
-            "calibration_sha256": calib.sha256, "alpha": alpha,
+            "calibration_sha256": calib.metadata_sha256, "alpha": alpha,
             "val_residual_nm": {f"{a:g}": v for a, v in scores.items()}}
     return Ridge(pix, x_mean, y_mean, w, alpha, alpha * lam_unit, info)
 
@@ -163,7 +163,7 @@ def fit_cached(path, train, calib, n_modes=400, val=None, log=None):
     """fit(), or the one saved at path when it was fitted on the same data (sha256s, n_modes)."""
     want = {"version": VERSION, "n_modes": n_modes, "train_metadata_sha256": train.metadata_sha256,
             "val_metadata_sha256": val.metadata_sha256 if val is not None else None,
-            "calibration_sha256": calib.sha256, "n_train": len(train)}
+            "calibration_sha256": calib.metadata_sha256, "n_train": len(train)}
     if path and os.path.isfile(path):
         try:
             r = Ridge.load(path)

@@ -428,7 +428,7 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
     lin = gains.SlopesLinear(calib.dir, cfg.n_modes, device) if cfg.target == "residual" else None
     provenance = {"train": tr.describe(), "val": va.describe(),
                   "calibration": {"dir": os.path.abspath(calib.dir), "id": calib.id,
-                                  "sha256": calib.sha256},
+                                  "sha256": calib.metadata_sha256},
                   "n_train_used": n_train, "code_version": git_describe(),
                   "torch_version": torch.__version__}
 

@@ -136,7 +136,7 @@ def test_calibration_mismatch_refused(dirs):
     calib = data.open_calibration(calib_dir)
     assert meta["calibration"]["id"] == calib.id
     # A dataset that names it by the SHA-256 of the calibration's metadata.json is accepted too.
-    data.check_calibration(dict(meta, calibration={"sha256": calib.sha256}), "ds", calib)
+    data.check_calibration(dict(meta, calibration={"sha256": calib.metadata_sha256}), "ds", calib)
     with pytest.raises(data.CalibrationMismatch):
         data.check_calibration(dict(meta, calibration={"sha256": "0" * 64}), "ds", calib)
 

@@ -13,6 +13,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 from evaluation.__main__ import main as evaluate_main
+from pwfs_formats import referenced_npy
 from trainer import data, export, gains, noise, train as T
 
 N_MODES = 30
@@ -113,7 +114,7 @@ def test_residual_run_checkpoint_export(sets, calib, tmp_path, residual_run):
     assert keys.index("linear_base") == keys.index("n_modes") + 1
     saved = np.load(tmp_path / "model" / "linear_gains.npy")
     assert saved.dtype == np.float32 and np.array_equal(saved, g.astype(np.float32))
-    assert export.referenced_files(man)[-1] == "linear_gains.npy"
+    assert referenced_npy(man)[-1] == "linear_gains.npy"
     h = export.model_hash(tmp_path / "model")
     np.save(tmp_path / "model" / "linear_gains.npy", saved * np.float32(1.001))
     assert export.model_hash(tmp_path / "model") != h

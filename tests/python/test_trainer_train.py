@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from pwfs_formats import referenced_npy
 from trainer import data, export, synth
 from trainer.train import TrainConfig, load_config, main, train
 
@@ -132,7 +133,7 @@ def test_export_roundtrip(dirs, tmp_path, layout, bn, fast):
     pv = man["provenance"]
     assert pv["dataset_metadata_sha256"] == data.sha256_file(os.path.join(dirs[1], "metadata.json"))
     assert pv["calibration_sha256"] and pv["train_config"]["layout"] == layout
-    for fn in export.referenced_files(man):
+    for fn in referenced_npy(man):
         a = np.load(tmp_path / "m1" / fn)
         assert a.dtype in (np.float32, np.int32) and a.flags.c_contiguous
     # Plain NumPy forward of the exported arrays, from raw frames, against the torch model.
