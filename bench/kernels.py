@@ -6,6 +6,8 @@ import subprocess
 
 import numpy as np
 
+from pwfs_formats import calibration_array, read_manifest
+
 from .stats import summarize, unpreempted
 from .util import ROOT, load_json, log, run_json
 
@@ -32,7 +34,7 @@ def make_ring(h, w, n, frames_from, calib, seed, saturation=65535):
     i0 = None
     ref = os.path.join(calib, "reference_frame.npy") if calib else None
     if ref and os.path.isfile(ref):
-        i0 = np.load(ref).astype(np.float64)
+        i0 = calibration_array(calib, "reference_frame").astype(np.float64)
     if i0 is None or i0.shape != (h, w):
         yy, xx = np.mgrid[0:h, 0:w]
         i0 = 1.0 + np.exp(-((yy - h / 2) ** 2 + (xx - w / 2) ** 2) / (0.1 * h * w))
@@ -136,7 +138,7 @@ class KernelRuns:
         if mid not in models:
             self.notes.append(f"shipped: {mid} not linked into {a.bin}")
             return
-        man = load_json(os.path.join(a.shipped_model, "manifest.json"))
+        man = read_manifest(a.shipped_model)
         residual = man.get("linear_base") is not None and man.get("cnn_output") == "residual"
         paths = models[mid]["paths"]
         if residual and "hybrid" not in paths:

@@ -6,12 +6,14 @@ import os
 
 import numpy as np
 
+from pwfs_formats import calibration_array, load_exported
+from pwfs_formats.fields import npy_path
+from pwfs_formats.quadrant import split as split_quadrants
+
 
 def manifest_module(model_dir):
     """A torch module equivalent to the manifest (docs/model-format.md), from its .npy weights."""
     import torch
-
-    from trainer.export import load_exported
 
     m, arrays = load_exported(model_dir)
     ld = lambda n: torch.from_numpy(arrays[n])  # noqa: E731
@@ -62,14 +64,15 @@ def manifest_module(model_dir):
 def preprocess(model_dir, manifest, ring):
     """x = I (scale / sum I) - scale I0 / sum I0, re-laid per input.layout, and with input.flux_channel
     one more plane of min(sqrt(F / sum I), M) after the frame's: float32 [n, C, H, W]."""
-    i0 = np.load(os.path.join(model_dir, manifest["preprocess"]["reference_frame"])).astype(np.float64)
+    name = manifest["preprocess"]["reference_frame"]
+    i0 = np.load(npy_path(model_dir, name, "preprocess.reference_frame")).astype(np.float64)
     s = float(manifest["preprocess"]["scale"])
     f = ring.astype(np.float64)
     total = f.sum(axis=(1, 2), keepdims=True)
     x = f * (s / total) - s * i0 / i0.sum()
-    n, h, w = x.shape
+    n = x.shape[0]
     if manifest["input"]["layout"] == "quadrants":
-        x = x.reshape(n, 2, h // 2, 2, w // 2).transpose(0, 1, 3, 2, 4).reshape(n, 4, h // 2, w // 2)
+        x = split_quadrants(x)
     else:
         x = x[:, None]
     fc = manifest["input"].get("flux_channel")
@@ -95,7 +98,7 @@ def shipped_onnx(model_dir, calib, out_path):
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    from trainer.export import load_exported, write_onnx
+    from trainer.export import write_onnx
 
     m, arrays = load_exported(model_dir)
     net_path = os.path.join(model_dir, "model.onnx")
@@ -151,10 +154,10 @@ def shipped_onnx(model_dir, calib, out_path):
     hybrid = lb is not None and m.get("cnn_output") == "residual"
     if hybrid:
         n = int(lb["n_modes"])
-        valid = np.load(os.path.join(calib, "valid_pixels.npy")).astype(np.int64).reshape(4, -1)
+        valid = calibration_array(calib, "valid_pixels").astype(np.int64).reshape(4, -1)
         nv = valid.shape[1]
-        ref_s = np.load(os.path.join(calib, "reference_slopes.npy")).astype(np.float32).reshape(1, 2 * nv)
-        r = np.ascontiguousarray(np.load(os.path.join(calib, "reconstructor_slopes.npy"), mmap_mode="r")[:n],
+        ref_s = calibration_array(calib, "reference_slopes").astype(np.float32).reshape(1, 2 * nv)
+        r = np.ascontiguousarray(calibration_array(calib, "reconstructor_slopes", mmap=True)[:n],
                                  dtype=np.float32)
         gains = arrays[lb["gains"]].astype(np.float32)
         flat = node("Reshape", [f, const("lb.flat_shape", np.array([-1], np.int64))], "lb.flat")
@@ -167,7 +170,7 @@ def shipped_onnx(model_dir, calib, out_path):
         nxy = node("Reshape", [nxy, const("lb.row_shape", np.array([1, 2 * nv], np.int64))], "lb.nxy_row")
         s_ = node("Sub", [node("Mul", [nxy, inv_n], "lb.sn"), const("lb.ref_slopes", ref_s)], "lb.s")
         v = node("Gemm", [s_, const("lb.R", r)], "lb.v", transB=1)                        # [1, n]
-        from codegen.linear_base import edge2_f32, flux_edges_f32
+        from pwfs_formats.linear_base import edge2_f32, flux_edges_f32
 
         def count_ge(x, edges, name):
             """#{k : x >= edges[k]} as an int64 scalar (x a scalar, edges a 1-D constant or tensor)."""

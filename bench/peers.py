@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 
+from pwfs_formats import read_manifest
+
 from .models import manifest_module, preprocess, shipped_onnx
 from .stats import nearest_rank, summarize, unpreempted
 from .system import read_stat, steal_between
@@ -87,7 +89,7 @@ def peer_main(a):
     else:
         import onnxruntime as ort
 
-        manifest = load_json(os.path.join(a.model, "manifest.json"))
+        manifest = read_manifest(a.model)
         onnx_path = os.path.join(a.model, "model.onnx")
         if os.path.isfile(onnx_path):
             info["onnx"] = "model.onnx beside manifest.json (trainer/export.py)"

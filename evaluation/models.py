@@ -6,6 +6,8 @@ import os
 
 import numpy as np
 
+from pwfs_formats import calibration_array, load_exported, model_hash, read_metadata
+
 from .records import InputError
 from .testsets import condition_of
 
@@ -50,10 +52,7 @@ def run_train_condition(run_dir, log):
     """Training magnitude / f-value of a run: its training set's metadata, else the directory name."""
     tr = ((log or {}).get("provenance") or {}).get("train") or {}
     d = tr.get("dir")
-    meta = {}
-    if d and os.path.isfile(os.path.join(d, "metadata.json")):
-        with open(os.path.join(d, "metadata.json")) as f:
-            meta = json.load(f)
+    meta = read_metadata(d, "dataset") if d and os.path.isfile(os.path.join(d, "metadata.json")) else {}
     mag, fv = condition_of(meta, d or "")
     return {"magnitude": mag, "fvalue": fv, "dir": d,
             "metadata_sha256": tr.get("metadata_sha256"), "n_frames": tr.get("n_frames")}
@@ -130,7 +129,6 @@ def load_manifest_cnn(model_dir, label=None):
     model without its training run (e.g. codegen's random model)."""
     import torch
     from trainer import data
-    from trainer.export import load_exported, model_hash
     manifest, arrays = load_exported(model_dir)
     inp = manifest["input"]
 
@@ -190,8 +188,8 @@ def frame_reconstructor_numpy(calib_dir, frames, n_modes, chunk=256):
     p = os.path.join(calib_dir, "reconstructor_frame.npy")
     if not os.path.isfile(p):
         return None
-    r = np.load(p, mmap_mode="r")[:n_modes].astype(np.float64)             # (n, H*W)
-    i0 = np.load(os.path.join(calib_dir, "reference_frame.npy")).astype(np.float64).ravel()
+    r = calibration_array(calib_dir, "reconstructor_frame", mmap=True)[:n_modes].astype(np.float64)   # (n, H*W)
+    i0 = calibration_array(calib_dir, "reference_frame").astype(np.float64).ravel()
     ref = i0 / i0.sum()
     out = np.empty((len(frames), n_modes))
     for i in range(0, len(frames), chunk):

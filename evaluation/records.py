@@ -7,6 +7,8 @@ from typing import Optional
 
 import numpy as np
 
+from pwfs_formats import FormatError
+
 from .metrics import rss_residual
 
 PAPER = {"headline": {"magnitude": 8, "linear_nm": (71.0, 9.0), "cnn_nm": (44.0, 11.0)},
@@ -24,8 +26,9 @@ LABELS = {"cnn": "CNN", "cnn_torch": "CNN (PyTorch)", "cnn_c": "CNN (C library)"
           "sched_c": "linear + scheduled gains (C library)"}
 
 
-class InputError(ValueError):
-    """Bad input to the evaluation: one line, exit status 2."""
+# Bad input to the evaluation: one line, exit status 2. The format readers' error itself, so a bad
+# model, calibration or dataset directory is reported the same way as a bad option.
+InputError = FormatError
 
 
 def log(msg):

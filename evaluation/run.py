@@ -9,6 +9,8 @@ import time
 
 import numpy as np
 
+from pwfs_formats import load_exported, model_hash, read_manifest
+
 from . import clib, figures, models, report, summary, testsets
 from .records import Evaluation, InputError, log
 
@@ -55,13 +57,13 @@ def _check_calibration(manifest, model_dir, calib, calib_dir):
     elif named and not (named & calib.identities):
         raise InputError(f"model {model_dir} was trained with calibration "
                          f"{(prov.get('calibration_id') or prov.get('calibration_sha256'))[:16]}, but "
-                         f"{calib_dir} is calibration {(calib.id or calib.sha256)[:16]}")
+                         f"{calib_dir} is calibration {(calib.id or calib.metadata_sha256)[:16]}")
 
 
 def _main_cnn(args, manifest, mhash, work):
     """(CNN, checkpoint or None, source): the run's checkpoint, which must export to the model, or
     a network built from the model's tensors."""
-    from trainer.export import export_model, model_hash
+    from trainer.export import export_model
     if not args.run:
         return models.load_manifest_cnn(args.model, "CNN"), None, "manifest"
     cnn, ck = models.load_run(args.run, "CNN")
@@ -97,7 +99,6 @@ def _ridge(args, main_cnn, calib, n_modes):
 def evaluate(args):
     """Every reconstructor over every test set of args (the CLI's options): an Evaluation."""
     from trainer import data
-    from trainer.export import load_exported, model_hash
     t0 = time.time()
     if not os.path.isfile(os.path.join(args.model, "manifest.json")):
         raise InputError(f"{args.model}: no manifest.json (export the model first: make export-model)")
@@ -105,8 +106,7 @@ def evaluate(args):
         calib = data.open_calibration(args.calib)
     except (FileNotFoundError, ValueError) as e:
         raise InputError(str(e)) from None
-    with open(os.path.join(args.model, "manifest.json")) as f:
-        manifest = json.load(f)
+    manifest = read_manifest(args.model)
     mhash = model_hash(args.model)
     _check_calibration(manifest, args.model, calib, args.calib)
     n_modes = int(manifest["n_modes"])

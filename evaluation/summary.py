@@ -178,7 +178,7 @@ def summarize(E):
         cnn_output="C library" if E.cinfo is not None else "PyTorch",
         c_library=None if E.cinfo is None else {
             k: E.cinfo.get(k) for k in ("model_name", "model_sha256", "calib_sha256", "build_hash", "storage")},
-        calibration={"dir": os.path.abspath(E.calib.dir), "id": E.calib.id, "sha256": E.calib.sha256},
+        calibration={"dir": os.path.abspath(E.calib.dir), "id": E.calib.id, "sha256": E.calib.metadata_sha256},
         datasets=datasets,
         ridge=None if E.ridge is None else {**E.ridge.info, "lambda": E.ridge.lam},
         tests=per_test,

@@ -5,6 +5,8 @@ import re
 
 import numpy as np
 
+from pwfs_formats import params
+
 from .records import InputError, TestResult
 
 TEST_PATTERN = re.compile(r"test_m(?P<mag>[0-9.]+)_p(?P<fv>[0-9.]+)$")
@@ -14,7 +16,7 @@ COND_PATTERN = re.compile(r"_m(?P<mag>[0-9.]+)_p(?P<fv>[0-9.]+)$")
 def condition_of(meta, path):
     """(magnitude or None, fvalue or None) of a dataset: its metadata, else its directory name."""
     mag = meta.get("magnitude") if isinstance(meta, dict) else None
-    fv = (meta.get("params") or {}).get("fvalue") if isinstance(meta, dict) else None
+    fv = params(meta).get("fvalue")
     m = COND_PATTERN.search(os.path.basename(os.path.normpath(path)))
     if m:
         mag = float(m["mag"]) if mag is None else mag

@@ -5,11 +5,13 @@ N modes (nm) and the in-pupil flux fraction per RMS bin. Used by `make demo` unt
 evaluation replaces it; NumPy only.
 """
 import argparse
-import json
 import os
 import sys
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from pwfs_formats import FormatError, open_dataset  # noqa: E402
 
 
 def main():
@@ -19,17 +21,18 @@ def main():
     ap.add_argument("--bin-nm", type=float, default=25.0)
     a = ap.parse_args()
     try:
-        meta = json.load(open(os.path.join(a.dataset, "metadata.json")))
-        coeffs = np.load(os.path.join(a.dataset, "coeffs.npy"), mmap_mode="r")
-        linear = np.load(os.path.join(a.dataset, "linear_slopes.npy"), mmap_mode="r")
-        rss = np.load(os.path.join(a.dataset, "rss_nm.npy"))
-        flux = np.load(os.path.join(a.dataset, "pupil_flux_fraction.npy"))
+        ds = open_dataset(a.dataset)
+        for name in ("linear_slopes", "pupil_flux_fraction"):
+            if getattr(ds, name) is None:
+                raise FormatError(f"{a.dataset}: missing {name}.npy")
     except (OSError, ValueError) as e:
         sys.exit(f"linear_summary: {e}")
+    meta, coeffs, linear = ds.metadata, ds.coeffs, ds.linear_slopes
+    rss, flux = np.asarray(ds.rss_nm), np.asarray(ds.pupil_flux_fraction)
     m = min(a.modes, coeffs.shape[1])
     resid = np.sqrt(((np.asarray(linear[:, :m]) - np.asarray(coeffs[:, :m])) ** 2).sum(axis=1))
     mag = meta.get("magnitude")
-    print(f"{a.dataset}: {len(rss)} frames, magnitude {mag}, f-value {meta['params']['fvalue']}")
+    print(f"{a.dataset}: {len(rss)} frames, magnitude {mag}, f-value {ds.params['fvalue']}")
     print(f"slopes linear reconstructor, residual RSS over the first {m} modes (nm)")
     print(f"{'RSS of 1603 modes (nm)':>24} {'n':>5} {'residual mean':>14} {'std':>7} {'in-pupil flux':>14}")
     edges = np.arange(0, rss.max() + a.bin_nm, a.bin_nm)

@@ -24,7 +24,7 @@ sys.path.insert(0, ROOT)
 
 from evaluation.clib import c_build_info  # noqa: E402
 from evaluation.metrics import rss_residual  # noqa: E402
-from trainer.export import model_hash  # noqa: E402
+from pwfs_formats import model_hash, open_dataset, read_manifest  # noqa: E402
 
 PATHS = ("hybrid", "slopes_gc", "slopes")
 BINS_NM = [(lo, lo + 25.0) for lo in range(0, 200, 25)]
@@ -51,13 +51,12 @@ def stats(res, sel):
 
 
 def measure(cli, test_dir, n_modes):
-    meta = json.load(open(os.path.join(test_dir, "metadata.json")))
-    truth = np.load(os.path.join(test_dir, "coeffs.npy"))
-    rms = np.load(os.path.join(test_dir, "rms_nm.npy")).astype(np.float64)
+    ds = open_dataset(test_dir, frames="noisy")
+    meta, truth, rms = ds.metadata, np.asarray(ds.coeffs), np.asarray(ds.rms_nm, np.float64)
     with tempfile.TemporaryDirectory() as tmp:
         res = {p: rss_residual(run_path(cli, os.path.join(test_dir, "frames.npy"), p, tmp), truth, n_modes)
                for p in PATHS}
-    return {"magnitude": meta["magnitude"], "fvalue": meta["params"]["fvalue"], "seed": meta["seed"],
+    return {"magnitude": meta["magnitude"], "fvalue": ds.params["fvalue"], "seed": meta["seed"],
             "all": stats(res, np.ones(len(rms), bool)),
             "bins_25nm": [dict(lo_nm=lo, hi_nm=hi, **stats(res, (rms >= lo) & (rms < hi))) for lo, hi in BINS_NM],
             "window_145_155nm": stats(res, (rms >= 145) & (rms <= 155))}
@@ -90,7 +89,7 @@ def main(argv=None):
     if info["model_sha256"] != mh:
         raise SystemExit(f"model_card: {a.cli} is built from another model ({info['model_sha256'][:16]}, "
                          f"not {mh[:16]}): make generate all MODEL={a.model}")
-    n_modes = json.load(open(os.path.join(a.model, "manifest.json")))["n_modes"]
+    n_modes = read_manifest(a.model)["n_modes"]
     tests = {os.path.basename(os.path.normpath(t)): measure(a.cli, t, n_modes) for t in a.test}
     card = {"model_sha256": mh, "n_modes": n_modes,
             "c_library": {"tests": tests, "m8_p2.0_145_155nm": tests["test_m8_p2.0"]["window_145_155nm"]}}
