@@ -87,13 +87,21 @@ $(BUILD)/models/random_hybrid_quadrant/manifest.json: codegen/random_model.py co
 	$(PY) -m codegen.random_model --out $(@D) --layout quadrants --seed 3 --calib $(BUILD)/calib/random_paper \
 	  --linear-base 4 --residual --name random_hybrid_quadrant
 
-$(BENCH_OBJ)/bench_floor.o: bench/bench_floor.c bench/bench_floor.h bench/bench_util.h $(RT_HEADERS)
+# The floors' loops, one object per instruction set (bench_floor.c picks one at run time).
+BENCH_FLOOR_OBJ := $(BENCH_OBJ)/bench_floor.o $(BENCH_OBJ)/bench_floor_avx512.o $(BENCH_OBJ)/bench_floor_avx2.o
+$(BENCH_OBJ)/bench_floor.o: bench/bench_floor.c bench/bench_floor.h bench/bench_floor_isa.h bench/bench_util.h $(RT_HEADERS)
+	@mkdir -p $(@D)
+	$(CC) $(RT_CFLAGS) -c $< -o $@
+$(BENCH_OBJ)/bench_floor_avx512.o: bench/bench_floor_avx512.c bench/bench_floor_isa.h
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) $(RT_AVX512_FLAGS) -c $< -o $@
-$(BENCH_BIN): $(BENCH_SRC) $(BENCH_OBJ)/bench_floor.o $(BENCH_MODEL_OBJ) $(RT_TOOL_SRC) $(RT_CORE_LIB)
+$(BENCH_OBJ)/bench_floor_avx2.o: bench/bench_floor_avx2.c bench/bench_floor_isa.h
+	@mkdir -p $(@D)
+	$(CC) $(RT_CFLAGS) $(RT_AVX2_FLAGS) -c $< -o $@
+$(BENCH_BIN): $(BENCH_SRC) $(BENCH_FLOOR_OBJ) $(BENCH_MODEL_OBJ) $(RT_TOOL_SRC) $(RT_CORE_LIB)
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) -Iruntime_c/tools -DBENCH_MODELS='$(foreach p,$(BENCH_IDS),X($(p)))' bench/pwfs_bench.c \
-	  bench/bench_util.c $(RT_TOOL_SRC) $(BENCH_OBJ)/bench_floor.o $(BENCH_MODEL_OBJ) -o $@ $(RT_CORE_LIB) $(RT_LIBS)
+	  bench/bench_util.c $(RT_TOOL_SRC) $(BENCH_FLOOR_OBJ) $(BENCH_MODEL_OBJ) -o $@ $(RT_CORE_LIB) $(RT_LIBS)
 $(BENCH_OPENBLAS_BIN): bench/bench_openblas.c bench/bench_util.c bench/bench_util.h $(RT_TOOL_SRC)
 	@mkdir -p $(@D)
 	$(CC) $(CFLAGS_BASE) -pthread $(OPENBLAS_CFLAGS) -Iruntime_c/tools bench/bench_openblas.c bench/bench_util.c \

@@ -61,8 +61,8 @@ class Bench(FloorRuns, KernelRuns, PeerRuns):
         models = {m["id"]: m for m in lst["models"]}
         machine["timer_overhead_ns"] = lst.get("timer_overhead_ns")
         if not lst["avx512"]:
-            self.notes.append("this CPU has no AVX-512: the kernels ran their reference (_ref) variants and the "
-                              "FMA-peak floor could not be measured")
+            self.notes.append("this CPU has no AVX-512: the kernels ran their AVX2 variants (the widest it runs) "
+                              "and the floors are AVX2 loops")
         paper0 = models[f"{a.paper_prefix}_fp32"]
         h, w = paper0["frame_h"], paper0["frame_w"]
         ring, ring_info = make_ring(h, w, a.ring, a.frames_from, a.calib, seed=5)
@@ -99,7 +99,8 @@ class Bench(FloorRuns, KernelRuns, PeerRuns):
             else:
                 which_m = "slopes" if path == "slopes" else "frame"
                 matrix = os.path.join(a.calib, f"reconstructor_{which_m}.npy")
-                cores = [None, "SkylakeX"]
+                # forced core types only where the CPU runs them (OpenBLAS dies of SIGILL otherwise)
+                cores = [None] + (["SkylakeX"] if "avx512f" in machine["cpu_flags"] else [])
                 if "avx512_bf16" in machine["cpu_flags"]:
                     cores.append("Cooperlake")
                 for ct in cores:

@@ -1,4 +1,5 @@
-/* bench_floor.c: read-bandwidth and FMA-peak loops (compiled with -mavx512f; see bench_floor.h). */
+/* bench_floor.c: read-bandwidth and FMA-peak measurements (see bench_floor.h): threads, pinning and
+ * timing; the loops themselves are in bench_floor_avx512.c / bench_floor_avx2.c. */
 #define _GNU_SOURCE 1
 #include "bench_floor.h"
 
@@ -8,6 +9,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "bench_floor_isa.h"
 #include "bench_util.h"
 #include "pwfsrec_kernels.h"
 
@@ -25,52 +27,25 @@ typedef struct {
     volatile uint64_t sink;
 } bw_shared;
 
-static uint64_t read_range(const unsigned char *p, size_t n)
+/* The widest loop set the CPU runs: AVX-512 where present (the runtime's widest kernels), else AVX2. */
+typedef enum { ISA_NONE, ISA_AVX2, ISA_AVX512 } floor_isa;
+
+static floor_isa pick_isa(void)
 {
-    __m512i a0 = _mm512_setzero_si512(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0, a7 = a0;
-    for (size_t i = 0; i < n; i += 512) {
-        a0 = _mm512_xor_si512(a0, _mm512_load_si512((const void *)(p + i)));
-        a1 = _mm512_xor_si512(a1, _mm512_load_si512((const void *)(p + i + 64)));
-        a2 = _mm512_xor_si512(a2, _mm512_load_si512((const void *)(p + i + 128)));
-        a3 = _mm512_xor_si512(a3, _mm512_load_si512((const void *)(p + i + 192)));
-        a4 = _mm512_xor_si512(a4, _mm512_load_si512((const void *)(p + i + 256)));
-        a5 = _mm512_xor_si512(a5, _mm512_load_si512((const void *)(p + i + 320)));
-        a6 = _mm512_xor_si512(a6, _mm512_load_si512((const void *)(p + i + 384)));
-        a7 = _mm512_xor_si512(a7, _mm512_load_si512((const void *)(p + i + 448)));
-    }
-    a0 = _mm512_xor_si512(_mm512_xor_si512(_mm512_xor_si512(a0, a1), _mm512_xor_si512(a2, a3)),
-                          _mm512_xor_si512(_mm512_xor_si512(a4, a5), _mm512_xor_si512(a6, a7)));
-    uint64_t lanes[8];
-    _mm512_storeu_si512((void *)lanes, a0);
-    return lanes[0] ^ lanes[3] ^ lanes[7];
+    if (pwfsrec_cpu_has_avx512()) return ISA_AVX512;
+    if (pwfsrec_cpu_has_avx2()) return ISA_AVX2;
+    return ISA_NONE;
 }
 
-/* The same bytes as 8 interleaved streams (8 sub-ranges, one line of each per step): more misses in
- * flight for buffers that do not fit the caches, where one sequential stream under-reads. */
-static uint64_t read_range8(const unsigned char *p, size_t n)
+const char *bench_floor_isa(void)
 {
-    const size_t sub = n / 8;            /* n is a multiple of 512, so sub of 64 */
-    __m512i a0 = _mm512_setzero_si512(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0, a7 = a0;
-    for (size_t i = 0; i < sub; i += 64) {
-        a0 = _mm512_xor_si512(a0, _mm512_load_si512((const void *)(p + i)));
-        a1 = _mm512_xor_si512(a1, _mm512_load_si512((const void *)(p + sub + i)));
-        a2 = _mm512_xor_si512(a2, _mm512_load_si512((const void *)(p + 2 * sub + i)));
-        a3 = _mm512_xor_si512(a3, _mm512_load_si512((const void *)(p + 3 * sub + i)));
-        a4 = _mm512_xor_si512(a4, _mm512_load_si512((const void *)(p + 4 * sub + i)));
-        a5 = _mm512_xor_si512(a5, _mm512_load_si512((const void *)(p + 5 * sub + i)));
-        a6 = _mm512_xor_si512(a6, _mm512_load_si512((const void *)(p + 6 * sub + i)));
-        a7 = _mm512_xor_si512(a7, _mm512_load_si512((const void *)(p + 7 * sub + i)));
-    }
-    a0 = _mm512_xor_si512(_mm512_xor_si512(_mm512_xor_si512(a0, a1), _mm512_xor_si512(a2, a3)),
-                          _mm512_xor_si512(_mm512_xor_si512(a4, a5), _mm512_xor_si512(a6, a7)));
-    uint64_t lanes[8];
-    _mm512_storeu_si512((void *)lanes, a0);
-    return lanes[0] ^ lanes[3] ^ lanes[7];
+    const floor_isa i = pick_isa();
+    return i == ISA_AVX512 ? "avx512" : i == ISA_AVX2 ? "avx2" : NULL;
 }
 
 static uint64_t read_mode(int mode, const unsigned char *p, size_t n)
 {
-    return mode ? read_range8(p, n) : read_range(p, n);
+    return pick_isa() == ISA_AVX512 ? bench_read_avx512(mode, p, n) : bench_read_avx2(mode, p, n);
 }
 
 static void *bw_helper(void *arg)
@@ -98,7 +73,7 @@ static int cmp_double(const void *a, const void *b)
 int bench_floor_bw(size_t bytes, int threads, int mode, double seconds, bench_bw_result *r)
 {
     memset(r, 0, sizeof *r);
-    if (threads != 1 && threads != 2) return -1;
+    if ((threads != 1 && threads != 2) || pick_isa() == ISA_NONE) return -1;
     const size_t total = (bytes + 1023) / 1024 * 1024;
     unsigned char *buf = NULL;
     if (posix_memalign((void **)&buf, 64, total) != 0) return -1;
@@ -148,32 +123,16 @@ int bench_floor_bw(size_t bytes, int threads, int mode, double seconds, bench_bw
 
 /* ---- FMA peak ---------------------------------------------------------------------------------- */
 #define FMA_ITERS 100000L
-#define FMA_FLOPS_PER_ITER (16.0 * 16.0 * 2.0)
 
 static volatile float g_fma_sink;
 
-static void fma_block(long iters)
+/* One timed block; returns its FLOPs. */
+static double fma_block(floor_isa isa, long iters)
 {
-    const __m512 m = _mm512_set1_ps(0.99999994f), c = _mm512_set1_ps(1e-7f);
-    __m512 a0 = _mm512_set1_ps(0.1f), a1 = _mm512_set1_ps(0.2f), a2 = _mm512_set1_ps(0.3f), a3 = _mm512_set1_ps(0.4f);
-    __m512 a4 = _mm512_set1_ps(0.5f), a5 = _mm512_set1_ps(0.6f), a6 = _mm512_set1_ps(0.7f), a7 = _mm512_set1_ps(0.8f);
-    __m512 a8 = _mm512_set1_ps(0.9f), a9 = _mm512_set1_ps(1.0f), a10 = _mm512_set1_ps(1.1f), a11 = _mm512_set1_ps(1.2f);
-    __m512 a12 = _mm512_set1_ps(1.3f), a13 = _mm512_set1_ps(1.4f), a14 = _mm512_set1_ps(1.5f), a15 = _mm512_set1_ps(1.6f);
-    for (long i = 0; i < iters; i++) {
-        a0 = _mm512_fmadd_ps(a0, m, c); a1 = _mm512_fmadd_ps(a1, m, c);
-        a2 = _mm512_fmadd_ps(a2, m, c); a3 = _mm512_fmadd_ps(a3, m, c);
-        a4 = _mm512_fmadd_ps(a4, m, c); a5 = _mm512_fmadd_ps(a5, m, c);
-        a6 = _mm512_fmadd_ps(a6, m, c); a7 = _mm512_fmadd_ps(a7, m, c);
-        a8 = _mm512_fmadd_ps(a8, m, c); a9 = _mm512_fmadd_ps(a9, m, c);
-        a10 = _mm512_fmadd_ps(a10, m, c); a11 = _mm512_fmadd_ps(a11, m, c);
-        a12 = _mm512_fmadd_ps(a12, m, c); a13 = _mm512_fmadd_ps(a13, m, c);
-        a14 = _mm512_fmadd_ps(a14, m, c); a15 = _mm512_fmadd_ps(a15, m, c);
-    }
-    __m512 s = _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(a0, a1), _mm512_add_ps(a2, a3)),
-                             _mm512_add_ps(_mm512_add_ps(a4, a5), _mm512_add_ps(a6, a7)));
-    s = _mm512_add_ps(s, _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(a8, a9), _mm512_add_ps(a10, a11)),
-                                       _mm512_add_ps(_mm512_add_ps(a12, a13), _mm512_add_ps(a14, a15))));
-    g_fma_sink = _mm512_reduce_add_ps(s);
+    float sink = 0.0f;
+    const double flops = isa == ISA_AVX512 ? bench_fma_avx512(iters, &sink) : bench_fma_avx2(iters, &sink);
+    g_fma_sink = sink;
+    return flops;
 }
 
 typedef struct {
@@ -190,14 +149,15 @@ static void *fma_thread(void *arg)
     const long max_reps = 100000;
     double *g = malloc((size_t)max_reps * sizeof *g);
     if (g == NULL) return NULL;
-    fma_block(FMA_ITERS);                 /* warm-up (licence / frequency transition) */
+    const floor_isa isa = pick_isa();
+    fma_block(isa, FMA_ITERS);            /* warm-up (licence / frequency transition) */
     long n = 0;
     const uint64_t start = bench_now_ns();
     while (n < max_reps) {
         const uint64_t t0 = bench_now_ns();
-        fma_block(FMA_ITERS);
+        const double flops = fma_block(isa, FMA_ITERS);
         const uint64_t t1 = bench_now_ns();
-        g[n++] = FMA_ITERS * FMA_FLOPS_PER_ITER / (double)(t1 - t0);     /* flop/ns = GFLOP/s */
+        g[n++] = flops / (double)(t1 - t0);                              /* flop/ns = GFLOP/s */
         if (n >= 10 && (double)(t1 - start) > j->seconds * 1e9) break;
     }
     qsort(g, (size_t)n, sizeof *g, cmp_double);
@@ -214,7 +174,7 @@ int bench_floor_fma(int cpu, double seconds, bench_fma_result *r)
 {
     memset(r, 0, sizeof *r);
     r->cpu = cpu;
-    if (!pwfsrec_cpu_has_avx512()) return -1;
+    if (pick_isa() == ISA_NONE) return -1;
     fma_job j[2];
     memset(j, 0, sizeof j);
     const int nt = cpu < 0 ? 2 : 1;

@@ -449,10 +449,10 @@ static int cmd_floor_bw(int argc, char **argv)
         if (bench_floor_bw((size_t)bytes, threads, mode, seconds / 2, &r[mode]) != 0) die("bandwidth loop failed");
     const bench_bw_result *b = r[1].min_ns < r[0].min_ns ? &r[1] : &r[0];
     FILE *f = open_out(argc, argv);
-    fprintf(f, "{\"bytes_requested\": %.0f, \"bytes\": %zu, \"threads\": %d, \"pattern\": \"%s\", \"passes\": %ld, "
+    fprintf(f, "{\"isa\": \"%s\", \"bytes_requested\": %.0f, \"bytes\": %zu, \"threads\": %d, \"pattern\": \"%s\", \"passes\": %ld, "
                "\"min_ns\": %.0f, \"median_ns\": %.0f, \"p99_ns\": %.0f, \"max_ns\": %.0f, \"median_gbps\": %.3f, "
                "\"best_gbps\": %.3f, \"sequential\": ",
-            bytes, b->bytes, b->threads, b->mode ? "8 streams" : "sequential", b->passes, b->min_ns, b->median_ns,
+            bench_floor_isa(), bytes, b->bytes, b->threads, b->mode ? "8 streams" : "sequential", b->passes, b->min_ns, b->median_ns,
             b->p99_ns, b->max_ns, (double)b->bytes / b->median_ns, (double)b->bytes / b->min_ns);
     print_bw(f, &r[0]);
     fprintf(f, ", \"streams8\": ");
@@ -468,12 +468,12 @@ static int cmd_floor_fma(int argc, char **argv)
     bench_fma_result c0, c1, both;
     if (bench_floor_fma(0, seconds, &c0) != 0 || bench_floor_fma(1, seconds, &c1) != 0 ||
         bench_floor_fma(-1, seconds, &both) != 0)
-        die("FMA loop failed (no AVX-512?)");
+        die("FMA loop failed (a CPU with neither AVX-512 nor AVX2)");
     FILE *f = open_out(argc, argv);
-    fprintf(f, "{\"cpu0\": {\"best_gflops\": %.2f, \"median_gflops\": %.2f, \"reps\": %ld}, "
+    fprintf(f, "{\"isa\": \"%s\", \"cpu0\": {\"best_gflops\": %.2f, \"median_gflops\": %.2f, \"reps\": %ld}, "
                "\"cpu1\": {\"best_gflops\": %.2f, \"median_gflops\": %.2f, \"reps\": %ld}, "
                "\"both_concurrent\": {\"best_gflops\": %.2f, \"median_gflops\": %.2f, \"reps\": %ld}}\n",
-            c0.best_gflops, c0.median_gflops, c0.reps, c1.best_gflops, c1.median_gflops, c1.reps, both.best_gflops,
+            bench_floor_isa(), c0.best_gflops, c0.median_gflops, c0.reps, c1.best_gflops, c1.median_gflops, c1.reps, both.best_gflops,
             both.median_gflops, both.reps);
     if (f != stdout) fclose(f);
     return 0;

@@ -186,7 +186,9 @@ def render_md(doc, pngs):
         L.append("")
     L += ["## Floors (measured in this run)", ""]
     for i, r in enumerate(doc["floors"]["fma"]):
-        L.append(f"- FMA peak ({'start' if i == 0 else 'end'} of the run; AVX-512, 16 independent accumulators): "
+        isa = {"avx512": "AVX-512, 16 independent zmm accumulators",
+               "avx2": "AVX2 + FMA, 12 independent ymm accumulators"}.get(r.get("isa"), r.get("isa"))
+        L.append(f"- FMA peak ({'start' if i == 0 else 'end'} of the run; {isa}): "
                  f"CPU 0 {r['cpu0']['best_gflops']:.1f} GFLOP/s best ({r['cpu0']['median_gflops']:.1f} median), CPU 1 "
                  f"{r['cpu1']['best_gflops']:.1f} ({r['cpu1']['median_gflops']:.1f}), both at once "
                  f"{r['both_concurrent']['best_gflops']:.1f} ({r['both_concurrent']['median_gflops']:.1f}).")
