@@ -27,8 +27,16 @@ hdr += " " * (118 - len(hdr)) + "\n"
 with open(sys.argv[1] + "/opd.npy", "wb") as f:
     f.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(hdr)) + hdr.encode())
     f.write(struct.pack("<%dd" % (n * n), *[0.5 * (i % n) for i in range(n * n)]))
+# two such maps, float32, for `dataset --maps`
+hdr = "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 48, 48), }"
+hdr += " " * (118 - len(hdr)) + "\n"
+with open(sys.argv[1] + "/maps.npy", "wb") as f:
+    f.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(hdr)) + hdr.encode())
+    f.write(struct.pack("<%df" % (2 * n * n), *[0.25 * (i % (n + 1)) for i in range(2 * n * n)]))
 PY
 $sim frame --calib "$dir/calib" --phase "$dir/opd.npy" --out "$dir/frame.npy" --magnitude 8
+$sim dataset --calib "$dir/calib" --out "$dir/dsmaps" --maps "$dir/maps.npy" --magnitude 9 --seed 2 \
+  --save-noiseless --threads 2
 # Bad input must fail cleanly (exit 2) under the sanitizers too.
 if $sim dataset --calib "$dir/nope" --out "$dir/bad" --frames 2 --magnitude 8 --seed 1; then
   echo "sim_smoke: a missing calibration was accepted" >&3; exit 1

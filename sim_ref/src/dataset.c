@@ -1,6 +1,6 @@
 /* `pwfs-sim dataset` and `pwfs-sim noise`: frames, true coefficients and the linear reconstructor's
- * output. Frame g (global index) draws its map from stream (seed, g, 0) and its detector noise from
- * (seed, g, 1), so thread count and shard split never change a byte. */
+ * output. Frame g (global index) draws its map from stream (seed, g, 0), or takes map g of --maps,
+ * and its detector noise from (seed, g, 1), so thread count and shard split never change a byte. */
 #include <cblas.h>
 #include <math.h>
 #include <stdlib.h>
@@ -10,6 +10,7 @@
 #include "detector.h"
 #include "metadata.h"
 #include "npy.h"
+#include "opd_maps.h"
 #include "outdir.h"
 #include "parallel.h"
 #include "phase_screen.h"
@@ -21,7 +22,8 @@ typedef struct {
     const pwfs_calibration *cal;
     const pwfs_params *p;       /* calibration params with the dataset's overrides */
     const pwfs_pyramid *py;     /* NULL for `noise` */
-    const pwfs_screen *screen;
+    const pwfs_screen *screen;  /* NULL with --maps */
+    const pwfs_opd_maps *given; /* --maps, else NULL */
     uint64_t seed;
     long first;                 /* global index of local frame 0 */
     int noisy;
@@ -62,11 +64,24 @@ static void dataset_item(void *ctx, int t, int local)
     ds_job *j = ctx;
     const pwfs_calibration *c = j->cal;
     const long g = j->first + local;
-    pwfs_rng rng;
-    pwfs_rng_init(&rng, j->seed, (uint64_t)g, PWFS_STREAM_WAVEFRONT);
-    const double rms = j->p->rms_min_nm + (j->p->rms_max_nm - j->p->rms_min_nm) * pwfs_rng_uniform(&rng);
     double *opd = j->opd[t];
-    pwfs_screen_draw(j->screen, j->screen_work[t], &rng, rms, opd);
+    double rms;
+    if (j->given) {
+        /* The optics take the map as given: a piston only multiplies the field by a constant phase.
+         * Its RMS is the piston-free one, as a drawn map's is. */
+        pwfs_opd_maps_get(j->given, (size_t)g, c->pupil, opd);
+        double sum = 0, ss = 0;
+        for (int i = 0; i < j->P2; i++) sum += opd[i];
+        const double mean = sum / c->n_pup;
+        for (int i = 0; i < j->P2; i++)
+            if (c->pupil[i]) ss += (opd[i] - mean) * (opd[i] - mean);
+        rms = sqrt(ss / c->n_pup);
+    } else {
+        pwfs_rng rng;
+        pwfs_rng_init(&rng, j->seed, (uint64_t)g, PWFS_STREAM_WAVEFRONT);
+        rms = j->p->rms_min_nm + (j->p->rms_max_nm - j->p->rms_min_nm) * pwfs_rng_uniform(&rng);
+        pwfs_screen_draw(j->screen, j->screen_work[t], &rng, rms, opd);
+    }
     if (j->maps)
         for (int i = 0; i < j->P2; i++) j->maps[(size_t)local * j->P2 + i] = (float)opd[i];
     /* True coefficients: projection on the orthonormal modes, c_i = mean_pupil(m_i opd). */
@@ -106,6 +121,19 @@ static int dataset_param(const char *name)
     return 0;
 }
 
+/* Of those, the ones that only shape drawn maps: meaningless with --maps. */
+static int drawn_only_param(const char *name)
+{
+    static const char *DRAWN[] = {"fvalue", "rms_min_nm", "rms_max_nm", "screen_oversize"};
+    char norm[64];
+    size_t i = 0;
+    for (; name[i] && i + 1 < sizeof norm; i++) norm[i] = name[i] == '-' ? '_' : name[i];
+    norm[i] = 0;
+    for (size_t k = 0; k < sizeof DRAWN / sizeof DRAWN[0]; k++)
+        if (!strcmp(DRAWN[k], norm)) return 1;
+    return 0;
+}
+
 static int already_done(const char *dir, const char *id)
 {
     char path[4400], err[256], have[17];
@@ -130,12 +158,12 @@ static int alloc_threads(ds_job *j, int threads)
         return -1;
     for (int t = 0; t < threads; t++) {
         if (j->py) {
-            j->screen_work[t] = pwfs_screen_work_new(j->screen);
+            j->screen_work[t] = j->screen ? pwfs_screen_work_new(j->screen) : NULL;
             j->py_work[t] = pwfs_pyramid_work_new(j->py);
             j->opd[t] = malloc((size_t)j->P2 * sizeof(double));
             j->opd_pup[t] = malloc((size_t)j->cal->n_pup * sizeof(float));
             j->frac[t] = malloc((size_t)j->npix * sizeof(float));
-            if (!j->screen_work[t] || !j->py_work[t] || !j->opd[t] || !j->opd_pup[t] || !j->frac[t])
+            if ((j->screen && !j->screen_work[t]) || !j->py_work[t] || !j->opd[t] || !j->opd_pup[t] || !j->frac[t])
                 return -1;
         }
         j->fbuf[t] = malloc((size_t)j->npix * sizeof(float));
@@ -161,15 +189,43 @@ static void free_threads(ds_job *j, int threads)
 }
 
 typedef struct {
-    const char *calib, *out, *from;
+    const char *calib, *out, *from, *maps;
     long frames_total, seed, shard_i, shard_n, threads;
     double magnitude;
     int have_magnitude, noiseless, save_noiseless, save_maps, have_seed, have_frames;
+    const char *drawn_only; /* the first option given that only drawn maps use */
 } ds_args;
 
+/* A JSON string: the paths given are written as they are, so quote what JSON needs quoted. */
+static void json_string(FILE *f, const char *s)
+{
+    fputc('"', f);
+    for (; *s; s++) {
+        const unsigned char ch = (unsigned char)*s;
+        if (ch == '"' || ch == '\\')
+            fprintf(f, "\\%c", ch);
+        else if (ch < 0x20)
+            fprintf(f, "\\u%04x", ch);
+        else
+            fputc(ch, f);
+    }
+    fputc('"', f);
+}
+
+/* The "source" object of a dataset's metadata: its end, for `noise` to copy it from its input. */
+static const char *source_end(const char *json, const char **start)
+{
+    const char *s = strstr(json, "\"source\": {");
+    if (!s) return NULL;
+    const char *e = strchr(s, '}');
+    if (!e) return NULL;
+    *start = s;
+    return e + 1;
+}
+
 static int write_metadata(const char *dir, const ds_args *a, const ds_job *j, const char *group,
-                          const char *id, long n, double seconds, const char *from, char *err,
-                          size_t errlen)
+                          const char *id, long n, double seconds, const char *from,
+                          const char *src_json, char *err, size_t errlen)
 {
     char path[4400];
     pwfs_path(path, sizeof path, dir, "metadata.json");
@@ -185,6 +241,17 @@ static int write_metadata(const char *dir, const ds_args *a, const ds_job *j, co
     pwfs_params_write_json(j->p, f, "    ");
     fprintf(f, "  },\n");
     fprintf(f, "  \"seed\": %ld,\n", a->seed);
+    if (j->given) {
+        fprintf(f, "  \"source\": {\"kind\": \"maps\", \"path\": ");
+        json_string(f, j->given->path);
+        fprintf(f, ", \"sha256\": \"%s\", \"shape\": [%zu, %zu, %zu], \"dtype\": \"%s\"},\n",
+                j->given->sha256, j->given->n, j->given->P, j->given->P, pwfs_opd_maps_dtype(j->given));
+    } else if (src_json) {
+        const char *start, *end = source_end(src_json, &start);
+        if (end) fprintf(f, "  %.*s,\n", (int)(end - start), start);
+    } else {
+        fprintf(f, "  \"source\": {\"kind\": \"phase_screen\"},\n");
+    }
     if (j->noisy)
         fprintf(f, "  \"noiseless\": false,\n  \"magnitude\": %.17g,\n  \"photons_per_frame\": %.9g,\n",
                 a->magnitude, j->photons);
@@ -236,6 +303,8 @@ static int parse_args(int argc, char **argv, int is_noise, ds_args *a, char *set
             a->from = v;
         } else if (!strcmp(f, "--out")) {
             a->out = v;
+        } else if (!strcmp(f, "--maps") && !is_noise) {
+            a->maps = v;
         } else if (!strcmp(f, "--frames") && !is_noise) {
             if (pwfs_parse_int(f, v, 1, 100000000, &a->frames_total, err, errlen)) return -1;
             a->have_frames = 1;
@@ -264,6 +333,7 @@ static int parse_args(int argc, char **argv, int is_noise, ds_args *a, char *set
                 pwfs_parse_int("--shard index", num, 0, a->shard_n - 1, &a->shard_i, err, errlen))
                 return -1;
         } else if (!is_noise && dataset_param(f + 2)) {
+            if (!a->drawn_only && drawn_only_param(f + 2)) a->drawn_only = f;
             if (*n_set >= 32) {
                 snprintf(err, errlen, "too many parameter overrides");
                 return -1;
@@ -282,9 +352,13 @@ static int parse_args(int argc, char **argv, int is_noise, ds_args *a, char *set
         }
     }
     if (!a->out || (!is_noise && !a->calib) || (is_noise && !a->from) || !a->have_seed ||
-        (!is_noise && !a->have_frames)) {
+        (!is_noise && !a->have_frames && !a->maps)) {
         snprintf(err, errlen, is_noise ? "--from DIR, --out DIR, --magnitude M and --seed S are required"
-                                       : "--calib DIR, --out DIR, --frames N and --seed S are required");
+                                       : "--calib DIR, --out DIR, --frames N (or --maps) and --seed S are required");
+        return -1;
+    }
+    if (a->maps && a->drawn_only) {
+        snprintf(err, errlen, "%s sets how maps are drawn: it cannot be given with --maps", a->drawn_only);
         return -1;
     }
     if (is_noise ? !a->have_magnitude : a->have_magnitude == a->noiseless) {
@@ -308,6 +382,8 @@ static int run(int argc, char **argv, int is_noise)
     int rc = 1;
     pwfs_pyramid *py = NULL;
     pwfs_screen *screen = NULL;
+    pwfs_opd_maps given;
+    memset(&given, 0, sizeof given);
     pwfs_outdir od;
     memset(&od, 0, sizeof od);
     ds_job j;
@@ -351,6 +427,16 @@ static int run(int argc, char **argv, int is_noise)
     for (int k = 0; k < n_set; k++)
         if (pwfs_params_set(&p, set_names[k], set_values[k], err, sizeof err) != 1) goto bad;
     if (pwfs_params_validate(&p, err, sizeof err)) goto bad;
+    if (a.maps) {
+        if (pwfs_opd_maps_load(a.maps, p.pupil_px, cal.pupil, &given, err, sizeof err)) goto bad;
+        if (!a.have_frames) a.frames_total = (long)given.n;
+        if ((size_t)a.frames_total > given.n) {
+            snprintf(err, sizeof err, "--frames %ld: --maps %s holds only %zu maps", a.frames_total,
+                     a.maps, given.n);
+            goto bad;
+        }
+        j.given = &given;
+    }
 
     j.cal = &cal;
     j.p = &p;
@@ -382,6 +468,8 @@ static int run(int argc, char **argv, int is_noise)
         pwfs_params_write_json(&p, f, "");
         fprintf(f, "%s|%s|%ld|%ld|%d|%.17g|%d|%d|%s", cal.id, cmd, a.seed, a.frames_total, j.noisy,
                 a.magnitude, a.save_noiseless, a.save_maps, is_noise ? a.from : "");
+        /* Given maps are named by their bytes; drawn datasets keep the ids they always had. */
+        if (j.given) fprintf(f, "|maps:%s", given.sha256);
         long len = ftell(f);
         fclose(f);
         buf[len < (long)sizeof buf ? len : (long)sizeof buf - 1] = 0;
@@ -393,6 +481,7 @@ static int run(int argc, char **argv, int is_noise)
     if (already_done(a.out, id)) {
         fprintf(stderr, "%s: %s is complete (dataset %s)\n", cmd, a.out, id);
         pwfs_calibration_free(&cal);
+        pwfs_opd_maps_free(&given);
         free(src_json);
         return 0;
     }
@@ -447,8 +536,10 @@ static int run(int argc, char **argv, int is_noise)
     } else {
         py = pwfs_pyramid_new(&p, cal.pupil, p.mod_radius_ld, 0, err, sizeof err);
         if (!py) goto fail;
-        screen = pwfs_screen_new(&p, cal.pupil, err, sizeof err);
-        if (!screen) goto fail;
+        if (!j.given) {
+            screen = pwfs_screen_new(&p, cal.pupil, err, sizeof err);
+            if (!screen) goto fail;
+        }
         j.py = py;
         j.screen = screen;
     }
@@ -474,8 +565,8 @@ static int run(int argc, char **argv, int is_noise)
             npy_write_in(od.tmp, "rss_nm.npy", NPY_F32, 1, s_n, j.rss, err, sizeof err) ||
             npy_write_in(od.tmp, "pupil_flux_fraction.npy", NPY_F32, 1, s_n, j.flux, err, sizeof err) ||
             npy_write_in(od.tmp, "linear_slopes.npy", NPY_F32, 2, s_nm, j.linear, err, sizeof err) ||
-            write_metadata(od.tmp, &a, &j, group, id, n, seconds, is_noise ? a.from : NULL, err,
-                           sizeof err))
+            write_metadata(od.tmp, &a, &j, group, id, n, seconds, is_noise ? a.from : NULL, src_json,
+                           err, sizeof err))
             goto fail;
     }
     if (pwfs_outdir_commit(&od, err, sizeof err)) goto fail;
@@ -495,11 +586,13 @@ done:
     free(j.frames), free(j.noiseless), free(j.maps), free(j.coeffs), free(j.rms), free(j.rss);
     free(j.flux), free(j.linear);
     pwfs_calibration_free(&cal);
+    pwfs_opd_maps_free(&given);
     free(src_json);
     return rc;
 bad:
     fprintf(stderr, "pwfs-sim %s: %s\n", cmd, err);
     pwfs_calibration_free(&cal);
+    pwfs_opd_maps_free(&given);
     free(src_json);
     return 2;
 }

@@ -12,6 +12,8 @@ static void usage(FILE *f)
             "  dataset   --calib DIR --out DIR --frames N (--magnitude M | --noiseless) --seed S\n"
             "            [--fvalue P] [--rms-min-nm A] [--rms-max-nm B] [--shard i/n] [--threads T]\n"
             "            [--save-noiseless] [--save-maps]\n"
+            "  dataset   --calib DIR --out DIR --maps MAPS.npy [--frames N] (--magnitude M | --noiseless)\n"
+            "            --seed S [--shard i/n] [--threads T] [--save-noiseless] [--save-maps]\n"
             "  noise     --from DIR --out DIR --magnitude M --seed S [--threads T]\n"
             "  merge     --out DIR SHARD_DIR...\n"
             "  frame     --calib DIR --phase OPD.npy --out FRAME.npy [--noiseless] [--monochromatic]\n"
