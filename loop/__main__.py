@@ -1,6 +1,7 @@
 """pwfs-loop --out DIR [--config FILE] [--seeing ARCSEC] [--magnitude M] [--steps N]
              [--reconstructors a,b,...|auto] [--seed S] [--threads T] [--gain G]
              [--calib DIR] [--runtime-so F] [--sim-so F]
+             [--record-residuals FILE.npy] [--record-every K] [--record-reconstructor NAME]
 
 Runs the closed loop (loop/README.md). Flags override the config file, which overrides
 loop/default.json. A bad configuration or input: one line on stderr, exit status 2, nothing written."""
@@ -35,6 +36,11 @@ def main(argv=None):
     ap.add_argument("--calib", help="calibration directory (calib)")
     ap.add_argument("--runtime-so", help="libpwfsrec.so of the model (runtime_so)")
     ap.add_argument("--sim-so", help="libpwfsloop_sim.so (sim_so)")
+    ap.add_argument("--record-residuals", help="write the residual OPD maps (float32 [n, P, P], nm) the WFS "
+                    "sees every K steps after the transient to this .npy (record_residuals)")
+    ap.add_argument("--record-every", type=int, help="K (record_every)")
+    ap.add_argument("--record-reconstructor", help="whose loop is recorded (record_reconstructor; "
+                    "default: the first one run)")
     a = ap.parse_args(argv)
     from .config import ConfigError, load
     from .run import run
@@ -52,7 +58,8 @@ def main(argv=None):
     if a.threads is not None:
         over["threads"] = a.threads
     for flag, key in ((a.gain, "controller.gain"), (a.calib, "calib"), (a.runtime_so, "runtime_so"),
-                      (a.sim_so, "sim_so")):
+                      (a.sim_so, "sim_so"), (a.record_residuals, "record_residuals"),
+                      (a.record_every, "record_every"), (a.record_reconstructor, "record_reconstructor")):
         if flag is not None:
             over[key] = flag
     try:

@@ -112,6 +112,14 @@ class ClosedLoop:
         self.diverged_at = None
         self.diverged_reason = None
         self.steps_run = 0
+        self.record_at = {}                            # step -> row of self.recorded
+        self.recorded = None
+        self.n_recorded = 0
+
+    def record(self, steps):
+        """Keep the residual map the WFS sees at these steps (float32 [len(steps), P, P], nm)."""
+        self.record_at = {int(k): i for i, k in enumerate(steps)}
+        self.recorded = np.zeros((len(steps), self.optics.P, self.optics.P), np.float32)
 
     def step(self, k: int, atm_pup: np.ndarray):
         if self.diverged:
@@ -133,7 +141,12 @@ class ClosedLoop:
             self.psf_early = psf if k == 0 else self.psf_early + psf
         # the WFS sees the residual
         tf = time.perf_counter()
-        self.wfs.frame(self.optics.to_grid(res), out=self.frac)
+        res_grid = self.optics.to_grid(res)
+        row = self.record_at.get(k)
+        if row is not None:
+            self.recorded[row] = res_grid
+            self.n_recorded = row + 1
+        self.wfs.frame(res_grid, out=self.frac)
         if self.noise:
             self.wfs.expose(self.frac, self.photons_mag, self.seed, k, out=self.adu)
             frame = self.adu

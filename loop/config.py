@@ -1,6 +1,7 @@
 """The run configuration: loop/default.json holds every key with its default; a --config FILE holds
 any subset of them (unknown keys are errors); command-line flags override both. Every value is
-checked here, before anything runs. Relative paths are taken from the repository root."""
+checked here, before anything runs. Relative input paths are taken from the repository root, the
+record_residuals output from the working directory (as --out)."""
 from __future__ import annotations
 
 import copy
@@ -41,6 +42,14 @@ def _bool(key, v):
 def _str(key, v):
     if not isinstance(v, str) or not v:
         raise ConfigError(f"{key} must be a non-empty string, not {v!r}")
+    return v
+
+
+def _npy_path_or_none(key, v):
+    if v is None:
+        return v
+    if not isinstance(v, str) or not v.endswith(".npy") or v == ".npy":
+        raise ConfigError(f"{key} must be null or a path ending in .npy, not {v!r}")
     return v
 
 
@@ -98,6 +107,14 @@ def _groups(key, v):
     return out
 
 
+def _rec_or_none(key, v):
+    if v is None:
+        return v
+    if v not in LINEAR + NEURAL:
+        raise ConfigError(f"{key}: unknown reconstructor {v!r} (known: {', '.join(LINEAR + NEURAL)})")
+    return v
+
+
 SCHEMA = {
     "calib": _str, "runtime_so": _str, "sim_so": _str,
     "frame_rate_hz": _num(1, 1e5),
@@ -106,6 +123,9 @@ SCHEMA = {
     "seed": _num(0, 2 ** 63 - 1, integer=True),
     "threads": _num(1, 64, integer=True),
     "reconstructors": _recs,
+    "record_residuals": _npy_path_or_none,
+    "record_every": _num(1, integer=True),
+    "record_reconstructor": _rec_or_none,
     "atmosphere": {
         "r0_m": _num(0.005, 10), "seeing_arcsec": _num(0.05, 10, allow_none=True),
         "L0_m": _num(0.1, 1e4), "screen_px": _num(16, 8192, integer=True), "layers": _layers,
@@ -177,4 +197,13 @@ def load(config_file=None, overrides: dict | None = None, user: dict | None = No
     for k in ("calib", "runtime_so", "sim_so"):
         p = Path(cfg[k])
         cfg[k] = str(p if p.is_absolute() else ROOT / p)
+    if cfg["record_residuals"] is not None:
+        # an output named on the command line, like --out: relative to the working directory
+        cfg["record_residuals"] = str(Path(cfg["record_residuals"]).absolute())
+        if Path(cfg["record_residuals"]).is_dir():
+            raise ConfigError(f"record_residuals {cfg['record_residuals']} is a directory")
+        n = (cfg["steps"] - cfg["transient_steps"]) // cfg["record_every"]
+        if n < 1:
+            raise ConfigError(f"record_every {cfg['record_every']} records no map in the "
+                              f"{cfg['steps'] - cfg['transient_steps']} steps after the transient")
     return cfg

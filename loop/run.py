@@ -59,6 +59,27 @@ def _pick_reconstructors(cfg, rt: Runtime) -> list[str]:
     return list(want)
 
 
+def _record_plan(cfg, names):
+    """(reconstructor, steps) of the residual recording, or None: every K steps from the transient."""
+    if cfg["record_residuals"] is None:
+        return None
+    name = cfg["record_reconstructor"] or names[0]
+    if name not in names:
+        raise ConfigError(f"record_reconstructor {name!r} is not among the reconstructors run "
+                          f"({', '.join(names)})")
+    t, every = cfg["transient_steps"], cfg["record_every"]
+    n = (cfg["steps"] - t) // every
+    return name, [t + i * every for i in range(n)]
+
+
+def _save_npy_tmp(final: Path, arr) -> Path:
+    """arr into a temporary file beside final (renamed onto it once everything else is written)."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}.npy")
+    np.save(tmp, arr)
+    return tmp
+
+
 def _write_outputs(tmp: Path, cfg, loops, atm_rms, summary):
     for lp in loops:
         for k in ("residual_nm", "strehl_h", "latency_us", "status", "saturated", "dm_rms_nm"):
@@ -135,6 +156,7 @@ def run(cfg: dict, out: Path, log=print) -> dict:
     if rt0.frame_shape != tuple(meta["detector_shape"]):
         raise ConfigError(f"the model's frame {rt0.frame_shape} is not the calibration's {meta['detector_shape']}")
     steps, T = cfg["steps"], cfg["threads"]
+    plan = _record_plan(cfg, names)
     loops = []
     for i, name in enumerate(names):
         rt = rt0 if i == 0 else Runtime(cfg["runtime_so"])
@@ -142,6 +164,9 @@ def run(cfg: dict, out: Path, log=print) -> dict:
         if (wfs.pupil_px, wfs.detector_px) != (P, rt.frame_shape[0]):
             raise ConfigError("the simulator's geometry does not match the calibration's")
         loops.append(ClosedLoop(name, cfg, optics, wfs, rt, steps))
+        if plan is not None and plan[0] == name:
+            loops[-1].record(plan[1])
+            recorder = loops[-1]
     atm = Atmosphere(a["r0_m"], a["L0_m"], a["layers"], P, P / D, cfg["seed"], a["screen_px"])
     dt = 1.0 / cfg["frame_rate_hz"]
     atm_rms = np.zeros(steps)
@@ -186,13 +211,26 @@ def run(cfg: dict, out: Path, log=print) -> dict:
         "calibration_id": loops[0].wfs.calibration_id,
         "config": cfg,
     }
+    rec_tmp = None
+    if plan is not None:
+        # a loop that diverged keeps the maps recorded before it stopped
+        n = recorder.n_recorded
+        summary["record"] = {"path": cfg["record_residuals"], "reconstructor": plan[0],
+                             "every": cfg["record_every"], "steps": plan[1][:n], "n_maps": n,
+                             "n_planned": len(plan[1])}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         _write_outputs(tmp, cfg, loops, atm_rms, summary)
+        if plan is not None:
+            rec_tmp = _save_npy_tmp(Path(cfg["record_residuals"]), recorder.recorded[: recorder.n_recorded])
         _commit(tmp, out)
+        if rec_tmp is not None:
+            os.replace(rec_tmp, cfg["record_residuals"])
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if rec_tmp is not None:
+            rec_tmp.unlink(missing_ok=True)
         raise
     for lp in loops:
         lp.rt.close()

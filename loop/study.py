@@ -158,6 +158,9 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
+LATER_KEYS = {"record_residuals": None, "record_every": 1, "record_reconstructor": None}
+
+
 class Run:
     """One (phase, seeing, magnitude, reconstructor, gain) closed-loop run and its directory."""
 
@@ -192,6 +195,9 @@ class Run:
             return None
         cfg = dict(s.get("config", {}))
         cfg.pop("threads", None)
+        # keys the loop gained later, at their defaults, leave an earlier run's configuration as it was
+        for k, v in LATER_KEYS.items():
+            cfg.setdefault(k, v)
         if cfg != self.expected_config() or s.get("runtime", {}).get("build_hash") != build_hash \
                 or self.rec not in s.get("reconstructors", {}):
             return None
