@@ -9,8 +9,8 @@
 #   build/bin/pwfs-loop           runs `python -m loop` from the venv
 # `make loop-so LOOP_GEN_DIR=D LOOP_GEN_PREFIX=P LOOP_SO=F.so` builds the runtime .so of another
 # generated model (the tests' small models), reusing the PIC runtime objects.
-# `make loop-study` runs the closed-loop study (loop/study.py), `demo-loop` is the loop's part of
-# `make demo` (both below).
+# `make loop-study` runs the closed-loop study (loop/study.py), `make loop-data` records training data
+# from loops (loop/residual_data.py), `demo-loop` is the loop's part of `make demo` (all below).
 PIC_OBJ_DIR := $(BUILD)/obj-pic
 LOOP_RT_SO := $(BUILD)/lib/libpwfsrec.so
 LOOP_SIM_SO := $(BUILD)/lib/libpwfsloop_sim.so
@@ -103,6 +103,33 @@ STUDY_FLAGS = $(strip $(call loop_study_opt,config,$(STUDY_CONFIG)) $(call loop_
   $(call loop_study_opt,jobs,$(STUDY_JOBS)) $(STUDY_ARGS))
 loop-study: loop | $(VENV_STAMP)
 	$(PY) -m loop.study --out $(STUDY_OUT) --calib $(CALIB) --runtime-so $(LOOP_RT_SO) --sim-so $(LOOP_SIM_SO) $(STUDY_FLAGS)
+
+# ---- Training data from the closed loop (loop/residual_data.py, loop/README.md) ---------------------
+# make loop-data LOOPDATA_OUT=DIR: one recorded loop per seed x seeing x magnitude x gain, driven by
+# the library's slopes_gc path (slopes without it), residual maps every LOOPDATA_EVERY steps after the
+# transient, made a noiseless `pwfs-sim dataset --maps` in DIR. The library as for loop-study (MODEL).
+# Every LOOPDATA_* left empty takes the driver's default (seeing 0.6,1.0,1.4, magnitudes 8,10, gain
+# 0.4, 600 steps after a 100-step transient... see loop/README.md); comma lists; seeds 1000 and up.
+# LOOPDATA_ARGS=--dry-run measures and prints the expected time only. Resumable: rerun after a stop.
+LOOPDATA_OUT ?=
+LOOPDATA_SEEINGS ?=
+LOOPDATA_MAGNITUDES ?=
+LOOPDATA_GAINS ?=
+LOOPDATA_STEPS ?=
+LOOPDATA_TRANSIENT ?=
+LOOPDATA_EVERY ?=
+LOOPDATA_SEEDS ?=
+LOOPDATA_CONFIG ?=
+LOOPDATA_ARGS ?=
+LOOPDATA_FLAGS = $(strip $(call loop_study_opt,seeing,$(LOOPDATA_SEEINGS)) $(call loop_study_opt,magnitudes,$(LOOPDATA_MAGNITUDES)) \
+  $(call loop_study_opt,gains,$(LOOPDATA_GAINS)) $(call loop_study_opt,steps,$(LOOPDATA_STEPS)) \
+  $(call loop_study_opt,transient-steps,$(LOOPDATA_TRANSIENT)) $(call loop_study_opt,every,$(LOOPDATA_EVERY)) \
+  $(call loop_study_opt,seeds,$(LOOPDATA_SEEDS)) $(call loop_study_opt,loop-config,$(LOOPDATA_CONFIG)) $(LOOPDATA_ARGS))
+.PHONY: loop-data
+loop-data: loop $(SIM_BIN) | $(VENV_STAMP)
+	@test -n "$(LOOPDATA_OUT)" || { echo "make loop-data: give LOOPDATA_OUT=DIR" >&2; exit 2; }
+	$(PY) -m loop.residual_data --out $(LOOPDATA_OUT) --calib $(CALIB) --runtime-so $(LOOP_RT_SO) \
+	  --sim-so $(LOOP_SIM_SO) --sim $(SIM_BIN) $(LOOPDATA_FLAGS)
 
 # ---- The loop's part of `make demo` ---------------------------------------------------------------
 # After the trainer's demo steps (demo-evaluate writes $(REPORT)/, replacing it) and the released

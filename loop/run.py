@@ -59,7 +59,7 @@ def _pick_reconstructors(cfg, rt: Runtime) -> list[str]:
     return list(want)
 
 
-def _record_plan(cfg, names):
+def _record_plan(cfg, names, out: Path):
     """(reconstructor, steps) of the residual recording, or None: every K steps from the transient."""
     if cfg["record_residuals"] is None:
         return None
@@ -67,6 +67,8 @@ def _record_plan(cfg, names):
     if name not in names:
         raise ConfigError(f"record_reconstructor {name!r} is not among the reconstructors run "
                           f"({', '.join(names)})")
+    if out in Path(cfg["record_residuals"]).parents:
+        raise ConfigError(f"record_residuals {cfg['record_residuals']} lies inside --out {out}, which is replaced whole")
     t, every = cfg["transient_steps"], cfg["record_every"]
     n = (cfg["steps"] - t) // every
     return name, [t + i * every for i in range(n)]
@@ -156,7 +158,7 @@ def run(cfg: dict, out: Path, log=print) -> dict:
     if rt0.frame_shape != tuple(meta["detector_shape"]):
         raise ConfigError(f"the model's frame {rt0.frame_shape} is not the calibration's {meta['detector_shape']}")
     steps, T = cfg["steps"], cfg["threads"]
-    plan = _record_plan(cfg, names)
+    plan = _record_plan(cfg, names, out.absolute())
     loops = []
     for i, name in enumerate(names):
         rt = rt0 if i == 0 else Runtime(cfg["runtime_so"])

@@ -69,3 +69,80 @@ def test_bad_recording_refused(small, tmp_path, what):
     assert {"not_run": "hybrid", "too_sparse": "records no map", "suffix": ".npy",
             "every_zero": "record_every"}[what] in lines[0]
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+SIM = os.path.join(ROOT, "build", "bin", "pwfs-sim")
+
+
+def loop_data(small, out, *extra, check=True):
+    return run(PY, "-m", "loop.residual_data", "--out", out, "--loop-config", small["cfg"],
+               "--sim-so", os.path.join(ROOT, "build", "lib", "libpwfsloop_sim.so"), "--seeing", "0.8,1.2",
+               "--magnitudes", 8, "--gains", 0.4, "--steps", STEPS, "--transient-steps", TRANSIENT,
+               "--every", 5, "--seeds", 1000, "--probe-steps", 4, *extra, check=check)
+
+
+@pytest.fixture(scope="module")
+def loop_set(small, tmp_path_factory):
+    out = tmp_path_factory.mktemp("loopdata") / "ds"
+    r = loop_data(small, out)
+    return out, r.stderr
+
+
+def test_loop_data_is_a_maps_dataset_of_the_runs(small, loop_set):
+    out, log = loop_set
+    assert "ms per loop step" in log and "expected at most" in log
+    meta = json.loads((out / "metadata.json").read_text())
+    idx = json.loads((out / "loop_runs.json").read_text())
+    n_run = (STEPS - TRANSIENT) // 5
+    assert [r["run"] for r in idx["runs"]] == ["seed1000_seeing0.8_mag8_g0.4", "seed1000_seeing1.2_mag8_g0.4"]
+    assert all(r["reconstructor"] == "slopes_gc" and r["used"] for r in idx["runs"])   # the model has it
+    maps = np.load(out / "residual_maps_nm.npy")
+    runs = [np.load(out / "runs" / f"{r['run']}.npy") for r in idx["runs"]]
+    assert maps.tobytes() == np.concatenate(runs).tobytes() and maps.shape[0] == 2 * n_run
+    assert meta["source"]["kind"] == "maps" and meta["source"]["path"] == str(out / "residual_maps_nm.npy")
+    assert meta["noiseless"] is True and meta["n_frames"] == 2 * n_run
+    assert np.load(out / "frames_noiseless.npy").shape[0] == 2 * n_run
+    np.testing.assert_allclose(np.load(out / "rms_nm.npy"),
+                               [r for run_ in idx["runs"] for r in
+                                np.load(out / "runs" / run_["run"] / "slopes_gc_residual_nm.npy")[run_["steps"]]],
+                               rtol=1e-4)
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    # resumable: a second run runs nothing and rewrites nothing
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file() and p.name != "loop_data.json"}
+    r = loop_data(small, out)
+    assert "0 to run" in r.stderr and "is complete" in r.stderr
+    assert {p: p.stat().st_mtime_ns for p in before} == before
+
+
+def test_loop_data_dry_run_and_refusals(small, tmp_path):
+    out = tmp_path / "dry"
+    r = loop_data(small, out, "--dry-run")
+    assert "expected at most" in r.stderr and not out.exists()
+    for extra, what in ((["--seeds", 1], "1000 and up"), (["--every", STEPS], "records no map"),
+                        (["--reconstructor", "frame_x"], "frame_x")):
+        r = loop_data(small, out, *extra, check=False)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and what in lines[0], r.stderr
+        assert not out.exists()
+
+
+@pytest.mark.slow
+def test_trainer_reads_loop_data_beside_open_loop_data(small, loop_set, tmp_path):
+    """One epoch on the loop set and a drawn open-loop set together, fresh noise over a magnitude
+    range from their noiseless frames; validation on a noisy drawn set."""
+    out, _ = loop_set
+    cal = str(small["calib"].path)
+    run(SIM, "dataset", "--calib", cal, "--out", tmp_path / "ol", "--frames", 16, "--noiseless", "--seed", 21)
+    run(SIM, "dataset", "--calib", cal, "--out", tmp_path / "val", "--frames", 8, "--magnitude", 9, "--seed", 22)
+    r = run(PY, "-m", "trainer.train", "--config", "demo", "--train", out, tmp_path / "ol",
+            "--val", tmp_path / "val", "--calib", cal, "--out", tmp_path / "run", "--no-progress",
+            "--max-epochs=1", "--channels=4", "--depth=1", "--n-modes=8", "--batch-size=8",
+            "--fresh-noise=true", "--mag-min=8", "--mag-max=10", "--threads=2", "--bf16=false",
+            "--channels-last=false")
+    log = json.loads((tmp_path / "run" / "log.json").read_text())
+    sets = log["provenance"]["train"]["sets"]
+    assert [d["dir"] for d in sets] == [str(out), str(tmp_path / "ol")], r.stderr[-2000:]
+    assert [d["n_frames"] for d in sets] == [2 * ((STEPS - TRANSIENT) // 5), 16]
+    assert all(d["frames"] == "noiseless" for d in sets)
+    assert log["state"]["status"] == "done" and log["state"]["curves"][0]["steps"] > 0
+    assert np.isfinite(log["state"]["curves"][0]["val_rss_nm"])
