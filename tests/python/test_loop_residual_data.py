@@ -126,10 +126,10 @@ def test_loop_data_dry_run_and_refusals(small, tmp_path):
         assert not out.exists()
 
 
-@pytest.mark.slow
 def test_trainer_reads_loop_data_beside_open_loop_data(small, loop_set, tmp_path):
     """One epoch on the loop set and a drawn open-loop set together, fresh noise over a magnitude
-    range from their noiseless frames; validation on a noisy drawn set."""
+    range from their noiseless frames; validation on a noisy drawn set (12 s here under load: not
+    slow)."""
     out, _ = loop_set
     cal = str(small["calib"].path)
     run(SIM, "dataset", "--calib", cal, "--out", tmp_path / "ol", "--frames", 16, "--noiseless", "--seed", 21)
