@@ -217,10 +217,19 @@ static const char *source_end(const char *json, const char **start)
 {
     const char *s = strstr(json, "\"source\": {");
     if (!s) return NULL;
-    const char *e = strchr(s, '}');
-    if (!e) return NULL;
-    *start = s;
-    return e + 1;
+    /* a path may hold a brace: skip the strings */
+    int in_string = 0;
+    for (const char *e = strchr(s, '{'); *e; e++) {
+        if (in_string && *e == '\\' && e[1]) {
+            e++;
+        } else if (*e == '"') {
+            in_string = !in_string;
+        } else if (!in_string && *e == '}') {
+            *start = s;
+            return e + 1;
+        }
+    }
+    return NULL;
 }
 
 static int write_metadata(const char *dir, const ds_args *a, const ds_job *j, const char *group,

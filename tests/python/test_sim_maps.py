@@ -165,3 +165,13 @@ def test_nan_outside_the_pupil_is_ignored(sim, calib, given, tmp_path):
                            "--seed", 1)
     assert ds.frames_noiseless.tobytes() == ref.frames_noiseless.tobytes()
     assert ds.coeffs.tobytes() == ref.coeffs.tobytes()
+
+
+def test_odd_path_is_valid_json_and_noise_keeps_it(sim, calib, given, tmp_path):
+    d = tmp_path / 'q"uote}brace\\back'
+    d.mkdir()
+    f = save(d / "m.npy", np.load(given["f32"])[:2])
+    ds = dataset_from_maps(sim, calib, tmp_path / "ds", f, "--magnitude", 9, "--seed", 2, "--save-noiseless")
+    assert ds.meta["source"]["path"] == str(f)
+    sim.run("noise", "--from", tmp_path / "ds", "--out", tmp_path / "n", "--magnitude", 10, "--seed", 3)
+    assert json.loads((tmp_path / "n" / "metadata.json").read_text())["source"] == ds.meta["source"]
