@@ -223,10 +223,7 @@ def main_run(spec, out: Path, dry_run=False) -> int:
     from .run import run
     runs, build_hash, base, rec = prepare(spec, out)
     left = [r for r in runs if r.done(build_hash) is None]
-    n_maps_run = (spec["steps"] - spec["transient_steps"]) // spec["every"]
-    if n_maps_run < 1:
-        raise ConfigError(f"--every {spec['every']} records no map in the "
-                          f"{spec['steps'] - spec['transient_steps']} steps after the transient")
+    n_maps_run = (spec["steps"] - spec["transient_steps"]) // spec["every"]   # >= 1: load() checks it
     _log(f"{PROG}: {len(runs)} loop runs ({len(left)} to run) of {spec['steps']} steps, reconstructor {rec}, "
          f"{n_maps_run} maps each (every {spec['every']} steps after {spec['transient_steps']})")
     if left or not (out / "metadata.json").is_file():
