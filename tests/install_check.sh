@@ -2,10 +2,11 @@
 # `make test-install` (runtime_c/runtime.mk): what an integrator runs on the target machine, on a
 # fresh `make install PREFIX=...` whose build tree's golden vectors are already gone. Checks the
 # pkg-config file, moves the prefix (nothing may depend on where it was installed, nor on the source
-# tree: the tool runs from /), runs `pwfs-golden --installed`, then damages the install: a flipped
-# byte in a vector file, a vector file removed, vectors of another build, an archive that is not
-# the one the tool was linked from, no vectors at all. Each must be refused before any check runs:
-# exit status 2 and one line naming what is wrong.
+# tree: the tools run from /), runs `pwfs-golden --installed` and the installed pwfs-latency on the
+# installed golden frames, then damages the install: a flipped byte in a vector file, a vector file
+# removed, vectors of another build, an archive that is not the one the tool was linked from, no
+# vectors at all. Each must be refused before any check runs: exit status 2 and one line naming
+# what is wrong.
 # Usage: tests/install_check.sh PREFIX   (absolute; it becomes PREFIX.moved, removed when all pass)
 set -euo pipefail
 prefix=$1
@@ -42,6 +43,25 @@ set -e
 verdict=$(tail -1 "$log")
 case $verdict in "pwfs-golden: PASS: "*) ;; *) fail "the last line is not the PASS verdict: $verdict" ;; esac
 echo "install-check: $verdict"
+
+# pwfs-golden proves bits only: a latency flag is an unknown option like any other.
+set +e
+out=$(cd / && "$golden" --installed --latency-frames 10 2>&1)
+rc=$?
+set -e
+[ $rc -eq 2 ] && [ "$(printf '%s\n' "$out" | wc -l)" -eq 1 ] && printf '%s\n' "$out" | grep -q 'unknown option --latency-frames' ||
+  fail "pwfs-golden --latency-frames: exit $rc, '$out' (not the one-line unknown-option error)"
+
+# The installed pwfs-latency, from the installed archive, on the installed frames: one line per
+# path, kernel variant and thread count; no time is judged here.
+set +e
+out=$(cd / && "$moved/bin/pwfs-latency" --frames "$vec/frames_u16.npy" --calls 50 --warmup 5 2>&1)
+rc=$?
+set -e
+[ $rc -eq 0 ] || fail "pwfs-latency: exit $rc: $out"
+n=$(printf '%s\n' "$out" | grep -c '^  latency .* p99.9 .* (50 calls)$' || true)
+[ "$n" -ge 2 ] || fail "pwfs-latency: $n latency lines, not one per kernel variant and thread count: $out"
+echo "install-check: pwfs-latency: $n lines (path x kernels x threads), e.g. $(printf '%s\n' "$out" | grep -m1 '^  latency' | sed 's/^ *//')"
 
 # $1: what was done to the install, $2: what the one line must say (an extended regex)
 refused() {

@@ -19,7 +19,7 @@ test-long: $(LONG_PARTS)
 # No top-level target can run a compiler, valgrind or python before the step that installs it
 # (tests/check_deps_order.sh: `make -n` of each in an empty BUILD, seconds); and the check fails when
 # that order is broken (here: without the deps step as every target's prerequisite).
-DEPS_ORDER_GOALS := all test test-long demo bench generate reproduce reproduce-paper ship-data
+DEPS_ORDER_GOALS := all test test-long demo bench latency generate reproduce reproduce-paper ship-data
 check-deps-order: .EXTRA_PREREQS :=
 check-deps-order:
 	@tests/check_deps_order.sh $(DEPS_ORDER_GOALS)

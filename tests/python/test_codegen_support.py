@@ -276,6 +276,6 @@ def test_c_build_of_a_mixed_padding_model_is_bit_exact(tmp_path, head):
     subprocess.run(["gcc", *cflags, f"-I{ROOT}/runtime_c/tools", f"-DPWFS_MODEL={prefix}_model",
                     f"{ROOT}/tests/c/golden/pwfs_golden.c", f"{ROOT}/runtime_c/tools/pwfsrec_npy.c", f"{ROOT}/runtime_c/tools/pwfsrec_sha256.c", *objs, CORE,
                     "-lcmocka", "-lm", "-pthread", "-o", str(exe)], check=True)
-    r = subprocess.run([str(exe), "--dir", str(tmp_path / "v"), "--no-latency"], capture_output=True, text=True)
+    r = subprocess.run([str(exe), "--dir", str(tmp_path / "v")], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     assert "nothing else written" in r.stdout + r.stderr

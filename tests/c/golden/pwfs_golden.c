@@ -1,4 +1,4 @@
-/* pwfs-golden --dir GOLDEN_DIR | --installed [--latency-frames N] [--no-latency]
+/* pwfs-golden --dir GOLDEN_DIR | --installed
  *
  * Proves a build: every path (CNN, slopes, frame, slopes_gc, hybrid) of the model linked into this binary, for raw and
  * float frames, with every kernel variant this CPU runs and 1 and 2 threads, must give bit for bit
@@ -6,16 +6,16 @@
  * (written by `python -m codegen.golden_vectors`), the same status for every frame, and leave the
  * output untouched on error. Then bad-argument checks, layer-by-layer equality of every variant with
  * ref (AVX2, AVX-512), the support contract of every conv (docs/arithmetic.md section 4: only its
- * support is written, and no support pixel reads an input pixel outside the previous support), and
- * latency percentiles (p50, p99, p99.9, max) over N frames (default 10,000) cycling through the
- * golden frames, for each SIMD variant the CPU runs. The last line is the verdict; exit status 0
- * only when every check passes, 1 when one fails, 2 when the vectors are refused.
+ * support is written, and no support pixel reads an input pixel outside the previous support). A
+ * proof of bits only: latency is pwfs-latency's (runtime_c/tools/pwfs_latency.c). The last line is
+ * the verdict; exit status 0 only when every check passes, 1 when one fails, 2 when the vectors or
+ * the arguments are refused.
  *
  * --installed: the vectors `make install` put in PREFIX/share/pwfsrec/golden/<build hash>/, PREFIX
  * the folder above this binary's own (so a moved or copied prefix works), with their manifest.txt:
  * every vector file and PREFIX/lib/libpwfsrec.a must have the SHA-256 it records, so a damaged file
- * is refused as such rather than taken for a wrong result; no latency unless --latency-frames. A
- * GOLDEN_DIR given with --dir that holds a manifest.txt is checked the same way. */
+ * is refused as such rather than taken for a wrong result. A GOLDEN_DIR given with --dir that
+ * holds a manifest.txt is checked the same way. */
 #define _GNU_SOURCE 1
 #include <errno.h>
 #include <limits.h>
@@ -27,7 +27,6 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <time.h>
 #include <unistd.h>
 #if defined(__x86_64__)
 #include <xmmintrin.h>
@@ -44,7 +43,6 @@ extern const pwfsrec_model PWFS_MODEL;
 #define MODEL (&PWFS_MODEL)
 
 static const char *g_dir = ".";
-static long g_latency_frames = 10000;
 static const float SENTINEL = 12345.678f;      /* what an untouched output row holds */
 static const char *PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
 
@@ -824,71 +822,6 @@ static void test_bad_arguments(void **s)
     free(mem); free(out); free(fr.data);
 }
 
-static int cmp_double(const void *a, const void *b)
-{
-    const double x = *(const double *)a, y = *(const double *)b;
-    return (x > y) - (x < y);
-}
-
-static double now_us(void)
-{
-    struct timespec t;
-    clock_gettime(CLOCK_MONOTONIC, &t);
-    return (double)t.tv_sec * 1e6 + (double)t.tv_nsec * 1e-3;
-}
-
-/* Latency, raw frame in to modes out, cycling through the golden frames so each call sees a
- * different frame; 100 warm-up calls not counted. */
-static void test_latency(void **s)
-{
-    (void)s;
-    if (g_latency_frames <= 0) { skip(); return; }
-    pwfsrec_npy_array fr;
-    assert_int_equal(load("frames_u16.npy", &fr), 0);
-    const size_t npx = (size_t)MODEL->frame_h * MODEL->frame_w;
-    double *t = malloc((size_t)g_latency_frames * sizeof(double));
-    float *out = malloc(4096 * sizeof(float));
-    for (int p = 0; p < PWFSREC_N_PATHS; p++) {
-        if (pwfsrec_n_modes(MODEL, (pwfsrec_path)p) == 0) continue;
-        char name[64];
-        pwfsrec_npy_array stx;
-        snprintf(name, sizeof name, "status_%s_u16.npy", PATH_NAMES[p]);
-        assert_int_equal(load(name, &stx), 0);
-        int64_t good[4096];
-        int n_good = 0;          /* frames this path accepts; each call takes the next one */
-        for (int64_t i = 0; i < fr.shape[0] && n_good < 4096; i++)
-            if (((const int32_t *)stx.data)[i] == 0) good[n_good++] = i;
-        free(stx.data);
-        assert_true(n_good > 0);
-        for (int vi = N_VARIANTS - 1; vi >= 0; vi--) {
-            /* each SIMD variant the CPU runs, avx512 first; ref only where there is none */
-            const int kv = VARIANTS[vi];
-            if (!supported(kv) || (kv == PWFSREC_KERNELS_REF && (pwfsrec_cpu_has_avx512() || pwfsrec_cpu_has_avx2())))
-                continue;
-            for (int threads = 1; threads <= 2; threads++) {
-                pwfsrec_status st;
-                pwfsrec_ctx *ctx = new_ctx(threads, kv, &st);
-                assert_non_null(ctx);
-                for (long i = -100; i < g_latency_frames; i++) {
-                    const uint16_t *f = (const uint16_t *)fr.data + (size_t)good[(i + 100) % n_good] * npx;
-                    const double t0 = now_us();
-                    st = pwfsrec_reconstruct(ctx, MODEL, (pwfsrec_path)p, f, out);
-                    const double t1 = now_us();
-                    if (st != PWFSREC_OK) { print_error("latency: %s\n", pwfsrec_status_string(st)); fail(); }
-                    if (i >= 0) t[i] = t1 - t0;
-                }
-                qsort(t, (size_t)g_latency_frames, sizeof *t, cmp_double);
-                const long n = g_latency_frames;
-                print_message("  latency %-6s threads=%d kernels=%s: min %.1f us  p50 %.1f us  p99 %.1f us  p99.9 %.1f us  max %.1f us "
-                              "(%ld frames)\n", PATH_NAMES[p], threads, variant_name(kv),
-                              t[0], t[n / 2], t[(long)(n * 0.99)], t[(long)(n * 0.999)], t[n - 1], n);
-                free_ctx(ctx);
-            }
-        }
-    }
-    free(t); free(out); free(fr.data);
-}
-
 /* PREFIX for --installed: the folder above the one holding this binary (PREFIX/bin/pwfs-golden);
  * -1 when /proc/self/exe cannot say. */
 static int own_prefix(char *prefix, size_t n)
@@ -1005,16 +938,16 @@ static int check_manifest(const char *dir)
 
 int main(int argc, char **argv)
 {
-    int installed = 0, latency_given = 0, dir_given = 0, bad_arg = 0;
+    static const char usage[] = "usage: pwfs-golden --dir GOLDEN_DIR | --installed";
+    int installed = 0, dir_given = 0;
     for (int i = 1; i < argc; i++) {
         if (!strcmp(argv[i], "--dir") && i + 1 < argc) { g_dir = argv[++i]; dir_given = 1; }
         else if (!strcmp(argv[i], "--installed")) installed = 1;
-        else if (!strcmp(argv[i], "--latency-frames") && i + 1 < argc) { g_latency_frames = atol(argv[++i]); latency_given = 1; }
-        else if (!strcmp(argv[i], "--no-latency")) { g_latency_frames = 0; latency_given = 1; }
-        else bad_arg = 1;
+        else if (!strcmp(argv[i], "--dir")) { fprintf(stderr, "pwfs-golden: missing value after --dir (%s)\n", usage); return 2; }
+        else { fprintf(stderr, "pwfs-golden: unknown option %s (%s)\n", argv[i], usage); return 2; }
     }
-    if (bad_arg || (installed && dir_given)) {
-        fprintf(stderr, "usage: pwfs-golden --dir GOLDEN_DIR | --installed [--latency-frames N | --no-latency]\n");
+    if (installed == dir_given) {
+        fprintf(stderr, "pwfs-golden: give one of --dir and --installed (%s)\n", usage);
         return 2;
     }
     char path[PATH_MAX];
@@ -1035,7 +968,6 @@ int main(int argc, char **argv)
             return 2;
         }
         g_dir = dir;
-        if (!latency_given) g_latency_frames = 0;      /* a proof of bits; latency is the bench's */
     }
     if (join_path(path, sizeof path, g_dir, "manifest.txt") != 0) return 2;
     if (installed || access(path, F_OK) == 0) {
@@ -1065,7 +997,6 @@ int main(int argc, char **argv)
         cmocka_unit_test(test_layers_all_variants), cmocka_unit_test(test_debug_run_ops_in_steps),
         cmocka_unit_test(test_conv_support),
         cmocka_unit_test(test_tile_checks), cmocka_unit_test(test_flux_plane), cmocka_unit_test(test_bad_arguments),
-        cmocka_unit_test(test_latency),
     };
     const int failed = cmocka_run_group_tests(tests, NULL, NULL);
     char kernels[64] = "", paths[128] = "";
