@@ -70,7 +70,7 @@ $(BENCH_GEN)/$(1)/.stamp: $(CODEGEN_SRC) $(BENCH_GEN)/$(1)/.args $(4)/manifest.j
 	@touch $$@
 $(BENCH_OBJ)/$(3).o: $(BENCH_GEN)/$(1)/.stamp $(RT_HEADERS)
 	@mkdir -p $$(@D)
-	$(CC) $(RT_CFLAGS) -I$(BENCH_GEN)/$(1) -c $(BENCH_GEN)/$(1)/$(3).c -o $$@
+	$(CC) $(RT_MODEL_CFLAGS) -I$(BENCH_GEN)/$(1) -c $(BENCH_GEN)/$(1)/$(3).c -o $$@
 $(BENCH_OBJ)/$(3)_weights.o: $(BENCH_GEN)/$(1)/.stamp
 	@mkdir -p $$(@D)
 	$(CC) -c -Wa,-I$(BENCH_GEN)/$(1) $(BENCH_GEN)/$(1)/$(3)_weights.S -o $$@

@@ -1,7 +1,8 @@
 # loop: the closed-loop AO harness (loop/README.md). It uses sim_ref and runtime_c through shared
 # builds of their own objects, recompiled with -fPIC (the static libraries stay as they are):
-#   build/lib/libpwfsrec.so       runtime + the generated default model (same sources and flags as
-#                                 libpwfsrec.a), with build/lib/libpwfsrec.so.json beside it (the
+#   build/lib/libpwfsrec.so       runtime + the generated default model (same sources and per-file
+#                                 flags as libpwfsrec.a: runtime.mk's rt_src_cflags and
+#                                 RT_MODEL_CFLAGS, plus -fPIC), with build/lib/libpwfsrec.so.json beside it (the
 #                                 path enum read from pwfsrec.h at build time, the model's symbol,
 #                                 model and calibration hashes from the generated header)
 #   build/lib/libpwfsloop_sim.so  sim_ref's library objects + loop/src/pwfsloop_sim.c (the chain of
@@ -18,21 +19,19 @@ LOOP_BIN := $(BUILD)/bin/pwfs-loop
 RT_PIC_OBJ := $(patsubst runtime_c/%.c,$(PIC_OBJ_DIR)/runtime/%.o,$(RT_SRC))
 SIM_PIC_OBJ := $(patsubst sim_ref/src/%.c,$(PIC_OBJ_DIR)/sim_ref/%.o,$(filter-out sim_ref/src/main.c,$(SIM_SRC)))
 LOOP_PY_SRC := $(wildcard loop/*.py)
+# -fno-semantic-interposition: nothing interposes the library's own functions (ctypes calls them),
+# and with it gcc inlines and calls them as in the static objects, so each PIC object holds the same
+# instructions as its libpwfsrec.a counterpart (plain -fPIC keeps e.g. pwfsrec_barrier out of line).
+RT_PIC_FLAGS := -fPIC -fno-semantic-interposition
 
 .PHONY: loop loop-so loop-study demo-loop
 loop: $(LOOP_RT_SO) $(LOOP_SIM_SO) $(LOOP_BIN)
 all: loop
 test-py: loop
 
-$(PIC_OBJ_DIR)/runtime/%_avx512.o: runtime_c/%_avx512.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
+$(PIC_OBJ_DIR)/runtime/%.o: runtime_c/%.c $(RT_SRC_DEPS)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) $(RT_AVX512_FLAGS) -fPIC -c $< -o $@
-$(PIC_OBJ_DIR)/runtime/%_avx2.o: runtime_c/%_avx2.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
-	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) $(RT_AVX2_FLAGS) -fPIC -c $< -o $@
-$(PIC_OBJ_DIR)/runtime/%.o: runtime_c/%.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h runtime_c/src/*.h)
-	@mkdir -p $(@D)
-	$(CC) $(RT_CFLAGS) -fPIC -c $< -o $@
+	$(CC) $(call rt_src_cflags,$<) $(RT_PIC_FLAGS) -c $< -o $@
 
 # $(1) generated dir, $(2) prefix, $(3) object dir, $(4) output .so, $(5) the stamp that codegen's
 # rule touches after writing $(1) (empty for a directory generated outside make). The objects depend
@@ -41,7 +40,7 @@ $(PIC_OBJ_DIR)/runtime/%.o: runtime_c/%.c $(RT_HEADERS) $(wildcard runtime_c/ker
 define LOOP_RT_SO_RULE
 $(3)/$(2).o: $(1)/$(2).c $(1)/$(2).h $(5) $(RT_HEADERS)
 	@mkdir -p $$(@D)
-	$(CC) $(RT_CFLAGS) -fPIC -I$(1) -c $$< -o $$@
+	$(CC) $(RT_MODEL_CFLAGS) $(RT_PIC_FLAGS) -I$(1) -c $$< -o $$@
 $(3)/$(2)_weights.o: $(1)/$(2)_weights.S $(if $(5),$(5),$(1)/$(2)_weights.bin)
 	@mkdir -p $$(@D)
 	$(CC) -fPIC -c -Wa,-I$(1) $$< -o $$@

@@ -31,27 +31,26 @@ RT_CORE_CFLAGS := $(filter-out -D_POSIX_C_SOURCE=% -pthread,$(RT_CFLAGS))
 RT_SIMD_OPT ?= -O3
 RT_AVX512_FLAGS := $(RT_SIMD_OPT) -mavx512f -mavx512bw -mavx512vl -mfma
 RT_AVX2_FLAGS := $(RT_SIMD_OPT) -mavx2 -mfma -mf16c
+# The flags of runtime source $(1), the one definition for every build of it (the archives here and
+# loop/loop.mk's PIC objects of libpwfsrec.so), so that no build compiles another code from it:
+# RT_CFLAGS for the POSIX layer alone, RT_CORE_CFLAGS for the rest, and an ISA's flags on its
+# kernels' files only. RT_MODEL_CFLAGS: a generated model's (plain C99 like the core).
+rt_src_cflags = $(if $(filter $(RT_POSIX_SRC),$(1)),$(RT_CFLAGS),$(RT_CORE_CFLAGS))$(if $(filter %_avx512.c,$(1)), $(RT_AVX512_FLAGS))$(if $(filter %_avx2.c,$(1)), $(RT_AVX2_FLAGS))
+RT_MODEL_CFLAGS = $(RT_CORE_CFLAGS)
+RT_SRC_DEPS = $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h runtime_c/src/*.h)
 RT_LIBS := -lm -pthread
 GEN_OBJ := $(BUILD)/obj/generated/$(GEN_PREFIX).o $(BUILD)/obj/generated/$(GEN_PREFIX)_weights.o
 PREFIX ?= /usr/local
 
 all: $(RT_LIB) $(RT_C99_LIB) $(RT_PC) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden $(BUILD)/bin/pwfs-latency
 
-$(BUILD)/obj/runtime/%_avx512.o: runtime_c/%_avx512.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
+$(BUILD)/obj/runtime/%.o: runtime_c/%.c $(RT_SRC_DEPS)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CORE_CFLAGS) $(RT_AVX512_FLAGS) -c $< -o $@
-$(BUILD)/obj/runtime/%_avx2.o: runtime_c/%_avx2.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h)
-	@mkdir -p $(@D)
-	$(CC) $(RT_CORE_CFLAGS) $(RT_AVX2_FLAGS) -c $< -o $@
-$(patsubst runtime_c/%.c,$(BUILD)/obj/runtime/%.o,$(RT_POSIX_SRC)): RT_OBJ_CFLAGS = $(RT_CFLAGS)
-RT_OBJ_CFLAGS = $(RT_CORE_CFLAGS)
-$(BUILD)/obj/runtime/%.o: runtime_c/%.c $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h runtime_c/src/*.h)
-	@mkdir -p $(@D)
-	$(CC) $(RT_OBJ_CFLAGS) -c $< -o $@
+	$(CC) $(call rt_src_cflags,$<) -c $< -o $@
 
 $(BUILD)/obj/generated/%.o: $(GEN_DIR)/%.c $(GEN_STAMP) $(RT_HEADERS)
 	@mkdir -p $(@D)
-	$(CC) $(RT_CORE_CFLAGS) -I$(GEN_DIR) -c $< -o $@
+	$(CC) $(RT_MODEL_CFLAGS) -I$(GEN_DIR) -c $< -o $@
 $(BUILD)/obj/generated/%_weights.o: $(GEN_DIR)/%_weights.S $(GEN_STAMP)
 	@mkdir -p $(@D)
 	$(CC) -c -Wa,-I$(GEN_DIR) $< -o $@
@@ -115,7 +114,7 @@ $(GOLDEN_ROOT)/$(1)/gen/.stamp: $(CODEGEN_SRC) $(GOLDEN_ROOT)/$(1)/model/manifes
 	@touch $$@
 $(GOLDEN_ROOT)/$(1)/obj/model.o: $(GOLDEN_ROOT)/$(1)/gen/.stamp $(RT_HEADERS)
 	@mkdir -p $$(@D)
-	$(CC) $(RT_CORE_CFLAGS) -I$(GOLDEN_ROOT)/$(1)/gen -c $(GOLDEN_ROOT)/$(1)/gen/g_$(1).c -o $$@
+	$(CC) $(RT_MODEL_CFLAGS) -I$(GOLDEN_ROOT)/$(1)/gen -c $(GOLDEN_ROOT)/$(1)/gen/g_$(1).c -o $$@
 $(GOLDEN_ROOT)/$(1)/obj/weights.o: $(GOLDEN_ROOT)/$(1)/gen/.stamp
 	@mkdir -p $$(@D)
 	$(CC) -c -Wa,-I$(GOLDEN_ROOT)/$(1)/gen $(GOLDEN_ROOT)/$(1)/gen/g_$(1)_weights.S -o $$@
