@@ -5,12 +5,16 @@
 RT_LIB := $(BUILD)/lib/libpwfsrec.a
 RT_CORE_LIB := $(BUILD)/lib/libpwfsrec_core.a
 RT_C99_LIB := $(BUILD)/lib/libpwfsrec_c99.a
+RT_C99_CORE_LIB := $(BUILD)/lib/libpwfsrec_c99_core.a
 RT_INC_DIR := $(BUILD)/include
 RT_PC := $(BUILD)/lib/pkgconfig/pwfsrec.pc
+RT_C99_PC := $(BUILD)/lib/pkgconfig/pwfsrec-c99.pc
 RT_VERSION := 0.1.0
 RT_HEADERS := $(wildcard runtime_c/include/*.h)
 # The core (plain C99) and its platform layer: the POSIX one (worker thread, pinning, mlockall) in
-# libpwfsrec.a and libpwfsrec_core.a, or none in libpwfsrec_c99.a (src/pwfsrec_platform.h).
+# libpwfsrec.a and libpwfsrec_core.a, or none in libpwfsrec_c99.a and libpwfsrec_c99_core.a
+# (src/pwfsrec_platform.h). The _core archives hold no model (the tests link prefixed ones); the
+# others the generated default model, so either installed archive is all an integrator links.
 RT_POSIX_SRC := runtime_c/src/pwfsrec_posix.c
 RT_NO_POSIX_SRC := runtime_c/src/pwfsrec_no_posix.c
 RT_CORE_SRC := $(filter-out $(RT_POSIX_SRC) $(RT_NO_POSIX_SRC),$(wildcard runtime_c/src/*.c)) $(wildcard runtime_c/kernels/*.c)
@@ -42,7 +46,7 @@ RT_LIBS := -lm -pthread
 GEN_OBJ := $(BUILD)/obj/generated/$(GEN_PREFIX).o $(BUILD)/obj/generated/$(GEN_PREFIX)_weights.o
 PREFIX ?= /usr/local
 
-all: $(RT_LIB) $(RT_C99_LIB) $(RT_PC) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden $(BUILD)/bin/pwfs-latency
+all: $(RT_LIB) $(RT_C99_LIB) $(RT_C99_CORE_LIB) $(RT_PC) $(RT_C99_PC) $(BUILD)/bin/pwfs-reconstruct $(BUILD)/bin/pwfs-golden $(BUILD)/bin/pwfs-latency
 
 $(BUILD)/obj/runtime/%.o: runtime_c/%.c $(RT_SRC_DEPS)
 	@mkdir -p $(@D)
@@ -58,7 +62,10 @@ $(BUILD)/obj/generated/%_weights.o: $(GEN_DIR)/%_weights.S $(GEN_STAMP)
 $(RT_CORE_LIB): $(RT_OBJ)
 	@mkdir -p $(@D)
 	rm -f $@ && ar rcs $@ $^
-$(RT_C99_LIB): $(RT_C99_OBJ)
+$(RT_C99_CORE_LIB): $(RT_C99_OBJ)
+	@mkdir -p $(@D)
+	rm -f $@ && ar rcs $@ $^
+$(RT_C99_LIB): $(RT_C99_OBJ) $(GEN_OBJ)
 	@mkdir -p $(@D)
 	rm -f $@ && ar rcs $@ $^
 $(RT_LIB): $(RT_OBJ) $(GEN_OBJ) $(RT_HEADERS) $(GEN_STAMP)
@@ -66,9 +73,12 @@ $(RT_LIB): $(RT_OBJ) $(GEN_OBJ) $(RT_HEADERS) $(GEN_STAMP)
 	cp $(RT_HEADERS) $(GEN_DIR)/$(GEN_PREFIX).h $(RT_INC_DIR)/
 	rm -f $@ && ar rcs $@ $(RT_OBJ) $(GEN_OBJ)
 
-$(RT_PC): runtime_c/pwfsrec.pc.in runtime_c/runtime.mk
+# pwfsrec.pc (libpwfsrec.a) and pwfsrec-c99.pc (libpwfsrec_c99.a), for the build tree here and for
+# PREFIX in `make install`.
+RT_PC_SED = sed -e 's|@PREFIX@|$(1)|' -e 's|@VERSION@|$(RT_VERSION)|' -e 's|@MODEL@|$(GEN_PREFIX)|'
+$(BUILD)/lib/pkgconfig/%.pc: runtime_c/%.pc.in runtime_c/runtime.mk
 	@mkdir -p $(@D)
-	sed -e 's|@PREFIX@|$(abspath $(BUILD))|' -e 's|@VERSION@|$(RT_VERSION)|' -e 's|@MODEL@|$(GEN_PREFIX)|' $< > $@
+	$(call RT_PC_SED,$(abspath $(BUILD))) $< > $@
 
 # Tools (not part of the library; they may allocate): the CLI, the golden harness (bits only) and
 # the latency tool (timing only).
@@ -154,15 +164,16 @@ EXTRA_C_TESTS += $(BUILD)/tests/latency_small
 # ---- The core as plain C99, without the POSIX layer (part of `make test` through EXTRA_C_TESTS) ---
 # check_c99_core.sh: the core's flags are strict C99 with no feature-test macro, every public header
 # compiles alone with them, no core source, header or generated model reaches a POSIX header, and
-# libpwfsrec_c99.a calls no POSIX function. Then c99-run-part, linked against that library alone,
-# runs the small set's golden frames through pwfsrec_run_part on two threads of its own.
+# libpwfsrec_c99_core.a calls no POSIX function. Then c99-run-part, linked against that library and
+# the small set's model alone, runs its golden frames through pwfsrec_run_part on two threads of its
+# own. (`make test-install` links it against the installed libpwfsrec_c99.a and its own model.)
 C99_DIR := $(BUILD)/c99
-$(C99_DIR)/check.ok: tests/c/runtime/check_c99_core.sh $(RT_C99_LIB) $(RT_CORE_SRC) $(RT_HEADERS) $(wildcard runtime_c/src/*.h runtime_c/kernels/*.h) $(GOLDEN_ROOT)/small/gen/.stamp
+$(C99_DIR)/check.ok: tests/c/runtime/check_c99_core.sh $(RT_C99_CORE_LIB) $(RT_CORE_SRC) $(RT_HEADERS) $(wildcard runtime_c/src/*.h runtime_c/kernels/*.h) $(GOLDEN_ROOT)/small/gen/.stamp
 	@mkdir -p $(@D)
-	CC="$(CC)" tests/c/runtime/check_c99_core.sh "$(RT_CORE_CFLAGS) -I$(GOLDEN_ROOT)/small/gen" $(RT_C99_LIB) $(RT_HEADERS) -- $(RT_CORE_SRC) $(RT_NO_POSIX_SRC) $(GOLDEN_ROOT)/small/gen/g_small.c
+	CC="$(CC)" tests/c/runtime/check_c99_core.sh "$(RT_CORE_CFLAGS) -I$(GOLDEN_ROOT)/small/gen" $(RT_C99_CORE_LIB) $(RT_HEADERS) -- $(RT_CORE_SRC) $(RT_NO_POSIX_SRC) $(GOLDEN_ROOT)/small/gen/g_small.c
 	@touch $@
-$(C99_DIR)/c99-run-part: tests/c/runtime/c99_run_part.c $(RT_TOOL_SRC) runtime_c/tools/pwfsrec_npy.h $(RT_C99_LIB) $(GOLDEN_ROOT)/small/obj/model.o $(GOLDEN_ROOT)/small/obj/weights.o $(C99_DIR)/check.ok
-	$(CC) $(RT_CFLAGS) -Iruntime_c/tools -DPWFS_MODEL=g_small_model $< $(RT_TOOL_SRC) $(GOLDEN_ROOT)/small/obj/model.o $(GOLDEN_ROOT)/small/obj/weights.o -o $@ $(RT_C99_LIB) $(RT_LIBS)
+$(C99_DIR)/c99-run-part: tests/c/runtime/c99_run_part.c $(RT_TOOL_SRC) runtime_c/tools/pwfsrec_npy.h $(RT_C99_CORE_LIB) $(GOLDEN_ROOT)/small/obj/model.o $(GOLDEN_ROOT)/small/obj/weights.o $(C99_DIR)/check.ok
+	$(CC) $(RT_CFLAGS) -Iruntime_c/tools -DPWFS_MODEL=g_small_model $< $(RT_TOOL_SRC) $(GOLDEN_ROOT)/small/obj/model.o $(GOLDEN_ROOT)/small/obj/weights.o -o $@ $(RT_C99_CORE_LIB) $(RT_LIBS)
 $(BUILD)/tests/c99_core: $(C99_DIR)/c99-run-part $(GOLDEN_ROOT)/small/vectors/build_hash.txt
 	@mkdir -p $(@D)
 	printf '#!/bin/sh\n# generated by runtime_c/runtime.mk: the plain-C99 core with caller threads\nexec %s --dir %s "$$@"\n' $(abspath $<) $(abspath $(GOLDEN_ROOT)/small/vectors) > $@
@@ -204,7 +215,9 @@ LATENCY_ARGS ?=
 latency: $(BUILD)/bin/pwfs-latency $(GOLDEN_ROOT)/default/build_hash.txt
 	$< --frames $(GOLDEN_ROOT)/default/frames_u16.npy --calls $(LATENCY_CALLS) $(LATENCY_ARGS)
 
-# The install: library, headers, .pc, the CLI, and what proves the library on the target machine
+# The install: libpwfsrec.a and libpwfsrec_c99.a (the same model on the plain-C99 core, for an
+# integrator whose own threads run pwfsrec_run_part), headers, a .pc for each, the CLI, and what
+# proves the library on the target machine
 # with no source or build tree: the golden vectors of its own model (the default set above, the one
 # `make golden` checks) in share/pwfsrec/golden/<build hash>/ with a manifest (model, build hash,
 # SHA-256 of each file and of the installed archive), and a pwfs-golden linked from the archive just
@@ -215,12 +228,12 @@ latency: $(BUILD)/bin/pwfs-latency $(GOLDEN_ROOT)/default/build_hash.txt
 GOLDEN_DEFAULT := $(GOLDEN_ROOT)/default
 INSTALL_PC_ENV = PKG_CONFIG_LIBDIR=$(DESTDIR)$(PREFIX)/lib/pkgconfig PKG_CONFIG_SYSROOT_DIR=$(DESTDIR)
 .PHONY: install
-install: $(RT_LIB) $(BUILD)/bin/pwfs-reconstruct $(GOLDEN_DEPS) $(LATENCY_DEPS) $(GOLDEN_DEFAULT)/build_hash.txt
+install: $(RT_LIB) $(RT_C99_LIB) $(BUILD)/bin/pwfs-reconstruct $(GOLDEN_DEPS) $(LATENCY_DEPS) $(GOLDEN_DEFAULT)/build_hash.txt
 	install -d $(DESTDIR)$(PREFIX)/lib/pkgconfig $(DESTDIR)$(PREFIX)/include $(DESTDIR)$(PREFIX)/bin
-	install -m 644 $(RT_LIB) $(DESTDIR)$(PREFIX)/lib/
+	install -m 644 $(RT_LIB) $(RT_C99_LIB) $(DESTDIR)$(PREFIX)/lib/
 	install -m 644 $(RT_INC_DIR)/*.h $(DESTDIR)$(PREFIX)/include/
 	install -m 755 $(BUILD)/bin/pwfs-reconstruct $(DESTDIR)$(PREFIX)/bin/
-	sed -e 's|@PREFIX@|$(PREFIX)|' -e 's|@VERSION@|$(RT_VERSION)|' -e 's|@MODEL@|$(GEN_PREFIX)|' runtime_c/pwfsrec.pc.in > $(DESTDIR)$(PREFIX)/lib/pkgconfig/pwfsrec.pc
+	for pc in pwfsrec pwfsrec-c99; do $(call RT_PC_SED,$(PREFIX)) runtime_c/$$pc.pc.in > $(DESTDIR)$(PREFIX)/lib/pkgconfig/$$pc.pc; done
 	$(CC) $(RT_BASE_CFLAGS) -Iruntime_c/tools -DPWFS_MODEL=$(GEN_PREFIX)_model $(GOLDEN_SRC) \
 	  $$($(INSTALL_PC_ENV) pkg-config --cflags --libs --static pwfsrec) $(CMOCKA_LIBS) -o $(DESTDIR)$(PREFIX)/bin/pwfs-golden
 	$(CC) $(RT_BASE_CFLAGS) -Iruntime_c/tools -DPWFS_MODEL=$(GEN_PREFIX)_model $(LATENCY_SRC) \
@@ -242,12 +255,14 @@ install: $(RT_LIB) $(BUILD)/bin/pwfs-reconstruct $(GOLDEN_DEPS) $(LATENCY_DEPS) 
 # golden_default and example read that while this runs.
 INSTALL_TEST := $(BUILD)/install-test
 .PHONY: test-install
-test-install: $(GOLDEN_DEFAULT)/build_hash.txt $(GOLDEN_SIM)/.stamp $(RT_LIB) $(BUILD)/bin/pwfs-reconstruct $(GOLDEN_DEPS) $(LATENCY_DEPS)
+# install_check.sh also links tests/c/runtime/c99_run_part.c (the integrator's own threads) against
+# the installed libpwfsrec_c99.a through the installed pwfsrec-c99.pc, with CC and CFLAGS as here.
+test-install: $(GOLDEN_DEFAULT)/build_hash.txt $(GOLDEN_SIM)/.stamp $(RT_LIB) $(RT_C99_LIB) $(BUILD)/bin/pwfs-reconstruct $(GOLDEN_DEPS) $(LATENCY_DEPS) tests/c/runtime/c99_run_part.c
 	rm -rf $(INSTALL_TEST) && mkdir -p $(INSTALL_TEST)/golden
 	cp -a $(GOLDEN_DEFAULT) $(GOLDEN_SIM) $(INSTALL_TEST)/golden/
 	$(MAKE) --no-print-directory install PREFIX=$(abspath $(INSTALL_TEST))/prefix GOLDEN_ROOT=$(INSTALL_TEST)/golden > /dev/null
 	rm -rf $(INSTALL_TEST)/golden
-	tests/install_check.sh $(abspath $(INSTALL_TEST))/prefix
+	CC="$(CC)" CFLAGS="$(RT_BASE_CFLAGS)" tests/install_check.sh $(abspath $(INSTALL_TEST))/prefix
 
 # ---- The example, against the installed library -------------------------------------------------
 .PHONY: example
