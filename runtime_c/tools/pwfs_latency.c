@@ -1,12 +1,13 @@
 /* pwfs-latency --frames FRAMES.npy [--calls N] [--warmup W] [--path P] [--threads 1|2]
- *              [--kernels ref|avx2|avx512] [--idle yield|spin]
+ *              [--kernels ref|avx2|avx512|all] [--idle yield|spin]
  *
  * Latency of the model linked into this binary, raw uint16 frame in to modes out, one
  * pwfsrec_reconstruct call timed at a time: for every path the model has (or --path), 1 and 2
- * threads (or --threads), every kernel variant this CPU runs (or --kernels), W untimed calls
- * (default 100) then N timed ones (default 10,000), each on the next frame of FRAMES.npy
- * (uint16 [F, H, W]) that the path accepts, so successive calls do not see the same input. One
- * line per combination: min, p50, p99, p99.9 and max in microseconds.
+ * threads (or --threads), every SIMD kernel variant this CPU runs, ref only where it runs none
+ * (ref is the portable reference, a second per call on a paper-size CNN: --kernels ref or all asks
+ * for it), W untimed calls (default 100) then N timed ones (default 10,000), each on the next frame
+ * of FRAMES.npy (uint16 [F, H, W]) that the path accepts, so successive calls do not see the same
+ * input. One line per combination: min, p50, p99, p99.9 and max in microseconds.
  *
  * A quick look on the machine at hand (the golden frames of `make install` will do); the numbers
  * of record are `make bench`'s (pinned, memory locked, histograms, peers). Frames a path refuses
@@ -30,7 +31,7 @@ static const char *const PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame"
 static const int VARIANTS[N_VARIANTS] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX2, PWFSREC_KERNELS_AVX512};
 static const char *const VARIANT_NAMES[N_VARIANTS] = {"ref", "avx2", "avx512"};
 static const char USAGE[] = "usage: pwfs-latency --frames F.npy [--calls N] [--warmup W] "
-                            "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels ref|avx2|avx512] "
+                            "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels ref|avx2|avx512|all] "
                             "[--idle yield|spin]";
 
 static int supported(int kernels)
@@ -97,7 +98,7 @@ int main(int argc, char **argv)
 {
     const char *frames_path = NULL;
     long calls = 10000, warmup = 100;
-    int only_path = -1, only_threads = 0, only_kernels = -1;
+    int only_path = -1, only_threads = 0, only_kernels = -1, all_kernels = 0;
     pwfsrec_idle idle = PWFSREC_IDLE_YIELD;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i];
@@ -117,7 +118,9 @@ int main(int argc, char **argv)
         } else if (!strcmp(a, "--threads")) {
             if ((only_threads = (int)parse_count(v, 1, 2)) < 0) return bad_arg("--threads must be 1 or 2, not ", v);
         } else if (!strcmp(a, "--kernels")) {
-            if ((only_kernels = index_of(VARIANT_NAMES, N_VARIANTS, v)) < 0) return bad_arg("no such kernel variant: ", v);
+            all_kernels = !strcmp(v, "all");
+            only_kernels = index_of(VARIANT_NAMES, N_VARIANTS, v);
+            if (only_kernels < 0 && !all_kernels) return bad_arg("no such kernel variant: ", v);
         } else if (!strcmp(v, "yield") || !strcmp(v, "spin")) {
             idle = v[0] == 's' ? PWFSREC_IDLE_SPIN : PWFSREC_IDLE_YIELD;
         } else return bad_arg("--idle must be yield or spin, not ", v);
@@ -173,6 +176,9 @@ int main(int argc, char **argv)
         }
         for (int vi = 0; vi < N_VARIANTS && rc == 0; vi++) {
             if (!supported(VARIANTS[vi]) || (only_kernels >= 0 && vi != only_kernels)) continue;
+            if (only_kernels < 0 && !all_kernels && VARIANTS[vi] == PWFSREC_KERNELS_REF &&
+                (pwfsrec_cpu_has_avx2() || pwfsrec_cpu_has_avx512()))
+                continue;
             for (int threads = 1; threads <= 2 && rc == 0; threads++) {
                 if (only_threads && threads != only_threads) continue;
                 if (!(ctx = new_ctx(threads, VARIANTS[vi], idle, &st))) {
