@@ -109,9 +109,9 @@ EXTRA_C_TESTS += $(RT_UNIT_BIN)
 # ---- Golden-vector test sets (part of `make test` through EXTRA_C_TESTS) --------------------------
 # Each set: a seeded random calibration and model, generated with its own prefix (g_<set>), its own
 # pwfs-golden linked against it (and a pwfs-latency, for the timing smoke runs below), and golden
-# vectors from the NumPy model. Small sets cover the
-# variants (layouts, kernel sizes, channel groups 16/8/4/2/1, fp32/fp16/bf16 storage, biases);
-# `paper` is the default model of `make generate` at full size (only outside the sanitizer tier).
+# vectors from the NumPy model. Small sets cover the variants (layouts, kernel sizes, channel groups
+# 16/8/4/2/1, fp32/fp16/bf16 storage, biases); `paper` is the default model of `make generate` at
+# full size (only outside the sanitizer tier).
 GOLDEN_ROOT := $(BUILD)/golden
 # $(1) set name, $(2) random_calib args, $(3) random_model args, $(4) storage, $(5) synthetic frames
 define GOLDEN_SET
@@ -218,11 +218,11 @@ latency: $(BUILD)/bin/pwfs-latency $(GOLDEN_ROOT)/default/build_hash.txt
 
 # The install: libpwfsrec.a and libpwfsrec_c99.a (the same model on the plain-C99 core, for an
 # integrator whose own threads run pwfsrec_run_part), headers, a .pc for each, the CLI, and what
-# proves the library on the target machine
-# with no source or build tree: the golden vectors of its own model (the default set above, the one
-# `make golden` checks) in share/pwfsrec/golden/<build hash>/ with a manifest (model, build hash,
-# SHA-256 of each file and of the installed archive), and a pwfs-golden linked from the archive just
-# installed through the .pc just installed (so the link proves the .pc's Cflags and Libs too).
+# proves the library on the target machine with no source or build tree: the golden vectors of its
+# own model (the default set above, the one `make golden` checks) in
+# share/pwfsrec/golden/<build hash>/ with a manifest (model, build hash, SHA-256 of each file and of
+# the installed libpwfsrec.a), and a pwfs-golden linked from the archive just installed through the
+# .pc just installed (so the link proves the .pc's Cflags and Libs too).
 # `pwfs-golden --installed` finds the vectors from its own location (runtime_c/README.md).
 # pwfs-latency is linked the same way: the integrator times the installed archive itself on the RTC
 # machine (its golden frames as input), which a latency measured in the build tree does not show.
