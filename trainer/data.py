@@ -75,7 +75,9 @@ def fmaf(a, b, c):
     bb = s - p
     e = (p - (s - bb)) + (c - bb)                       # exact error of s
     bits = np.ascontiguousarray(s).view(np.int64)
-    fix = (e != 0) & ((bits & 1) == 0)                  # inexact with an even last bit: make it odd
+    # inexact with an even last bit: make it odd; an infinite or NaN sum stays as it is (its e is
+    # NaN, and a step would turn an infinity into a NaN: C's fmaf(inf, 1, 0) is inf)
+    fix = (e != 0) & ((bits & 1) == 0) & np.isfinite(s)
     bits = np.where(fix, bits + np.where(np.signbit(e) == np.signbit(s), 1, -1), bits)
     return bits.view(np.float64).astype(np.float32)
 

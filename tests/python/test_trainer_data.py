@@ -55,6 +55,24 @@ def test_fmaf_single_rounding():
     assert np.float32(np.float64(a) * np.float64(b) + np.float64(c)) == np.float32(1.5 + 2.0 ** -22)
 
 
+def test_fmaf_special_values_match_the_golden_model():
+    # Two independent emulations of C's fmaf (this one and the golden model's, codegen/fma.py) must
+    # agree bit for bit, non-finite inputs and overflow included: C gives fmaf(inf, 1, 0) = inf,
+    # fmaf(inf, 0, 1) = NaN, fmaf(3e38, 10, 0) = inf, and exact zeros keep their sign rules.
+    golden_fma = pytest.importorskip("codegen.fma")
+    inf, nan, big = np.float32(np.inf), np.float32(np.nan), np.float32(3e38)
+    a = np.array([inf, inf, -inf, big, big, nan, 1.0, -0.0, 1e-45, 1.5], np.float32)
+    b = np.array([1.0, 0.0, 2.0, 10.0, -10.0, 1.0, inf, 1.0, 0.5, 1 + 2.0 ** -23], np.float32)
+    c = np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0, -inf, 0.0, 0.0, -(2.0 ** -60)], np.float32)
+    got, want = data.fmaf(a, b, c), golden_fma.fmaf(a, b, c)
+    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+    assert np.isposinf(got[0]) and np.isnan(got[1]) and np.isneginf(got[2]) and np.isposinf(got[3])
+    assert np.isneginf(got[4]) and np.isnan(got[5]) and np.isnan(got[6])
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal((3, 20000)).astype(np.float32) * np.float32(1e3)
+    np.testing.assert_array_equal(data.fmaf(*x).view(np.uint32), golden_fma.fmaf(*x).view(np.uint32))
+
+
 def test_preprocessing_matches_codegen_golden(dirs):
     # The trainer's input is the C runtime's input, bit for bit (codegen's golden model holds the contract).
     golden = pytest.importorskip("codegen.golden")
