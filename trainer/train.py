@@ -99,7 +99,9 @@ class TrainConfig:
     seed: int = 0                 # weights and the per-epoch shuffle; resume needs nothing else
     # Speed; none of these change what is learnt beyond float rounding.
     device: str = "auto"          # "auto": CUDA when present, else CPU
-    bf16: bool = False            # bf16 autocast: ~1.8x faster on this CPU (AMX), a little less exact
+    bf16: bool = False            # bf16 autocast where the device computes bf16 natively (AMX or
+                                  # AVX512_BF16 CPUs, CUDA): ~1.8x faster with AMX, a little less exact;
+                                  # elsewhere fp32 (emulated bf16 measured 7x slower on an AVX2 CPU)
     channels_last: bool = False   # NHWC activations: ~2x faster in fp32 on this CPU
     eval_batch_size: int = 256
     # Run control: may differ between an interrupted run and its resumption (with cache_inputs above).
@@ -227,6 +229,24 @@ def git_describe():
                               timeout=10).stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def native_bf16(device, cpuinfo=None):
+    """Whether bf16 autocast runs on hardware bf16 units: CUDA that supports it, or a CPU with AMX
+    or AVX512_BF16 (flags of /proc/cpuinfo, or the text given). Elsewhere torch emulates it."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return False
+    flags = set()
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.partition(":")[2].split())
+    return bool(flags & {"amx_bf16", "avx512_bf16"})
 
 
 def save_atomic(obj, path):
@@ -526,7 +546,12 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
         net = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
-    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    use_bf16 = cfg.bf16 and native_bf16(device)
+    if cfg.bf16 and not use_bf16 and main:
+        print("train: bf16 autocast asked for, but this device has no bf16 units (amx_bf16, avx512_bf16): "
+              "training in fp32", file=sys.stderr)
+    log["bf16_autocast"] = use_bf16
+    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
     x_val = np.concatenate([pre(f) for _, f in va.chunks("frames")])  # (Nv, C, h, w) float32, in RAM
     x_train = None
     if cfg.cache_inputs and not cfg.fresh_noise:                     # (N, C, h, w) float32, in RAM

@@ -193,3 +193,15 @@ def test_warm_start_from_an_exported_model(dirs, tmp_path):
     other = PWFSNet(ModelConfig(**{**vars(mcfg), "channels": mcfg.channels + 1}), mask)
     with pytest.raises(ValueError, match="init_from"):
         export.init_from_exported(other, str(tmp_path / "m"))
+
+
+def test_bf16_autocast_only_on_bf16_hardware():
+    # Emulated bf16 autocast is several times slower than fp32 (7x measured on an AVX2-only CPU), so
+    # the presets' bf16 applies only where the CPU has bf16 units.
+    from trainer.train import native_bf16
+    cpu = torch.device("cpu")
+    zen3 = "processor\t: 0\nflags\t\t: fpu sse sse2 avx fma avx2\n"
+    spr = "processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n"
+    cpl = "flags : avx512f avx512_bf16\n"
+    assert not native_bf16(cpu, zen3) and native_bf16(cpu, spr) and native_bf16(cpu, cpl)
+    assert not native_bf16(cpu, "")
