@@ -44,15 +44,15 @@ demo: demo-sim
 include mk/deps.mk
 include sim_ref/sim_ref.mk
 include mk/data.mk
--include codegen/codegen.mk
+-include pwfs_codegen/codegen.mk
 -include runtime_c/runtime.mk
--include trainer/trainer.mk
--include evaluation/evaluation.mk
+-include pwfs_trainer/trainer.mk
+-include pwfs_evaluation/evaluation.mk
 include mk/reproduce.mk
 include mk/ship.mk
--include bench/bench.mk
--include loop/loop.mk
--include bound/bound.mk
+-include pwfs_bench/bench.mk
+-include pwfs_loop/loop.mk
+-include pwfs_bound/bound.mk
 include tests/tests.mk
 
 # The calibration the library is generated with: CALIB when given; with an explicit MODEL, CALIB's

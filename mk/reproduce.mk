@@ -13,7 +13,7 @@ REPRO_VAL_FRAMES ?= 900
 REPRO_TEST_FRAMES ?= 2000
 REPRO_FVALUES ?= 1.8 2.0 2.2
 # REPRO_CONFIG=paper is the paper's optimiser (batch 256, lr 8e-5: for a GPU); REPRO_CONFIG=cpu is
-# what 2 CPU cores can afford (quadrant layout, batch 64, lr 1e-3 cut on plateaus; trainer/train.py),
+# what 2 CPU cores can afford (quadrant layout, batch 64, lr 1e-3 cut on plateaus; pwfs_trainer/train.py),
 # e.g. `make reproduce-paper REPRO_CONFIG=cpu REPRO_TRAIN_ARGS=--time_limit_min=35` (rerun to continue).
 REPRO_CONFIG ?= paper
 REPRO_TRAIN_ARGS ?= --bf16=true --channels_last=true
@@ -39,7 +39,7 @@ reproduce-data: calibrate
 
 # $(call repro_train,NAME,MAG,FVALUE,EXTRA_ARGS)
 define repro_train
-	$(PY) -m trainer.train --config $(REPRO_CONFIG) --train $(REPRO)/data/train_m$(2)_p$(3) \
+	$(PY) -m pwfs_trainer.train --config $(REPRO_CONFIG) --train $(REPRO)/data/train_m$(2)_p$(3) \
 	  --val $(REPRO)/data/val_m$(2)_p$(3) --calib $(CALIB) --out $(call REPRO_RUN,$(1)) \
 	  --no-progress $(REPRO_TRAIN_ARGS) $(4)
 endef
@@ -52,7 +52,7 @@ reproduce-train: reproduce-data | $(VENV_STAMP)
 	$(call repro_train,m8_p2.0_unweighted,8,2.0,--sample_weights=false)
 
 reproduce-evaluate: reproduce-train
-	$(PY) -m trainer.export --ckpt $(call REPRO_RUN,m8_p2.0)/best.pt --out $(REPRO)/model/m8_p2.0
+	$(PY) -m pwfs_trainer.export --ckpt $(call REPRO_RUN,m8_p2.0)/best.pt --out $(REPRO)/model/m8_p2.0
 	$(MAKE) --no-print-directory generate all MODEL=$(REPRO)/model/m8_p2.0 CALIB=$(CALIB)
 	$(MAKE) --no-print-directory evaluate EVAL_MODEL=$(REPRO)/model/m8_p2.0 \
 	  EVAL_RUN=$(call REPRO_RUN,m8_p2.0) EVAL_TESTS=$(REPRO)/test REPORT=$(REPRO)/report \

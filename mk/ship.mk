@@ -1,4 +1,4 @@
-# The data behind the shipped reconstructor (models/, trainer/README.md): noiseless frames of
+# The data behind the shipped reconstructor (models/, pwfs_trainer/README.md): noiseless frames of
 # wavefronts at f-values 1.8, 2.0 and 2.2 (the trainer draws the detector noise anew each epoch),
 # validation sets, and test sets whose seeds no training or model selection ever sees.
 # Resumable: pwfs-sim skips every dataset that is complete, so rerun `make ship-data` after a stop.
@@ -36,7 +36,7 @@ ship-data: calibrate
 	    --magnitude 8 --fvalue $$p --seed $$((500 + i)) --save-noiseless --threads $(SIM_THREADS); \
 	done
 
-# Training, export and evaluation of the shipped reconstructor (the `ship` preset of trainer/train.py:
+# Training, export and evaluation of the shipped reconstructor (the `ship` preset of pwfs_trainer/train.py:
 # quadrant CNN on the residual of the flux- and RSS-scheduled slopes estimate, fresh detector noise
 # every epoch at magnitudes 7.5-10.5, warm-started from the committed magnitude-8 model
 # models/hybrid_quadrant). Resumable like the data: rerun to continue. That m8 model itself:
@@ -54,11 +54,11 @@ SHIP_TESTS = $(foreach t,m8_p2.0 m9_p2.0 m10_p2.0 m8_p1.8 m8_p2.2,$(SHIP)/test/t
 # evaluation through the C library ($(SHIP)/report). `make ship-release` then copies it to models/.
 reproduce: ship-evaluate
 ship-train: ship-data | $(VENV_STAMP)
-	$(PY) -m trainer.train --config $(SHIP_CONFIG) --train $(SHIP_TRAIN) --val $(SHIP_VAL) --calib $(CALIB) \
+	$(PY) -m pwfs_trainer.train --config $(SHIP_CONFIG) --train $(SHIP_TRAIN) --val $(SHIP_VAL) --calib $(CALIB) \
 	  --out $(SHIP)/run $(SHIP_TRAIN_ARGS)
 
 ship-export: ship-train
-	$(PY) -m trainer.export --ckpt $(SHIP)/run/best.pt --out $(SHIP)/model --name $(SHIP_NAME) --calib $(CALIB)
+	$(PY) -m pwfs_trainer.export --ckpt $(SHIP)/run/best.pt --out $(SHIP)/model --name $(SHIP_NAME) --calib $(CALIB)
 
 # Through the C library built from the exported model (hybrid, slopes_gc and slopes paths).
 ship-evaluate: ship-export
@@ -82,7 +82,7 @@ demo: demo-released
 demo-released: demo-evaluate
 ifneq ($(RELEASED),)
 	$(MAKE) --no-print-directory generate all CALIB=$(CALIB)
-	$(PY) -m evaluation --model $(RELEASED) --calib $(CALIB) --test $(DEMO)/test_m8_p2.0 --no-ridge \
+	$(PY) -m pwfs_evaluation --model $(RELEASED) --calib $(CALIB) --test $(DEMO)/test_m8_p2.0 --no-ridge \
 	  --cli $(BUILD)/bin/pwfs-reconstruct --cache $(BUILD)/eval-cache --out $(REPORT)/released
 	@echo "demo: the released model $(RELEASED) on the demo's test set: $(REPORT)/released/report.md"
 else

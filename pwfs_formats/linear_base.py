@@ -17,7 +17,7 @@ KEYS = ("reconstructor", "n_modes", "rss_edges_nm", "flux_scale_edges", "gains")
 def edge2_f32(edges_nm):
     """[RN32(e^2)] for the double values e: the exact square rounded once to float32. Not
     float32(e * e): the double product rounds first, and rounding twice can differ. Here the
-    double square is rounded to odd with the sign of its exact error (as codegen/fma.py does for
+    double square is rounded to odd with the sign of its exact error (as pwfs_codegen/fma.py does for
     fmaf), which then rounds to float32 exactly as the real square would (53 >= 2 * 24 + 2)."""
     out = []
     for e in edges_nm:

@@ -22,8 +22,8 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from evaluation.clib import c_build_info  # noqa: E402
-from evaluation.metrics import rss_residual  # noqa: E402
+from pwfs_evaluation.clib import c_build_info  # noqa: E402
+from pwfs_evaluation.metrics import rss_residual  # noqa: E402
 from pwfs_formats import model_hash, open_dataset, read_manifest  # noqa: E402
 
 PATHS = ("hybrid", "slopes_gc", "slopes")

@@ -8,7 +8,7 @@
  * halos that nothing ever writes (init zeroes the workspace), so kernels need no boundary tests.
  * A conv computes only its support (docs/arithmetic.md section 4): the pixels the model's output
  * depends on, listed as 16-pixel tiles with masks; its other pixels keep whatever the buffer held,
- * which no computed output ever reads (the argument: codegen/layout.py, conv_supports).
+ * which no computed output ever reads (the argument: pwfs_codegen/layout.py, conv_supports).
  * Each op is a common header (type, name, in, out) and a union of per-op argument structs.
  * The generator plans the offsets; pwfsrec_init checks every one against workspace_bytes. */
 #ifndef PWFSREC_MODEL_H
@@ -199,7 +199,7 @@ typedef struct pwfsrec_model {
     pwfsrec_program cnn, slopes, frame;   /* n_ops == 0: path not generated */
     pwfsrec_program slopes_gc;   /* PRE_SLOPES, LINEAR (first rows of reconstructor_slopes), GAIN */
     pwfsrec_program hybrid;      /* the slopes_gc ops, the cnn ops, ADD of the two outputs */
-    /* The rest of the identity, last so that readers of the fields above by offset (loop/runtime.py)
+    /* The rest of the identity, last so that readers of the fields above by offset (pwfs_loop/runtime.py)
      * keep working: what a binary computes, without the generated header it was built with. */
     const char *model_hash_hex;  /* model hash, 64 hex digits: the manifest and tensors generated from */
     const char *calib_hash_hex;  /* calibration files hash, or NULL when generated without a calibration */

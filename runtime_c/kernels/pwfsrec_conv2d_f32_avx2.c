@@ -81,7 +81,7 @@ pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, fl
     const int32_t taps = a->cin * a->kernel * a->kernel;
     const float *wg = a->w_blocked;
     int32_t c0 = 0, left = a->cout;
-    /* channel groups 8, 4, 2, 1 in the generator's greedy order (codegen/layout.py) */
+    /* channel groups 8, 4, 2, 1 in the generator's greedy order (pwfs_codegen/layout.py) */
     for (int32_t g = 8; g >= 1; g /= 2) {
         while (left >= g) {
             int32_t t = t0;

@@ -21,7 +21,7 @@ def link_models(tmp_path, models, main_c, exe_name, calib=None):
         args = ["generate", "--model", str(m), "--out", str(gen), "--prefix", prefix]
         if calib is not None:
             args += ["--calib", str(calib)]
-        r = subprocess.run([sys.executable, "-m", "codegen", *args], cwd=ROOT, capture_output=True, text=True)
+        r = subprocess.run([sys.executable, "-m", "pwfs_codegen", *args], cwd=ROOT, capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
         for src in (f"{prefix}.c", f"{prefix}_weights.S"):
             o = tmp_path / (src + ".o")

@@ -1,5 +1,5 @@
-"""Smoke run of `make bench` (bench/): a few hundred calls per kernel into build/bench-smoke, then only
-the shape of its output is checked: latency.json parses and has the keys bench/README.md lists (machine,
+"""Smoke run of `make bench` (pwfs_bench/): a few hundred calls per kernel into build/bench-smoke, then only
+the shape of its output is checked: latency.json parses and has the keys pwfs_bench/README.md lists (machine,
 kernels, peers, histograms), latency.md and the histogram PNGs exist; the shipped entry (the smoke's
 stand-in for a released model: codegen's random quadrant CNN with a linear base and a residual
 output) ran the hybrid path and its ONNX Runtime peer computes the same modes. Never a timing
@@ -157,17 +157,17 @@ def test_shipped_onnxruntime_peer(smoke):
 
 @pytest.mark.parametrize("flux_bins", [1, 3])
 def test_shipped_onnx_of_a_flux_binned_linear_base(tmp_path, flux_bins):
-    """bench.models.shipped_onnx on a small residual model whose linear base has flux bins (nested
+    """pwfs_bench.models.shipped_onnx on a small residual model whose linear base has flux bins (nested
     rss_edges_nm, gains [F, B, n]) and on one without: ONNX Runtime gives the golden hybrid's modes
     to float32 rounding on frames in every gain table the golden model uses; no smoke run needed."""
     import numpy as np
     import onnxruntime as ort
 
-    from bench.models import shipped_onnx
-    from codegen.golden import Golden
-    from codegen.golden_vectors import synthetic_frames
-    from codegen.random_calib import write_calibration
-    from codegen.random_model import write_model
+    from pwfs_bench.models import shipped_onnx
+    from pwfs_codegen.golden import Golden
+    from pwfs_codegen.golden_vectors import synthetic_frames
+    from pwfs_codegen.random_calib import write_calibration
+    from pwfs_codegen.random_model import write_model
     write_calibration(str(tmp_path / "cal"), 21, n_modes=14, det_px=40, pupil_px=16, offset_px=10)
     write_model(str(tmp_path / "m"), 22, channels=3, blocks=1, kernel=3, n_modes=10, calib=str(tmp_path / "cal"),
                 linear_base=2, residual=True, flux_bins=flux_bins)

@@ -1,4 +1,4 @@
-"""bound.compare on constructed numbers: a stand-in pwfs-reconstruct returns the truth plus a known
+"""pwfs_bound.compare on constructed numbers: a stand-in pwfs-reconstruct returns the truth plus a known
 error per path, so each bin's residuals and the gap share (slopes - path) / (slopes - bound) are
 known exactly."""
 import json
@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
-from bound import compare
+from pwfs_bound import compare
 
 # Per path, the error added to every mode of the truth (RSS over M modes = err * sqrt(M)).
 ERR = {"slopes": 4.0, "slopes_gc": 3.0, "hybrid": 2.0}

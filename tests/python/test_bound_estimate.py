@@ -1,4 +1,4 @@
-"""bound/estimate.py and `python -m bound` (the ML / MAP reference estimator) on the reduced-grid
+"""pwfs_bound/estimate.py and `python -m pwfs_bound` (the ML / MAP reference estimator) on the reduced-grid
 calibration: recovery of known coefficients from an expected frame, improvement of the likelihood
 over the linear start, the CLI's outputs and resumption, and its refusal of bad input."""
 import json
@@ -12,8 +12,8 @@ import torch
 
 from conftest import ROOT, make_dataset
 
-from bound.estimate import DetectorModel, Estimator, prior_variances
-from bound.optics import params_of, read_metadata
+from pwfs_bound.estimate import DetectorModel, Estimator, prior_variances
+from pwfs_bound.optics import params_of, read_metadata
 
 N_FRAMES = 6
 
@@ -25,7 +25,7 @@ def noisy(sim, calib, tmp_path_factory):
 
 
 def run_cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "bound", *map(str, args), "--threads", "1"],
+    return subprocess.run([sys.executable, "-m", "pwfs_bound", *map(str, args), "--threads", "1"],
                           capture_output=True, text=True, cwd=cwd, timeout=300)
 
 

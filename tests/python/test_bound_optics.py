@@ -1,4 +1,4 @@
-"""bound/optics.py (the differentiable PyTorch optics) against the C simulator.
+"""pwfs_bound/optics.py (the differentiable PyTorch optics) against the C simulator.
 
 Frames: max |torch - C| / max(C) <= 1e-4 (float64) on random maps up to 200 nm RMS, on the three
 shared calibrations (reduced integer grid, non-integer grid without a field stop, the paper's grid);
@@ -12,7 +12,7 @@ import torch
 import pwfs_numpy_optics as npo
 from conftest import ROOT
 
-from bound.optics import PyramidOptics, photons, params_of, read_metadata
+from pwfs_bound.optics import PyramidOptics, photons, params_of, read_metadata
 
 TOL64 = 1e-4
 TOL32 = 1e-3

@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from codegen.golden import Golden, flux_plane_value
-from codegen.golden_vectors import float_frames, synthetic_frames
-from codegen.random_calib import write_calibration
-from codegen.random_model import write_model
+from pwfs_codegen.golden import Golden, flux_plane_value
+from pwfs_codegen.golden_vectors import float_frames, synthetic_frames
+from pwfs_codegen.random_calib import write_calibration
+from pwfs_codegen.random_model import write_model
 from test_codegen import ROOT, SMALL, assert_refused, codegen
 
 f32 = np.float32
@@ -169,7 +169,7 @@ def test_bench_onnx_graph_has_the_flux_plane(flux, tmp_path):
     hybrid's modes to float32 rounding; without the plane it would not."""
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
-    from bench.models import preprocess, shipped_onnx
+    from pwfs_bench.models import preprocess, shipped_onnx
 
     model, cal = str(flux["dir"] / "m"), str(flux["dir"] / "cal")
     info = shipped_onnx(model, cal, str(tmp_path / "shipped.onnx"))

@@ -16,11 +16,11 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from codegen.golden import Golden, edge_squares, gain_schedule, rn32_exact
-from codegen.linear_base import edge2_f32
-from codegen.manifest import model_hash
-from codegen.random_calib import write_calibration
-from codegen.random_model import write_model
+from pwfs_codegen.golden import Golden, edge_squares, gain_schedule, rn32_exact
+from pwfs_codegen.linear_base import edge2_f32
+from pwfs_codegen.manifest import model_hash
+from pwfs_codegen.random_calib import write_calibration
+from pwfs_codegen.random_model import write_model
 from generated_link import link_models
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -30,7 +30,7 @@ f32 = np.float32
 
 
 def codegen(*args):
-    return subprocess.run([sys.executable, "-m", "codegen", *map(str, args)], cwd=ROOT, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "pwfs_codegen", *map(str, args)], cwd=ROOT, capture_output=True, text=True)
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_edge_squares_are_rounded_once():
 
 def test_hybrid_is_slopes_gc_plus_cnn(hyb):
     g = Golden(str(hyb / "m"), str(hyb / "cal"))
-    from codegen.golden_vectors import float_frames, synthetic_frames
+    from pwfs_codegen.golden_vectors import float_frames, synthetic_frames
     i0 = np.load(hyb / "cal" / "reference_frame.npy")
     u16 = synthetic_frames(i0, 6, 0, 65535, g.calib["valid"])   # the frames the edges were placed on
     for frames in (u16, float_frames(u16, 0)):
@@ -107,7 +107,7 @@ def test_hybrid_is_slopes_gc_plus_cnn(hyb):
         assert not np.array_equal(h[ok], a[ok]) and not np.array_equal(h[ok], c[ok])
     # every bin is used by some frame, so the composition covers them all
     s, st = g.slopes_vector(u16)
-    from codegen.golden import linear_chain
+    from pwfs_codegen.golden import linear_chain
     lin = linear_chain(g.calib["R_slopes"][:10], s[st == "OK"])
     assert set(gain_schedule(lin, g.linear_base["edge2"], g.linear_base["gains"])[1].tolist()) == set(range(5))
 
@@ -187,7 +187,7 @@ def test_model_hash_covers_the_gains_in_both_copies(hyb, tmp_path):
     np.save(d / "linear_gains.npy", g)
     h1 = model_hash(str(d))
     assert h1 != h0
-    from trainer.export import model_hash as trainer_hash
+    from pwfs_trainer.export import model_hash as trainer_hash
     assert trainer_hash(str(d)) == h1 and trainer_hash(str(hyb / "m")) == h0
 
 
@@ -263,7 +263,7 @@ def _flux_model(hyb, d, n_flux=3, n_bins=2, seed=24):
 def test_flux_bins_compose_per_frame_and_every_bin_is_hit(hyb, tmp_path):
     """The flux-binned golden slopes_gc is, frame by frame, the unbinned one of the model made of
     that frame's flux bin (its RSS edges and tables), the bin picked from the slopes' inv_n."""
-    from codegen.golden_vectors import synthetic_frames
+    from pwfs_codegen.golden_vectors import synthetic_frames
     m = _flux_model(hyb, tmp_path / "f")
     lb = m["linear_base"]
     assert len(lb["flux_scale_edges"]) == 2 and [len(e) for e in lb["rss_edges_nm"]] == [1, 1, 1]
@@ -356,7 +356,7 @@ def test_flux_binned_models_through_the_c_library_match_the_golden_model(hyb, tm
     """slopes_gc of a flux-binned model without a network's residual and slopes_gc and hybrid of one
     with it, generated, compiled and run through the library on the golden frames (every flux bin):
     bit for bit the golden model's (the golden set hflux checks the same on every kernel variant)."""
-    from codegen.golden_vectors import synthetic_frames
+    from pwfs_codegen.golden_vectors import synthetic_frames
     write_model(str(tmp_path / "a"), 25, channels=2, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
                 linear_base=2, flux_bins=3)
     _flux_model(hyb, tmp_path / "b")

@@ -1,5 +1,5 @@
 """Reduced weight storage (docs/arithmetic.md section 2): the generator's rounding to fp16 / bf16 bits
-(codegen/layout.py, storage_bits) and the golden model's own (codegen/golden.py, round_storage),
+(pwfs_codegen/layout.py, storage_bits) and the golden model's own (pwfs_codegen/golden.py, round_storage),
 each against outside references, bit for bit: numpy.float16 and torch.float16 for binary16,
 torch.bfloat16 for bfloat16.
 
@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 import torch
 
-from codegen.golden import round_storage
-from codegen.layout import rows16, storage_bits
-from codegen.random_calib import write_calibration
-from codegen.random_model import write_model
+from pwfs_codegen.golden import round_storage
+from pwfs_codegen.layout import rows16, storage_bits
+from pwfs_codegen.random_calib import write_calibration
+from pwfs_codegen.random_model import write_model
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 f32 = np.float32
@@ -211,7 +211,7 @@ def test_rows16_pads_with_positive_zero_bits():
 
 
 def codegen(*args):
-    return subprocess.run([sys.executable, "-m", "codegen", *map(str, args)], cwd=ROOT, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "pwfs_codegen", *map(str, args)], cwd=ROOT, capture_output=True, text=True)
 
 
 @pytest.mark.parametrize("storage, value", [("fp16", 65520.0), ("bf16", -3.4e38)])
@@ -233,17 +233,17 @@ def test_codegen_refuses_a_layer_that_overflows_in_one_line(tmp_path, storage, v
 
 # -- independence -----------------------------------------------------------------------------------------
 def _codegen_imports(name):
-    tree = ast.parse(open(os.path.join(ROOT, "codegen", name + ".py")).read())
+    tree = ast.parse(open(os.path.join(ROOT, "pwfs_codegen", name + ".py")).read())
     found = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.level == 1:
             found |= {node.module} if node.module else {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("codegen"):
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("pwfs_codegen"):
             found.add(node.module.split(".", 1)[1] if "." in node.module else "")
         elif isinstance(node, ast.Import):
-            found |= {a.name.split(".", 1)[1] for a in node.names if a.name.startswith("codegen.")}
+            found |= {a.name.split(".", 1)[1] for a in node.names if a.name.startswith("pwfs_codegen.")}
     # `from . import GENERATOR_VERSION` names the package's attribute, not a module
-    return {m for m in found if os.path.isfile(os.path.join(ROOT, "codegen", m + ".py"))}
+    return {m for m in found if os.path.isfile(os.path.join(ROOT, "pwfs_codegen", m + ".py"))}
 
 
 def test_generator_and_golden_model_share_no_code():

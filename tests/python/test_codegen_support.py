@@ -16,10 +16,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from codegen.generate import generate
-from codegen.golden import Golden, conv2d_chain, linear_chain, relu
-from codegen.golden_vectors import write_vectors
-from codegen.random_model import write_model
+from pwfs_codegen.generate import generate
+from pwfs_codegen.golden import Golden, conv2d_chain, linear_chain, relu
+from pwfs_codegen.golden_vectors import write_vectors
+from pwfs_codegen.random_model import write_model
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CORE = os.path.join(os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build")), "lib", "libpwfsrec_core.a")

@@ -1,10 +1,10 @@
-"""evaluation/metrics.py: the paper's metrics on hand-made numbers."""
+"""pwfs_evaluation/metrics.py: the paper's metrics on hand-made numbers."""
 import os
 
 import numpy as np
 import pytest
 
-from evaluation import metrics
+from pwfs_evaluation import metrics
 
 
 def test_rss_residual_uses_first_modes():

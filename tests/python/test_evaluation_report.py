@@ -1,4 +1,4 @@
-"""The evaluation (`python -m evaluation`, `make evaluate`) on tiny synthetic problems:
+"""The evaluation (`python -m pwfs_evaluation`, `make evaluate`) on tiny synthetic problems:
 numbers a hand can check (a constant-output model, a linear baseline growing with x), metrics.json's
 schema, the crossover, refusals with exit status 2 and an untouched output directory, the checkpoint
 path with ridge and its cache, compared runs (f-value robustness, sample-weight ablation), a stand-in
@@ -16,12 +16,12 @@ import pytest
 import torch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
-from evaluation.__main__ import main as evaluate_main
-from evaluation.metrics import rss_residual, strehl_gain, window_stats
-from evaluation.models import frame_reconstructor_numpy
-from evaluation.records import TOLERANCE_NM
-from trainer import data, export, ridge, synth
-from trainer.train import TrainConfig, train
+from pwfs_evaluation.__main__ import main as evaluate_main
+from pwfs_evaluation.metrics import rss_residual, strehl_gain, window_stats
+from pwfs_evaluation.models import frame_reconstructor_numpy
+from pwfs_evaluation.records import TOLERANCE_NM
+from pwfs_trainer import data, export, ridge, synth
+from pwfs_trainer.train import TrainConfig, train
 
 torch.set_num_threads(2)
 N_MODES = 8                 # the models' modes; the synthetic calibration has 10
@@ -30,7 +30,7 @@ N_TEST = 200
 
 
 def _write_extras(calib):
-    """What pwfs-sim's calibration has and trainer.synth's lacks: KL modes and pupil (maps figure),
+    """What pwfs-sim's calibration has and pwfs_trainer.synth's lacks: KL modes and pupil (maps figure),
     the linear reconstructors and reference slopes (full-frame baseline, codegen's calibration hash)."""
     meta = json.load(open(os.path.join(calib, "metadata.json")))
     m = meta["n_modes"]
@@ -230,7 +230,7 @@ def test_refusals_leave_output_alone(world, tmp_path, capsys):
     assert evaluate(world, out, "--no-c", tests=[foreign]) == 2
     assert "simulated with calibration" in capsys.readouterr().err
     assert evaluate_main(["--model", world["model"], "--calib", other, "--test", foreign, "--out", str(out), "--no-c"]) == 2
-    # (the model records its calibration's fingerprint, which decides: codegen/fingerprint.py)
+    # (the model records its calibration's fingerprint, which decides: pwfs_codegen/fingerprint.py)
     assert "is not the calibration model" in capsys.readouterr().err
     # A run that does not export to the model.
     assert evaluate(world, out, "--no-c", model=world["const"]) == 2
@@ -270,7 +270,7 @@ np.save(a["--status-out"], np.zeros(n, np.int32))
 
 
 def _fake_build(world, tmp_path, model_dir, test_dir, with_info=True):
-    from codegen.manifest import calib_hash
+    from pwfs_codegen.manifest import calib_hash
     bh = "ab" * 32
     bindir, inc, pre = tmp_path / "b" / "bin", tmp_path / "b" / "include", tmp_path / "b" / "pre"
     for d in (bindir, inc, pre):
@@ -347,7 +347,7 @@ def _build_opts():
 @pytest.mark.skipif(_build_opts() is None, reason="no built pwfs-reconstruct with its model and calibration "
                                                   "(make generate && make)")
 def test_real_c_library_agrees_with_torch(tmp_path):
-    from codegen.golden_vectors import synthetic_frames
+    from pwfs_codegen.golden_vectors import synthetic_frames
     o = _build_opts()
     cal = data.open_calibration(o["--calib"])
     if not os.path.isfile(os.path.join(o["--calib"], "metadata.json")) or cal.id is None:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import pwfs_formats as pf
-from codegen.random_calib import write_calibration
-from codegen.random_model import write_model
+from pwfs_codegen.random_calib import write_calibration
+from pwfs_codegen.random_model import write_model
 from pwfs_formats import quadrant
 
 
@@ -156,7 +156,7 @@ def test_bad_metadata(small, tmp_path):
 
 
 def test_dataset_checks(tmp_path):
-    from trainer import synth
+    from pwfs_trainer import synth
     cal = synth.write_calibration(str(tmp_path / "cal"), n_modes=6, seed=0)
     ds = synth.write_dataset(str(tmp_path / "ds"), cal, 8, seed=1)
     c = pf.open_calibration(cal)

@@ -1,4 +1,4 @@
-"""The NumPy fmaf emulation (codegen/fma.py) against C's fmaf, on constructed near-midpoint cases.
+"""The NumPy fmaf emulation (pwfs_codegen/fma.py) against C's fmaf, on constructed near-midpoint cases.
 
 Random triples almost never hit a double-rounding case, so the cases are built so that a*b + c lies
 within 2^-53 (relative) of a float32 rounding midpoint: the naive float64 route then lands exactly on
@@ -11,7 +11,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from codegen.fma import fmaf
+from pwfs_codegen.fma import fmaf
 
 C_SRC = r"""
 #include <math.h>

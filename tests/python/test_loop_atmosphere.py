@@ -1,9 +1,9 @@
-"""loop/atmosphere.py: von Karman statistics of the screens and exact frozen-flow translation."""
+"""pwfs_loop/atmosphere.py: von Karman statistics of the screens and exact frozen-flow translation."""
 import math
 
 import numpy as np
 
-from loop.atmosphere import Atmosphere, bessel_k, seeing_to_r0, von_karman_psd, von_karman_structure_function
+from pwfs_loop.atmosphere import Atmosphere, bessel_k, seeing_to_r0, von_karman_psd, von_karman_structure_function
 
 R0, L0, PX_PER_M = 0.15, 25.0, 22.0
 

@@ -8,8 +8,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from loop.runtime import Runtime, RuntimeStatusError
-from loop.wfs import Wfs
+from pwfs_loop.runtime import Runtime, RuntimeStatusError
+from pwfs_loop.wfs import Wfs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SO = os.path.join(ROOT, "build", "lib", "libpwfsrec.so")

@@ -1,6 +1,6 @@
 """Training data from the closed loop: `pwfs-loop --record-residuals` writes the residual maps the WFS
 saw (their RMS is the run's per-step residual, the same bytes for a seed whatever ran beside the
-recorded loop), and `loop.residual_data` turns loop runs into a noiseless `pwfs-sim dataset --maps`
+recorded loop), and `pwfs_loop.residual_data` turns loop runs into a noiseless `pwfs-sim dataset --maps`
 that the trainer reads beside an open-loop one. On conftest's reduced grid with test_loop_run's small
 random model."""
 import json
@@ -75,7 +75,7 @@ SIM = os.path.join(ROOT, "build", "bin", "pwfs-sim")
 
 
 def loop_data(small, out, *extra, check=True):
-    return run(PY, "-m", "loop.residual_data", "--out", out, "--loop-config", small["cfg"],
+    return run(PY, "-m", "pwfs_loop.residual_data", "--out", out, "--loop-config", small["cfg"],
                "--sim-so", os.path.join(ROOT, "build", "lib", "libpwfsloop_sim.so"), "--seeing", "0.8,1.2",
                "--magnitudes", 8, "--gains", 0.4, "--steps", STEPS, "--transient-steps", TRANSIENT,
                "--every", 5, "--seeds", 1000, "--probe-steps", 4, *extra, check=check)
@@ -134,7 +134,7 @@ def test_trainer_reads_loop_data_beside_open_loop_data(small, loop_set, tmp_path
     cal = str(small["calib"].path)
     run(SIM, "dataset", "--calib", cal, "--out", tmp_path / "ol", "--frames", 16, "--noiseless", "--seed", 21)
     run(SIM, "dataset", "--calib", cal, "--out", tmp_path / "val", "--frames", 8, "--magnitude", 9, "--seed", 22)
-    r = run(PY, "-m", "trainer.train", "--config", "demo", "--train", out, tmp_path / "ol",
+    r = run(PY, "-m", "pwfs_trainer.train", "--config", "demo", "--train", out, tmp_path / "ol",
             "--val", tmp_path / "val", "--calib", cal, "--out", tmp_path / "run", "--no-progress",
             "--max-epochs=1", "--channels=4", "--depth=1", "--n-modes=8", "--batch-size=8",
             "--fresh-noise=true", "--mag-min=8", "--mag-max=10", "--threads=2", "--bf16=false",

@@ -12,7 +12,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PY = sys.executable
-LOOP = [PY, "-m", "loop"]
+LOOP = [PY, "-m", "pwfs_loop"]
 
 
 def run(*args, check=True):
@@ -26,10 +26,10 @@ def run(*args, check=True):
 @pytest.fixture(scope="module")
 def small(calib, tmp_path_factory):
     d = tmp_path_factory.mktemp("loopmodel")
-    run(PY, "-m", "codegen.random_model", "--out", d / "model", "--calib", calib.path, "--seed", 4, "--channels", 4,
+    run(PY, "-m", "pwfs_codegen.random_model", "--out", d / "model", "--calib", calib.path, "--seed", 4, "--channels", 4,
         "--blocks", 2, "--kernel", 3, "--n-modes", 20, "--detector-px", 40, "--pupil-px", 16, "--offset-px", 10,
         "--linear-base", 2, "--residual")
-    run(PY, "-m", "codegen", "generate", "--model", d / "model", "--calib", calib.path, "--out", d / "gen",
+    run(PY, "-m", "pwfs_codegen", "generate", "--model", d / "model", "--calib", calib.path, "--out", d / "gen",
         "--prefix", "g_loop")
     so = d / "lib" / "libpwfsrec.so"
     run("make", "-s", "loop-so", "build/lib/libpwfsloop_sim.so", f"LOOP_GEN_DIR={d / 'gen'}",

@@ -1,4 +1,4 @@
-"""The closed-loop study (loop/study.py) on the reduced grid (conftest's `calib`: 48 px pupil, 100 KL
+"""The closed-loop study (pwfs_loop/study.py) on the reduced grid (conftest's `calib`: 48 px pupil, 100 KL
 modes) with a small random model (paths slopes, slopes_gc, hybrid, cnn, frame) built into its own
 runtime .so: 2 conditions (seeing 0.6" and 1.0" at magnitude 8) x 2 reconstructors (slopes, hybrid)
 x 2 gains, runs of a few dozen steps. Checks the table against the runs, the best-gain choice, the
@@ -15,9 +15,9 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PY = sys.executable
 
-from loop.study import best_gain, compare
+from pwfs_loop.study import best_gain, compare
 
-STUDY = [PY, "-m", "loop.study"]
+STUDY = [PY, "-m", "pwfs_loop.study"]
 GRID = {"seeing_arcsec": [0.6, 1.0], "magnitudes": [8], "reconstructors": ["slopes", "hybrid"], "gains": [0.3, 0.6],
         "transient_s": 0.015, "duration_s": 0.03, "scan_duration_s": 0.02, "probe_steps": 3}
 
@@ -33,10 +33,10 @@ def run(*args, check=True):
 @pytest.fixture(scope="module")
 def small(calib, tmp_path_factory):
     d = tmp_path_factory.mktemp("studymodel")
-    run(PY, "-m", "codegen.random_model", "--out", d / "model", "--calib", calib.path, "--seed", 4, "--channels", 4,
+    run(PY, "-m", "pwfs_codegen.random_model", "--out", d / "model", "--calib", calib.path, "--seed", 4, "--channels", 4,
         "--blocks", 2, "--kernel", 3, "--n-modes", 20, "--detector-px", 40, "--pupil-px", 16, "--offset-px", 10,
         "--linear-base", 2, "--residual")
-    run(PY, "-m", "codegen", "generate", "--model", d / "model", "--calib", calib.path, "--out", d / "gen",
+    run(PY, "-m", "pwfs_codegen", "generate", "--model", d / "model", "--calib", calib.path, "--out", d / "gen",
         "--prefix", "g_study")
     so = d / "lib" / "libpwfsrec.so"
     run("make", "-s", "loop-so", "build/lib/libpwfsloop_sim.so", f"LOOP_GEN_DIR={d / 'gen'}",

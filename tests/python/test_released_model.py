@@ -26,8 +26,8 @@ pytestmark = pytest.mark.skipif(not (MODEL / "manifest.json").is_file(), reason=
 
 @pytest.fixture(scope="module")
 def fresh(sim, tmp_path_factory):
-    from evaluation.clib import c_build_info
-    from trainer.export import model_hash
+    from pwfs_evaluation.clib import c_build_info
+    from pwfs_trainer.export import model_hash
 
     info = c_build_info(str(CLI))
     assert info["model_sha256"] == model_hash(str(MODEL)), \
@@ -46,7 +46,7 @@ def run_path(frames, path, out):
 
 
 def test_released_model_matches_its_card_at_150nm(fresh, tmp_path):
-    from evaluation.metrics import rss_residual
+    from pwfs_evaluation.metrics import rss_residual
 
     card = json.loads((MODEL / "card.json").read_text())["c_library"]["m8_p2.0_145_155nm"]
     n = json.loads((MODEL / "manifest.json").read_text())["n_modes"]

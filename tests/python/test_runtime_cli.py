@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from codegen.golden import Golden
-from codegen.golden_vectors import synthetic_frames
+from pwfs_codegen.golden import Golden
+from pwfs_codegen.golden_vectors import synthetic_frames
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 BUILD = os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build"))
@@ -140,8 +140,8 @@ def test_cli_unknown_option_and_missing_value():
 def test_info_is_the_identity_of_the_generated_build(default_build):
     """--info: one JSON object with the hashes the generated header states (and the generator computes
     from the build's model, calibration and options), the paths with their modes, the ABI, the kernels."""
-    from codegen.generate import make_build_hash, options_line
-    from codegen.manifest import calib_hash, model_hash
+    from pwfs_codegen.generate import make_build_hash, options_line
+    from pwfs_codegen.manifest import calib_hash, model_hash
     o = default_build["opts"]
     r = run_cli("--info")
     assert r.returncode == 0 and r.stderr == "", r.stderr

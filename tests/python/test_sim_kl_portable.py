@@ -50,12 +50,12 @@ def test_reconstructors_same_with_two_blas_kernel_sets(calibs):
 
 
 def test_fingerprint_survives_rounding_and_catches_a_swapped_pair(calibs, tmp_path):
-    """The model's record of its basis (codegen/fingerprint.py) matches the calibration computed with
+    """The model's record of its basis (pwfs_codegen/fingerprint.py) matches the calibration computed with
     other BLAS kernels, and names the modes when a degenerate pair is swapped (what an eigensolver
     without the canonical rule does) or the basis is rotated inside a pair."""
     import shutil
 
-    from codegen.fingerprint import fingerprint, mismatch
+    from pwfs_codegen.fingerprint import fingerprint, mismatch
 
     a, b = (calibs[c] for c in CORETYPES)
     fp = fingerprint(a, 40)
@@ -83,8 +83,8 @@ def test_codegen_refuses_a_calibration_the_model_was_not_trained_on(calibs, tmp_
     import subprocess
     import sys
 
-    from codegen.fingerprint import fingerprint
-    from codegen.random_model import write_model
+    from pwfs_codegen.fingerprint import fingerprint
+    from pwfs_codegen.random_model import write_model
     from conftest import ROOT
 
     a = calibs[CORETYPES[0]]
@@ -94,7 +94,7 @@ def test_codegen_refuses_a_calibration_the_model_was_not_trained_on(calibs, tmp_
     man["calibration_fingerprint"] = fingerprint(a, 40)
     (model / "manifest.json").write_text(json.dumps(man))
     gen = lambda calib, out: subprocess.run(  # noqa: E731
-        [sys.executable, "-m", "codegen", "generate", "--model", model, "--calib", calib, "--out", out],
+        [sys.executable, "-m", "pwfs_codegen", "generate", "--model", model, "--calib", calib, "--out", out],
         cwd=ROOT, capture_output=True, text=True)
     r = gen(calibs[CORETYPES[1]], tmp_path / "ok")
     assert r.returncode == 0, r.stderr

@@ -1,4 +1,4 @@
-"""trainer/data.py: datasets in the simulator's format, calibration checks, preprocessing, layouts, masks."""
+"""pwfs_trainer/data.py: datasets in the simulator's format, calibration checks, preprocessing, layouts, masks."""
 import json
 import math
 import os
@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from trainer import data, synth
+from pwfs_trainer import data, synth
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def test_fmaf_single_rounding():
 
 def test_preprocessing_matches_codegen_golden(dirs):
     # The trainer's input is the C runtime's input, bit for bit (codegen's golden model holds the contract).
-    golden = pytest.importorskip("codegen.golden")
+    golden = pytest.importorskip("pwfs_codegen.golden")
     _, calib_dir, ds_dir = dirs
     calib = data.open_calibration(calib_dir)
     frames = np.asarray(data.open_dataset(ds_dir, calib).frames[:])

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-from trainer import synth
-from trainer.train import TrainConfig, train
+from pwfs_trainer import synth
+from pwfs_trainer.train import TrainConfig, train
 
 SMALL = dict(channels=4, depth=1, n_modes=8, batch_size=32, lr=1e-2, max_epochs=2, threads=1)
 
@@ -23,7 +23,7 @@ def test_ddp_two_processes_match_one(tmp_path):
     one = train(TrainConfig(**SMALL), tr, va, calib, str(tmp_path / "one"), progress=False)
     torchrun = Path(sys.executable).with_name("torchrun")
     args = [f"--{k}={v}" for k, v in SMALL.items()]
-    subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29631", "-m", "trainer.train",
+    subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29631", "-m", "pwfs_trainer.train",
                     "--config", "paper", "--train", tr, "--val", va, "--calib", calib,
                     "--out", str(tmp_path / "two"), "--no-progress", *args],
                    check=True, cwd=ROOT, capture_output=True, timeout=300)

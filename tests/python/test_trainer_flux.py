@@ -10,7 +10,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-from trainer import data, export, noise, train as T
+from pwfs_trainer import data, export, noise, train as T
 
 FLUX = {"reference_total_adu": 1.25e6, "max": 4.0}
 

@@ -1,4 +1,4 @@
-"""trainer/gains.py: the torch slopes reconstructor against pwfs-sim's linear_slopes.npy (float32
+"""pwfs_trainer/gains.py: the torch slopes reconstructor against pwfs-sim's linear_slopes.npy (float32
 rounding), the bin rule, the least-squares gains, and the optical-gain loss the scheduled table
 corrects on real frames (the conftest's reduced-grid calibration)."""
 from pathlib import Path
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-from trainer import gains
+from pwfs_trainer import gains
 
 
 @pytest.fixture(scope="module")

@@ -1,13 +1,13 @@
-"""trainer/model.py: the paper CNN's shape and parameter count, the pupil-mask layer, BatchNorm folding."""
+"""pwfs_trainer/model.py: the paper CNN's shape and parameter count, the pupil-mask layer, BatchNorm folding."""
 import os
 
 import numpy as np
 import pytest
 import torch
 
-from trainer import data, synth
-from trainer.export import fold_batchnorm
-from trainer.model import (ModelConfig, PWFSNet, PupilMask, count_parameters,
+from pwfs_trainer import data, synth
+from pwfs_trainer.export import fold_batchnorm
+from pwfs_trainer.model import (ModelConfig, PWFSNet, PupilMask, count_parameters,
                            parameter_formula)
 
 torch.set_num_threads(2)

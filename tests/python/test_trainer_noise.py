@@ -1,4 +1,4 @@
-"""trainer/noise.py against `pwfs-sim noise` on the same noiseless frames (the conftest's reduced-grid
+"""pwfs_trainer/noise.py against `pwfs-sim noise` on the same noiseless frames (the conftest's reduced-grid
 calibration): per-pixel means and variances over thousands of draws of one frame, and the ADU
 histograms of a bright and a dark pixel, agree within 1 %; the photon count per magnitude is the
 simulator's; the bright pixel follows the EMCCD's mean and excess-noise variance."""
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-from trainer import noise
+from pwfs_trainer import noise
 
 N_REPEAT = 3000      # draws of one real frame (per-pixel moments)
 N_POOL = 4000        # frames of alternating bright / dark pixels (histograms: 3.2 M draws each)

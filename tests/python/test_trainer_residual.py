@@ -12,9 +12,9 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-from evaluation.__main__ import main as evaluate_main
+from pwfs_evaluation.__main__ import main as evaluate_main
 from pwfs_formats import referenced_npy
-from trainer import data, export, gains, noise, train as T
+from pwfs_trainer import data, export, gains, noise, train as T
 
 N_MODES = 30
 
@@ -277,7 +277,7 @@ def test_ddp_fresh_noise_matches_one_process(sets, calib, tmp_path):
     keys = ("layout", "channels", "depth", "kernel", "n_modes", "batch_size", "lr", "max_epochs", "threads",
             "target", "fresh_noise", "mag_min", "mag_max", "gain_bins")
     args = [f"--{k}={getattr(c, k)}" for k in keys]
-    subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29633", "-m", "trainer.train",
+    subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29633", "-m", "pwfs_trainer.train",
                     "--config", "paper", "--train", *map(str, dirs), "--val", str(sets / "val"),
                     "--calib", str(calib.path), "--out", str(tmp_path / "two"), "--no-progress", *args],
                    check=True, cwd=ROOT, capture_output=True, timeout=300, env=dict(os.environ))

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-from trainer import data, export
-from trainer.train import TrainConfig, train
+from pwfs_trainer import data, export
+from pwfs_trainer.train import TrainConfig, train
 
 SIM = Path(os.environ.get("PWFS_SIM", ROOT / "build" / "bin" / "pwfs-sim"))
 # 48 px pupil, 40 x 40 detector with 16 px pupil images, 100 KL modes: ~1 s to calibrate.

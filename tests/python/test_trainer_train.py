@@ -1,4 +1,4 @@
-"""trainer/train.py and trainer/export.py on a tiny synthetic problem in the simulator's format:
+"""pwfs_trainer/train.py and pwfs_trainer/export.py on a tiny synthetic problem in the simulator's format:
 learning, resume after an interruption, export round trip (NumPy and ONNX), determinism, refusals."""
 import filecmp
 import json
@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from pwfs_formats import referenced_npy
-from trainer import data, export, synth
-from trainer.train import TrainConfig, load_config, main, train
+from pwfs_trainer import data, export, synth
+from pwfs_trainer.train import TrainConfig, load_config, main, train
 
 torch.set_num_threads(2)
 # Small enough for ~1 s per epoch on 2 shared cores; lr raised so a few epochs learn something.
@@ -173,7 +173,7 @@ def test_warm_start_from_an_exported_model(dirs, tmp_path):
     """--init_from: the warm-started network computes the exported model's function (float32 against
     the float64 NumPy forward), a network with one more input plane too (its taps start at zero), and
     another architecture is refused in one line."""
-    from trainer.model import ModelConfig, PWFSNet
+    from pwfs_trainer.model import ModelConfig, PWFSNet
     run(dirs, tmp_path / "run", max_epochs=1)
     export.export_model(str(tmp_path / "run" / "best.pt"), str(tmp_path / "m"), onnx=False)
     ck = torch.load(tmp_path / "run" / "best.pt", weights_only=False)

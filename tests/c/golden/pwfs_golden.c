@@ -2,8 +2,8 @@
  *
  * Proves a build: every path (CNN, slopes, frame, slopes_gc, hybrid) of the model linked into this binary, for raw and
  * float frames, with every kernel variant this CPU runs and 1 and 2 threads, must give bit for bit
- * the outputs of the independent NumPy golden model (codegen/golden.py) stored in GOLDEN_DIR
- * (written by `python -m codegen.golden_vectors`), the same status for every frame, and leave the
+ * the outputs of the independent NumPy golden model (pwfs_codegen/golden.py) stored in GOLDEN_DIR
+ * (written by `python -m pwfs_codegen.golden_vectors`), the same status for every frame, and leave the
  * output untouched on error. Then bad-argument checks, layer-by-layer equality of every variant with
  * ref (AVX2, AVX-512), the support contract of every conv (docs/arithmetic.md section 4: only its
  * support is written, and no support pixel reads an input pixel outside the previous support). A

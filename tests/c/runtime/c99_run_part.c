@@ -3,7 +3,7 @@
  * An integrator with threads of its own, linked against the plain-C99 core alone
  * (libpwfsrec_c99.a: no POSIX layer): two threads of this program call pwfsrec_run_part with part
  * 0 and part 1 for every golden frame of every path, raw and float, and must give the golden
- * model's bits and statuses (codegen/golden.py, the vectors in GOLDEN_DIR) and leave the output
+ * model's bits and statuses (pwfs_codegen/golden.py, the vectors in GOLDEN_DIR) and leave the output
  * untouched on error; so must one thread with a threads = 1 context, through pwfsrec_run_part and
  * through pwfsrec_reconstruct(_f32). Without the POSIX layer,
  * init refuses the worker (PWFSREC_E_THREAD) and does not lock or pin, and reconstruct on a

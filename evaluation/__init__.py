@@ -1,3 +1,0 @@
-"""Evaluation of an exported reconstructor against the linear ones, the paper's way (evaluation/README.md):
-metrics.py (the metrics), testsets.py, models.py, clib.py (the C library), run.py, summary.py,
-report.py, figures.py; `python -m evaluation` is the command line."""

@@ -1,0 +1,156 @@
+"""The bound against the reconstructors: residual vs RMS of the ML/MAP estimate next to the C
+library's paths on the same frames, and the share of the linear-to-bound gap a network closes.
+
+    python -m pwfs_bound.compare --data DIR --bound FILE.npy --cli build/bin/pwfs-reconstruct --out DIR
+                            [--paths slopes,slopes_gc,hybrid] [--label NAME] [--bin-nm 25]
+
+Reads the dataset (coeffs.npy, rms_nm.npy, frames.npy), the estimates `python -m pwfs_bound` wrote for its
+first N frames (FILE.npy and FILE.json: the iterations and stopping reasons) and runs each path of the
+built library on the same N frames. Writes DIR/compare.json (per RMS bin: n, the mean residual RSS
+over the bound's modes of each path and of the bound, the gap share; the iterations per bin; the
+stopping reasons), DIR/compare.md and DIR/compare.png. The gap share of a path p in a bin is
+(slopes - p) / (slopes - bound): 0 = no better than the slopes reconstructor, 1 = at the bound; it is
+not computed where the bound is not below the slopes reconstructor by more than its standard error.
+"""
+import argparse
+import json
+import os
+import sys
+import tempfile
+from collections import Counter
+
+import numpy as np
+
+from pwfs_evaluation.clib import run_c
+from pwfs_evaluation.records import InputError
+
+
+def run_path(cli, frames, path, tmp):
+    """The C library's estimates of the frames on one path (evaluation's runner), float64."""
+    src = os.path.join(tmp, "frames.npy")
+    if not os.path.exists(src):
+        np.save(src, frames)
+    try:
+        return run_c(cli, src, path, 2, tmp)[0]
+    except InputError as e:
+        raise SystemExit(f"pwfs_bound.compare: {e}") from None
+
+
+def rss(est, truth):
+    n = est.shape[1]
+    return np.sqrt(((est[:, :n] - truth[:, :n]) ** 2).sum(1))
+
+
+def compare(data, bound_npy, cli, paths, bin_nm):
+    est = np.load(bound_npy).astype(np.float64)
+    meta_path = os.path.splitext(bound_npy)[0] + ".json"
+    meta = json.load(open(meta_path)) if os.path.exists(meta_path) else {"frames": []}
+    per = {f["index"]: f for f in meta.get("frames", [])}
+    n, m = est.shape
+    idx = np.array([f["index"] for f in meta["frames"]]) if per else np.arange(n)
+    truth = np.load(os.path.join(data, "coeffs.npy"), mmap_mode="r")[idx][:, :m].astype(np.float64)
+    rms = np.load(os.path.join(data, "rms_nm.npy"))[idx].astype(np.float64)
+    frames = np.ascontiguousarray(np.load(os.path.join(data, "frames.npy"), mmap_mode="r")[idx])
+    with tempfile.TemporaryDirectory() as tmp:
+        res = {p: rss(run_path(cli, frames, p, tmp)[:, :m], truth) for p in paths}
+    res["bound"] = rss(est, truth)
+    iters = np.array([per[i]["iterations"] for i in idx]) if per else None
+    bins = []
+    for lo in np.arange(0.0, max(rms.max(), bin_nm), bin_nm):
+        sel = (rms >= lo) & (rms < lo + bin_nm)
+        if not sel.any():
+            continue
+        b = {"lo_nm": float(lo), "hi_nm": float(lo + bin_nm), "n": int(sel.sum())}
+        for k, v in res.items():
+            b[f"{k}_nm"] = float(v[sel].mean())
+        d = res["slopes"][sel] - res["bound"][sel]
+        se = d.std(ddof=1) / np.sqrt(sel.sum()) if sel.sum() > 1 else np.inf
+        for p in paths:
+            if p != "slopes":
+                b[f"gap_share_{p}"] = (float((res["slopes"][sel] - res[p][sel]).mean() / d.mean())
+                                       if d.mean() > se else None)
+        if iters is not None:
+            b["iterations_median"] = float(np.median(iters[sel]))
+        bins.append(b)
+    allb = {f"{k}_nm": float(v.mean()) for k, v in res.items()}
+    reasons = Counter(per[i]["reason"] for i in idx) if per else {}
+    return {"data": os.path.abspath(data), "bound": os.path.abspath(bound_npy), "n_frames": int(n),
+            "n_modes": int(m), "kind": meta.get("kind"), "all": allb, "bins": bins,
+            "stop_reasons": dict(reasons), "mean_seconds_per_frame": meta.get("mean_seconds_per_frame"),
+            "bound_worse_than_slopes_frames": int((res["bound"] > res["slopes"]).sum())}, res, rms
+
+
+def write_md(path, c, paths, label):
+    hdr = " | ".join(["RMS bin", "n"] + [f"{p} nm" for p in paths] + ["bound nm"]
+                     + [f"gap closed by {p}" for p in paths if p != "slopes"] + ["bound iterations (median)"])
+    L = [f"# {label}: the bound ({c['kind']}) against the C library, {c['n_frames']} frames, {c['n_modes']} modes", "",
+         f"Data {c['data']}; residual RSS over the first {c['n_modes']} modes, nm. Gap closed = "
+         f"(slopes - path) / (slopes - bound).", "", "| " + hdr + " |", "|" + " --- |" * (hdr.count("|") + 1)]
+    for b in c["bins"] + [dict(c["all"], lo_nm=None, n=c["n_frames"])]:
+        name = "all" if b["lo_nm"] is None else f"{b['lo_nm']:.0f}-{b['hi_nm']:.0f}"
+        cells = [name, str(b["n"])] + [f"{b[p + '_nm']:.2f}" for p in paths] + [f"{b['bound_nm']:.2f}"]
+        for p in paths:
+            if p != "slopes":
+                g = b.get(f"gap_share_{p}")
+                cells.append("-" if g is None else f"{g:.2f}")
+        cells.append(f"{b['iterations_median']:.0f}" if "iterations_median" in b else "-")
+        L.append("| " + " | ".join(cells) + " |")
+    L += ["", f"Stopping reasons: {c['stop_reasons']}; frames where the bound is worse than the slopes "
+          f"reconstructor: {c['bound_worse_than_slopes_frames']} of {c['n_frames']}; "
+          f"{c['mean_seconds_per_frame']} s per frame."]
+    with open(path, "w") as f:
+        f.write("\n".join(L) + "\n")
+
+
+def plot(path, res, rms, paths, label):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    order = np.argsort(rms)
+    for k in list(paths) + ["bound"]:
+        y = res[k][order]
+        w = min(21, len(y))
+        sm = np.convolve(y, np.ones(w) / w, mode="valid")
+        ax.plot(rms[order][w // 2:w // 2 + len(sm)], sm, label=k, lw=2 if k == "bound" else 1.3,
+                ls="--" if k == "bound" else "-")
+        ax.scatter(rms, res[k], s=4, alpha=0.25)
+    ax.set_xlabel("wavefront RMS (nm)")
+    ax.set_ylabel("residual RSS (nm)")
+    ax.set_title(label)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m pwfs_bound.compare", description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--bound", required=True, help="FILE.npy written by python -m pwfs_bound")
+    ap.add_argument("--cli", required=True, help="pwfs-reconstruct built from the model to compare")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--paths", default="slopes,slopes_gc,hybrid")
+    ap.add_argument("--label", default="bound")
+    ap.add_argument("--bin-nm", type=float, default=25.0)
+    a = ap.parse_args(argv)
+    paths = [p for p in a.paths.split(",") if p]
+    if "slopes" not in paths:
+        raise SystemExit("pwfs_bound.compare: --paths must include slopes (the gap is measured from it)")
+    for f in (a.bound, os.path.join(a.data, "coeffs.npy"), a.cli):
+        if not os.path.exists(f):
+            raise SystemExit(f"pwfs_bound.compare: {f}: no such file")
+    c, res, rms = compare(a.data, a.bound, a.cli, paths, a.bin_nm)
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "compare.json.tmp"), "w") as f:
+        json.dump(dict(c, label=a.label, paths=paths), f, indent=1)
+    os.replace(os.path.join(a.out, "compare.json.tmp"), os.path.join(a.out, "compare.json"))
+    write_md(os.path.join(a.out, "compare.md"), c, paths, a.label)
+    plot(os.path.join(a.out, "compare.png"), res, rms, paths, a.label)
+    print(open(os.path.join(a.out, "compare.md")).read(), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
