@@ -3,6 +3,8 @@ learning, resume after an interruption, export round trip (NumPy and ONNX), dete
 import filecmp
 import json
 import os
+import pickletools
+import zipfile
 
 import numpy as np
 import pytest
@@ -105,6 +107,20 @@ def test_raising_the_epoch_bound_extends_a_run(dirs, tmp_path):
     assert all(torch.equal(v, cb["model"][k]) for k, v in ca["model"].items())
     assert cb["config"]["max_epochs"] == 3 and cb["provenance"]["extended_from_max_epochs"] == 2
 
+
+
+def test_checkpoints_pickle_no_project_class(dirs, tmp_path):
+    """A checkpoint holds dicts, lists, tensors and NumPy arrays only: its pickle names no class of the
+    project's packages, so moving or renaming a module never stops an old checkpoint from loading."""
+    run(dirs, tmp_path, max_epochs=1, batchnorm=True)
+    for name in ("ckpt.pt", "best.pt"):
+        with zipfile.ZipFile(tmp_path / name) as z:
+            pkl = z.read(next(n for n in z.namelist() if n.endswith("/data.pkl")))
+        ops = [(op.name, arg) for op, arg, _ in pickletools.genops(pkl)]
+        assert not any(op in ("STACK_GLOBAL", "INST", "OBJ") for op, _ in ops), name   # torch's protocol 2
+        modules = {arg.split(" ")[0].split(".")[0] for op, arg in ops if op == "GLOBAL"}
+        assert modules and modules <= {"torch", "numpy", "collections", "_codecs", "builtins", "copyreg"}, \
+            (name, modules)
 
 @pytest.mark.parametrize("layout,bn,fast", [("full", False, False), ("quadrants", True, True)])
 def test_export_roundtrip(dirs, tmp_path, layout, bn, fast):
