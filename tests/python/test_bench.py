@@ -46,8 +46,10 @@ def test_json_has_the_issue_5_schema(smoke):
 
 
 def test_peers_and_histograms(smoke):
-    for name in ("openblas_sgemv_slopes", "openblas_sgemv_slopes_skylakex", "onnxruntime_cnn_paper",
-                 "torch_cnn_paper", "onnxruntime_cnn_quadrant", "torch_cnn_quadrant"):
+    # OpenBLAS is forced to SkylakeX only on a CPU with AVX-512 (elsewhere its kernels would not run).
+    skylakex = ["openblas_sgemv_slopes_skylakex"] if "avx512f" in smoke["machine"]["cpu_flags"] else []
+    for name in ["openblas_sgemv_slopes", *skylakex, "onnxruntime_cnn_paper", "torch_cnn_paper",
+                 "onnxruntime_cnn_quadrant", "torch_cnn_quadrant"]:
         assert name in smoke["peers"], name
         for key in PEER_KEYS:
             assert key in smoke["peers"][name], f"{name} lacks {key}"
