@@ -1,16 +1,18 @@
-"""trainer/train.py and trainer/export.py on a tiny synthetic problem in the simulator's format:
+"""pwfs_trainer/train.py and pwfs_trainer/export.py on a tiny synthetic problem in the simulator's format:
 learning, resume after an interruption, export round trip (NumPy and ONNX), determinism, refusals."""
 import filecmp
 import json
 import os
+import pickletools
+import zipfile
 
 import numpy as np
 import pytest
 import torch
 
 from pwfs_formats import referenced_npy
-from trainer import data, export, synth
-from trainer.train import TrainConfig, load_config, main, train
+from pwfs_trainer import data, export, synth
+from pwfs_trainer.train import TrainConfig, load_config, main, train
 
 torch.set_num_threads(2)
 # Small enough for ~1 s per epoch on 2 shared cores; lr raised so a few epochs learn something.
@@ -106,6 +108,20 @@ def test_raising_the_epoch_bound_extends_a_run(dirs, tmp_path):
     assert cb["config"]["max_epochs"] == 3 and cb["provenance"]["extended_from_max_epochs"] == 2
 
 
+
+def test_checkpoints_pickle_no_project_class(dirs, tmp_path):
+    """A checkpoint holds dicts, lists, tensors and NumPy arrays only: its pickle names no class of the
+    project's packages, so moving or renaming a module never stops an old checkpoint from loading."""
+    run(dirs, tmp_path, max_epochs=1, batchnorm=True)
+    for name in ("ckpt.pt", "best.pt"):
+        with zipfile.ZipFile(tmp_path / name) as z:
+            pkl = z.read(next(n for n in z.namelist() if n.endswith("/data.pkl")))
+        ops = [(op.name, arg) for op, arg, _ in pickletools.genops(pkl)]
+        assert not any(op in ("STACK_GLOBAL", "INST", "OBJ") for op, _ in ops), name   # torch's protocol 2
+        modules = {arg.split(" ")[0].split(".")[0] for op, arg in ops if op == "GLOBAL"}
+        assert modules and modules <= {"torch", "numpy", "collections", "_codecs", "builtins", "copyreg"}, \
+            (name, modules)
+
 @pytest.mark.parametrize("layout,bn,fast", [("full", False, False), ("quadrants", True, True)])
 def test_export_roundtrip(dirs, tmp_path, layout, bn, fast):
     import onnxruntime as ort
@@ -173,7 +189,7 @@ def test_warm_start_from_an_exported_model(dirs, tmp_path):
     """--init_from: the warm-started network computes the exported model's function (float32 against
     the float64 NumPy forward), a network with one more input plane too (its taps start at zero), and
     another architecture is refused in one line."""
-    from trainer.model import ModelConfig, PWFSNet
+    from pwfs_trainer.model import ModelConfig, PWFSNet
     run(dirs, tmp_path / "run", max_epochs=1)
     export.export_model(str(tmp_path / "run" / "best.pt"), str(tmp_path / "m"), onnx=False)
     ck = torch.load(tmp_path / "run" / "best.pt", weights_only=False)
