@@ -59,7 +59,7 @@ def test_fmaf_special_values_match_the_golden_model():
     # Two independent emulations of C's fmaf (this one and the golden model's, codegen/fma.py) must
     # agree bit for bit, non-finite inputs and overflow included: C gives fmaf(inf, 1, 0) = inf,
     # fmaf(inf, 0, 1) = NaN, fmaf(3e38, 10, 0) = inf, and exact zeros keep their sign rules.
-    golden_fma = pytest.importorskip("codegen.fma")
+    golden_fma = pytest.importorskip("pwfs_codegen.fma")
     inf, nan, big = np.float32(np.inf), np.float32(np.nan), np.float32(3e38)
     a = np.array([inf, inf, -inf, big, big, nan, 1.0, -0.0, 1e-45, 1.5], np.float32)
     b = np.array([1.0, 0.0, 2.0, 10.0, -10.0, 1.0, inf, 1.0, 0.5, 1 + 2.0 ** -23], np.float32)

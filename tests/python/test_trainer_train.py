@@ -214,7 +214,7 @@ def test_warm_start_from_an_exported_model(dirs, tmp_path):
 def test_bf16_autocast_only_on_bf16_hardware():
     # Emulated bf16 autocast is several times slower than fp32 (7x measured on an AVX2-only CPU), so
     # the presets' bf16 applies only where the CPU has bf16 units.
-    from trainer.train import native_bf16
+    from pwfs_trainer.train import native_bf16
     cpu = torch.device("cpu")
     zen3 = "processor\t: 0\nflags\t\t: fpu sse sse2 avx fma avx2\n"
     spr = "processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n"
