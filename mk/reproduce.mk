@@ -13,7 +13,7 @@ REPRO_VAL_FRAMES ?= 900
 REPRO_TEST_FRAMES ?= 2000
 REPRO_FVALUES ?= 1.8 2.0 2.2
 # REPRO_CONFIG=paper is the paper's optimiser (batch 256, lr 8e-5: for a GPU); REPRO_CONFIG=cpu is
-# what 2 CPU cores can afford (quadrant layout, batch 64, lr 1e-3 cut on plateaus; pwfs_trainer/train.py),
+# what 2 CPU cores can afford (quadrant layout, batch 64, lr 1e-3 cut on plateaus; pwfs_trainer/config.py),
 # e.g. `make reproduce-paper REPRO_CONFIG=cpu REPRO_TRAIN_ARGS=--time_limit_min=35` (rerun to continue).
 REPRO_CONFIG ?= paper
 REPRO_TRAIN_ARGS ?= --bf16=true --channels_last=true

@@ -36,7 +36,7 @@ ship-data: calibrate
 	    --magnitude 8 --fvalue $$p --seed $$((500 + i)) --save-noiseless --threads $(SIM_THREADS); \
 	done
 
-# Training, export and evaluation of the shipped reconstructor (the `ship` preset of pwfs_trainer/train.py:
+# Training, export and evaluation of the shipped reconstructor (the `ship` preset of pwfs_trainer/config.py:
 # quadrant CNN on the residual of the flux- and RSS-scheduled slopes estimate, fresh detector noise
 # every epoch at magnitudes 7.5-10.5, warm-started from the committed magnitude-8 model
 # models/hybrid_quadrant). Resumable like the data: rerun to continue. That m8 model itself:

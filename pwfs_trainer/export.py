@@ -25,7 +25,7 @@ from pwfs_formats import FORMAT, VERSION, calibration_array, load_exported, mode
 from pwfs_formats.quadrant import split as split_quadrants
 
 from .model import ModelConfig, PWFSNet
-from .train import RUN_CONTROL
+from .config import RUN_CONTROL
 
 
 def fold_batchnorm(conv, bn):

@@ -8,7 +8,7 @@ TRAIN_CONFIG ?= demo
 TRAIN_MAGNITUDE ?= 8
 TRAIN_FVALUE ?= 2.0
 # The demo's sizes: 6,000 + 300 frames, ~5.5 minutes of simulation on 2 cores (3,000 were too few
-# for the CNN to beat the linear reconstructor from ~100 nm on: pwfs_trainer/train.py's presets).
+# for the CNN to beat the linear reconstructor from ~100 nm on: pwfs_trainer/config.py's presets).
 TRAIN_FRAMES ?= 6000
 VAL_FRAMES ?= 300
 TRAIN_DATA ?= $(DEMO)/train_m$(TRAIN_MAGNITUDE)_p$(TRAIN_FVALUE)
