@@ -41,122 +41,15 @@ import time  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from .config import LINEAR, NEURAL, ROOT, ConfigError, load, read_json_object  # noqa: E402
+from .config import ConfigError, load  # noqa: E402
+from .study_config import load_study  # noqa: E402
+from .study_results import fmt, results, write_if_changed, write_results  # noqa: E402
 
 PROG = "pwfs-loop-study"
-STUDY_FILE = Path(__file__).resolve().parent / "study.json"
 MARKER = "study.json"
 
 
-# ---- the study configuration ----------------------------------------------------------------------
-
-def _numlist(lo, hi, lo_open=False):
-    def check(key, v):
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            v = [v]
-        if not isinstance(v, list) or not v:
-            raise ConfigError(f"{key} must be a non-empty list of numbers, not {v!r}")
-        out = []
-        for x in v:
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-                raise ConfigError(f"{key} must hold finite numbers, not {x!r}")
-            if (x <= lo if lo_open else x < lo) or x > hi:
-                raise ConfigError(f"{key}: {x!r} is outside {'(' if lo_open else '['}{lo}, {hi}]")
-            out.append(float(x))
-        if len(set(out)) != len(out):
-            raise ConfigError(f"{key} holds a value twice: {v!r}")
-        return sorted(out)
-    return check
-
-
-def _num(lo, hi, integer=False, lo_open=False):
-    def check(key, v):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                or (integer and not float(v).is_integer()):
-            raise ConfigError(f"{key} must be {'an integer' if integer else 'a finite number'}, not {v!r}")
-        if (v <= lo if lo_open else v < lo) or v > hi:
-            raise ConfigError(f"{key}: {v!r} is outside {'(' if lo_open else '['}{lo}, {hi}]")
-        return int(v) if integer else float(v)
-    return check
-
-
-def _recs(key, v):
-    if v == "auto":
-        return v
-    if isinstance(v, str):
-        v = [s.strip() for s in v.split(",")]
-    if not isinstance(v, list) or not v or not all(isinstance(s, str) and s for s in v):
-        raise ConfigError(f"{key} must be \"auto\" or a non-empty list of reconstructor names, not {v!r}")
-    for s in v:
-        if s not in LINEAR + NEURAL:
-            raise ConfigError(f"{key}: unknown reconstructor {s!r} (known: {', '.join(LINEAR + NEURAL)})")
-    if len(set(v)) != len(v):
-        raise ConfigError(f"{key} names a reconstructor twice: {v!r}")
-    return v
-
-
-def _opt_path(key, v):
-    if v is not None and (not isinstance(v, str) or not v):
-        raise ConfigError(f"{key} must be null or a file name, not {v!r}")
-    return v
-
-
-def _obj(key, v):
-    if not isinstance(v, dict):
-        raise ConfigError(f"{key} must be an object (a pwfs-loop configuration), not {v!r}")
-    return v
-
-
-SCHEMA = {
-    "loop_config": _opt_path,
-    "loop": _obj,
-    "seeing_arcsec": _numlist(0.05, 10),
-    "magnitudes": _numlist(-10, 30),
-    "reconstructors": _recs,
-    "gains": _numlist(0, 2, lo_open=True),
-    "scan_magnitude": _num(-10, 30),
-    "transient_s": _num(0, 1e4),
-    "duration_s": _num(0, 1e4, lo_open=True),
-    "scan_duration_s": _num(0, 1e4, lo_open=True),
-    "seed": _num(0, 2 ** 63 - 1, integer=True),
-    "jobs": _num(1, 64, integer=True),
-    "probe_steps": _num(0, 10_000, integer=True),
-}
-
-
-def load_study(config_file=None, overrides=None) -> dict:
-    """study.json <- config file <- overrides -> the checked study (ConfigError on any problem)."""
-    st = json.loads(STUDY_FILE.read_text())
-    layers = [read_json_object(config_file, "study config")] if config_file is not None else []
-    layers.append(overrides or {})
-    for layer in layers:
-        for k, v in layer.items():
-            if k not in SCHEMA:
-                raise ConfigError(f"study config: unknown key {k!r} (known: {', '.join(SCHEMA)})")
-            if k == "loop" and isinstance(v, dict) and isinstance(st["loop"], dict):
-                st["loop"] = _deep_merge(st["loop"], v)
-            else:
-                st[k] = v
-    for k, check in SCHEMA.items():
-        st[k] = check(k, st[k])
-    if st["loop_config"] is not None:
-        p = Path(st["loop_config"])
-        st["loop_config"] = str(p if p.is_absolute() else ROOT / p)
-    return st
-
-
-def _deep_merge(a: dict, b: dict) -> dict:
-    out = copy.deepcopy(a)
-    for k, v in b.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 # ---- the runs -------------------------------------------------------------------------------------
-
-def _fmt(x: float) -> str:
-    return f"{x:g}"
-
 
 LATER_KEYS = {"record_residuals": None, "record_every": 1, "record_reconstructor": None}
 
@@ -169,7 +62,7 @@ class Run:
         dur = study["scan_duration_s"] if phase == "scan" else study["duration_s"]
         self.transient = int(round(study["transient_s"] * rate_hz))
         self.steps = self.transient + max(1, int(round(dur * rate_hz)))
-        self.rel = Path("runs") / phase / f"seeing{_fmt(seeing)}_mag{_fmt(magnitude)}" / f"{rec}_g{_fmt(gain)}"
+        self.rel = Path("runs") / phase / f"seeing{fmt(seeing)}_mag{fmt(magnitude)}" / f"{rec}_g{fmt(gain)}"
         self.dir = out / self.rel
         self.cfg = load(study["loop_config"], {
             "steps": self.steps, "transient_steps": self.transient, "seed": study["seed"], "threads": 1,
@@ -246,165 +139,6 @@ def best_gain(by_gain: dict) -> float:
         sr, res = r["strehl_h_long"], r["residual_nm_mean"]
         return (-(sr if math.isfinite(sr) else -1.0), res if math.isfinite(res) else math.inf, g)
     return min(cand, key=key)
-
-
-# ---- results --------------------------------------------------------------------------------------
-
-def _rec_row(r: dict, gain: float, rel: Path) -> dict:
-    return {"gain": gain, "strehl_h_long": r["strehl_h_long"], "strehl_h_mean": r["strehl_h_mean"],
-            "residual_nm_mean": r["residual_nm_mean"], "residual_nm_std": r["residual_nm_std"],
-            "diverged": r["diverged"], "diverged_at_step": r["diverged_at_step"],
-            "error_frames": r["error_frames"], "run": str(rel)}
-
-
-def compare(rows: dict, linear, neural) -> dict:
-    """Per neural reconstructor: its Strehl against the better linear one's, and the linear loops
-    that diverged where it did not."""
-    out = {}
-    lin = [n for n in linear if n in rows]
-    if not lin:
-        return out
-    best = max(lin, key=lambda n: (rows[n]["strehl_h_long"] if math.isfinite(rows[n]["strehl_h_long"]) else -1.0))
-    for n in neural:
-        if n not in rows:
-            continue
-        sn, sl = rows[n]["strehl_h_long"], rows[best]["strehl_h_long"]
-        out[n] = {"better_linear": best, "strehl_h_long": sn, "linear_strehl_h_long": sl,
-                  "strehl_ratio": sn / sl if sl > 0 else None, "neural_ge_linear": bool(sn >= sl),
-                  "linear_diverged_neural_stable": [l for l in lin if rows[l]["diverged"] and not rows[n]["diverged"]]}
-    return out
-
-
-def _markdown(res: dict) -> str:
-    st, recs = res["study"], res["reconstructors"]
-    L = ["# Closed-loop study", ""]
-    L.append(f"Model `{res['model']}` (build hash `{(res['build_hash'] or '')[:16]}`), calibration "
-             f"`{res['calibration']}`. Seeing at 500 nm; H-band (1650 nm) long-exposure Strehl over the "
-             f"steps after the transient; every run from a flat DM with seed {st['seed']} (the same "
-             f"turbulence and detector-noise streams for every reconstructor and gain: paired).")
-    L.append(f"Runs: {res['steps']} steps ({res['transient_steps']} of transient) at "
-             f"{res['frame_rate_hz']:g} Hz; gains scanned at magnitude {_fmt(st['scan_magnitude'])} over "
-             f"{', '.join(map(_fmt, st['gains']))} with {res['scan_steps']}-step runs.")
-    L += ["", f"## Best integrator gains (scan at magnitude {_fmt(st['scan_magnitude'])})", "",
-          "| seeing (\") | " + " | ".join(recs) + " |", "|---" * (len(recs) + 1) + "|"]
-    for s in st["seeing_arcsec"]:
-        k = _fmt(s)
-        L.append(f"| {k} | " + " | ".join(_fmt(res["best_gains"][k][r]) for r in recs) + " |")
-    L += ["", "## Results", "",
-          "| seeing (\") | magnitude | open loop (nm) | reconstructor | gain | H Strehl (long) | residual (nm) | diverged |",
-          "|---|---|---|---|---|---|---|---|"]
-    for c in res["conditions"]:
-        for r in recs:
-            x = c["reconstructors"][r]
-            div = f"yes (step {x['diverged_at_step']})" if x["diverged"] else "no"
-            L.append(f"| {_fmt(c['seeing_arcsec'])} | {_fmt(c['magnitude'])} | {c['open_loop_nm']:.0f} | {r} | "
-                     f"{_fmt(x['gain'])} | {x['strehl_h_long']:.3f} | {x['residual_nm_mean']:.1f} | {div} |")
-    neural = [n for n in recs if n in NEURAL]
-    L += ["", "## Neural against the better linear reconstructor", ""]
-    if not neural or not [n for n in recs if n in LINEAR]:
-        L.append("Not applicable: the study has no neural or no linear reconstructor.")
-    else:
-        L += ["| seeing (\") | magnitude | neural | H Strehl | better linear | H Strehl | ratio | neural >= linear | "
-              "linear diverged, neural stable |", "|---|---|---|---|---|---|---|---|---|"]
-        for c in res["conditions"]:
-            for n, v in c["neural_vs_linear"].items():
-                ratio = f"{v['strehl_ratio']:.3f}" if v["strehl_ratio"] is not None else "n/a"
-                L.append(f"| {_fmt(c['seeing_arcsec'])} | {_fmt(c['magnitude'])} | {n} | {v['strehl_h_long']:.3f} | "
-                         f"{v['better_linear']} | {v['linear_strehl_h_long']:.3f} | {ratio} | "
-                         f"{'yes' if v['neural_ge_linear'] else 'no'} | "
-                         f"{', '.join(v['linear_diverged_neural_stable']) or '-'} |")
-        ge = sum(v["neural_ge_linear"] for c in res["conditions"] for v in c["neural_vs_linear"].values())
-        tot = sum(len(c["neural_vs_linear"]) for c in res["conditions"])
-        L += ["", f"Neural >= better linear in {ge} of {tot} (condition, neural reconstructor) pairs."]
-        saves = [(c, n, v) for c in res["conditions"] for n, v in c["neural_vs_linear"].items()
-                 if v["linear_diverged_neural_stable"]]
-        for c, n, v in saves:
-            L.append(f"- seeing {_fmt(c['seeing_arcsec'])}\", magnitude {_fmt(c['magnitude'])}: "
-                     f"{', '.join(v['linear_diverged_neural_stable'])} diverged, {n} did not.")
-        if not saves:
-            L.append("No condition where a linear loop diverged and a neural one did not.")
-    L += ["", "Figures: `strehl_vs_seeing.png`, `gain_scan.png`.", ""]
-    return "\n".join(L)
-
-
-def _figures(res: dict, out: Path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    st, recs = res["study"], res["reconstructors"]
-    mags = st["magnitudes"]
-    fig, axes = plt.subplots(1, len(mags), figsize=(4.2 * len(mags) + 0.6, 4), sharey=True, squeeze=False)
-    for ax, m in zip(axes[0], mags):
-        conds = [c for c in res["conditions"] if c["magnitude"] == m]
-        xs = [c["seeing_arcsec"] for c in conds]
-        for i, r in enumerate(recs):
-            ys = [c["reconstructors"][r]["strehl_h_long"] for c in conds]
-            ln, = ax.plot(xs, ys, "o-", color=f"C{i}", label=r)
-            dv = [(x, y) for x, y, c in zip(xs, ys, conds) if c["reconstructors"][r]["diverged"]]
-            if dv:
-                ax.plot(*zip(*dv), "x", color=ln.get_color(), ms=11, mew=2)
-        ax.set_title(f"magnitude {_fmt(m)}")
-        ax.set_xlabel("seeing at 500 nm (arcsec)")
-        ax.set_ylim(0, 1)
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("H-band Strehl (long exposure)")
-    axes[0][-1].legend(fontsize=8, title="x: diverged", title_fontsize=8)
-    fig.suptitle(f"model {res['model']}: best gain per reconstructor and seeing", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out / "strehl_vs_seeing.png", dpi=110)
-    plt.close(fig)
-    seeing = st["seeing_arcsec"]
-    fig, axes = plt.subplots(1, len(seeing), figsize=(3.4 * len(seeing) + 0.6, 3.6), sharey=True, squeeze=False)
-    for ax, s in zip(axes[0], seeing):
-        for i, r in enumerate(recs):
-            sc = res["scan"][_fmt(s)][r]
-            gs = sorted(sc, key=float)
-            ax.plot([float(g) for g in gs], [sc[g]["strehl_h_long"] for g in gs], "o-", color=f"C{i}", label=r)
-            dv = [(float(g), sc[g]["strehl_h_long"]) for g in gs if sc[g]["diverged"]]
-            if dv:
-                ax.plot(*zip(*dv), "x", color=f"C{i}", ms=11, mew=2)
-        ax.set_title(f"seeing {_fmt(s)}\"")
-        ax.set_xlabel("integrator gain")
-        ax.set_ylim(0, 1)
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel(f"H Strehl (long), magnitude {_fmt(st['scan_magnitude'])}")
-    axes[0][-1].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "gain_scan.png", dpi=110)
-    plt.close(fig)
-
-
-def results(study, recs, scans, mains, best, info, base_cfg, n_steps, n_scan_steps) -> dict:
-    conditions = []
-    for s in study["seeing_arcsec"]:
-        for m in study["magnitudes"]:
-            rows, ol = {}, None
-            for r in recs:
-                run, summ = mains[(s, m, r)]
-                rows[r] = _rec_row(summ["reconstructors"][r], run.gain, run.rel)
-                ol = summ["open_loop_nm_mean"]
-            conditions.append({"seeing_arcsec": s, "magnitude": m, "open_loop_nm": ol, "reconstructors": rows,
-                               "neural_vs_linear": compare(rows, [r for r in recs if r in LINEAR],
-                                                           [r for r in recs if r in NEURAL])})
-    scan = {_fmt(s): {r: {_fmt(g): _rec_row(scans[(s, r, g)][1]["reconstructors"][r], g, scans[(s, r, g)][0].rel)
-                          for g in study["gains"]} for r in recs} for s in study["seeing_arcsec"]}
-    kept = {k: v for k, v in study.items() if k not in ("jobs", "probe_steps")}   # no effect on the numbers
-    return {"study": kept, "reconstructors": list(recs), "linear": [r for r in recs if r in LINEAR],
-            "neural": [r for r in recs if r in NEURAL], "model": info.get("model_name"),
-            "build_hash": info.get("build_hash"), "calibration": base_cfg["calib"], "runtime_so": base_cfg["runtime_so"],
-            "frame_rate_hz": base_cfg["frame_rate_hz"], "steps": n_steps,
-            "transient_steps": next(iter(mains.values()))[0].cfg["transient_steps"], "scan_steps": n_scan_steps,
-            "best_gains": {_fmt(s): {r: best[(s, r)] for r in recs} for s in study["seeing_arcsec"]},
-            "conditions": conditions, "scan": scan}
-
-
-def _write_if_changed(path: Path, text: str) -> bool:
-    if path.is_file() and path.read_text() == text:
-        return False
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return True
 
 
 # ---- the driver -----------------------------------------------------------------------------------
@@ -536,7 +270,7 @@ def main(argv=None):
         return 0
 
     out.mkdir(parents=True, exist_ok=True)
-    _write_if_changed(out / MARKER, json.dumps(study, indent=2) + "\n")
+    write_if_changed(out / MARKER, json.dumps(study, indent=2) + "\n")
     for p in list(out.glob("runs/*/*/.*.tmp-*")) + list(out.glob("runs/*/*/*.old-*")):
         shutil.rmtree(p, ignore_errors=True)     # left by a run that was killed
     done = [0]
@@ -552,8 +286,8 @@ def main(argv=None):
             i[0] += 1
             s = run.summary(bh)
             r = s["reconstructors"][run.rec]
-            log(f"  [{what} {i[0]}/{len(todo)}] seeing {_fmt(run.seeing)} mag {_fmt(run.magnitude)} {run.rec} "
-                f"gain {_fmt(run.gain)}: H Strehl {r['strehl_h_long']:.3f}, {r['residual_nm_mean']:.1f} nm"
+            log(f"  [{what} {i[0]}/{len(todo)}] seeing {fmt(run.seeing)} mag {fmt(run.magnitude)} {run.rec} "
+                f"gain {fmt(run.gain)}: H Strehl {r['strehl_h_long']:.3f}, {r['residual_nm_mean']:.1f} nm"
                 f"{', DIVERGED' if r['diverged'] else ''} ({wall:.0f} s, {time.perf_counter() - t0:.0f} s in)")
             return s
         if study["jobs"] == 1:
@@ -581,11 +315,7 @@ def main(argv=None):
     except ConfigError as e:
         log(f"{PROG}: {e}")
         return 2
-    res = results(study, recs, scans, mains, best, info, base, n_steps, n_scan_steps)
-    text = json.dumps(res, indent=2, allow_nan=True) + "\n"
-    if _write_if_changed(out / "results.json", text) or not (out / "strehl_vs_seeing.png").is_file():
-        _write_if_changed(out / "results.md", _markdown(res))
-        _figures(res, out)
+    write_results(results(study, recs, scans, mains, best, info, base, n_steps, n_scan_steps), out)
     log(f"{PROG}: {out / 'results.md'} ({done[0]} runs made, {len(scans) + len(mains) - done[0]} complete before)")
     print((out / "results.md").read_text(), end="")
     return 0

@@ -15,7 +15,8 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PY = sys.executable
 
-from pwfs_loop.study import best_gain, compare
+from pwfs_loop.study import best_gain
+from pwfs_loop.study_results import compare
 
 STUDY = [PY, "-m", "pwfs_loop.study"]
 GRID = {"seeing_arcsec": [0.6, 1.0], "magnitudes": [8], "reconstructors": ["slopes", "hybrid"], "gains": [0.3, 0.6],
