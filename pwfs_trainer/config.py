@@ -125,6 +125,14 @@ PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_
                        flux_input=True, flux_ref_mag=8.0, flux_weight=True, gain_flux_bins=4, gain_bins=8,
                        gain_fit_decay=0.99, gain_fit_draws=2, init_from="models/hybrid_quadrant", lr=3e-4,
                        max_epochs=15)
+# "loop": for the closed loop (docs/results.md, section 3a): residual maps recorded from loops (make
+# loop-data) beside open-loop maps; the base's gains fitted at magnitude 4 (nearly noiseless: the
+# optical gain alone, no Wiener shrinkage, which the loop's integrator already does over frames) in
+# one flux bin, and the network warm-started from the default model with fresh noise at magnitudes
+# 5-7, so that it learns the non-linearity and little shrinkage. Its base beats the slopes
+# reconstructor in the loop by 1.3-10 % of Strehl where the default's loses to it by up to 4 %.
+PRESETS["loop"] = dict(PRESETS["ship"], mag_min=5.0, mag_max=7.0, gain_fit_mag=4.0, gain_flux_bins=1,
+                       init_from="models/hybrid_quadrant_flux", lr=2e-4, max_epochs=5)
 
 
 def check_config(cfg):

@@ -216,6 +216,14 @@ def test_ship_preset():
     assert m8.target == "residual" and m8.fresh_noise and (m8.mag_min, m8.mag_max) == (8.0, 8.0)
     assert not m8.flux_input and m8.gain_flux_bins == 1 and m8.init_from == "" and m8.max_epochs == 14
     assert {k: v for k, v in vars(m8).items() if k not in own} == {k: v for k, v in vars(cpu).items() if k not in own}
+    # The closed-loop recipe: the ship preset with the base's gains fitted nearly noiseless (m4, one
+    # flux bin: optical gain, no shrinkage) and the network at bright magnitudes, from the default model.
+    lp = T.load_config("loop")
+    assert (lp.gain_fit_mag, lp.gain_flux_bins, lp.mag_min, lp.mag_max) == (4.0, 1, 5.0, 7.0)
+    assert lp.init_from == "models/hybrid_quadrant_flux" and (ROOT / lp.init_from / "manifest.json").is_file()
+    loop_own = ("mag_min", "mag_max", "gain_fit_mag", "gain_flux_bins", "init_from", "lr", "max_epochs")
+    assert {k: v for k, v in vars(lp).items() if k not in loop_own} == \
+        {k: v for k, v in vars(s).items() if k not in loop_own}
     d = T.load_config("demo")
     assert d.target == "modes" and not d.fresh_noise
 
