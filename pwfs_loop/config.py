@@ -57,7 +57,8 @@ LINEAR = ("slopes", "slopes_gc", "frame")
 NEURAL = ("hybrid", "cnn")
 
 
-def _recs(key, v):
+def check_reconstructors(key, v):
+    """"auto" or a list (or comma string) of known reconstructor names, each once; shared with the study's config."""
     if v == "auto":
         return v
     if isinstance(v, str):
@@ -122,7 +123,7 @@ SCHEMA = {
     "transient_steps": _num(0, integer=True),
     "seed": _num(0, 2 ** 63 - 1, integer=True),
     "threads": _num(1, 64, integer=True),
-    "reconstructors": _recs,
+    "reconstructors": check_reconstructors,
     "record_residuals": _npy_path_or_none,
     "record_every": _num(1, integer=True),
     "record_reconstructor": _rec_or_none,

@@ -5,7 +5,7 @@ import json
 import math
 from pathlib import Path
 
-from .config import LINEAR, NEURAL, ROOT, ConfigError, read_json_object
+from .config import ROOT, ConfigError, check_reconstructors, read_json_object
 
 STUDY_FILE = Path(__file__).resolve().parent / "study.json"
 
@@ -40,21 +40,6 @@ def _num(lo, hi, integer=False, lo_open=False):
     return check
 
 
-def _recs(key, v):
-    if v == "auto":
-        return v
-    if isinstance(v, str):
-        v = [s.strip() for s in v.split(",")]
-    if not isinstance(v, list) or not v or not all(isinstance(s, str) and s for s in v):
-        raise ConfigError(f"{key} must be \"auto\" or a non-empty list of reconstructor names, not {v!r}")
-    for s in v:
-        if s not in LINEAR + NEURAL:
-            raise ConfigError(f"{key}: unknown reconstructor {s!r} (known: {', '.join(LINEAR + NEURAL)})")
-    if len(set(v)) != len(v):
-        raise ConfigError(f"{key} names a reconstructor twice: {v!r}")
-    return v
-
-
 def _opt_path(key, v):
     if v is not None and (not isinstance(v, str) or not v):
         raise ConfigError(f"{key} must be null or a file name, not {v!r}")
@@ -72,7 +57,7 @@ SCHEMA = {
     "loop": _obj,
     "seeing_arcsec": _numlist(0.05, 10),
     "magnitudes": _numlist(-10, 30),
-    "reconstructors": _recs,
+    "reconstructors": check_reconstructors,
     "gains": _numlist(0, 2, lo_open=True),
     "scan_magnitude": _num(-10, 30),
     "transient_s": _num(0, 1e4),
