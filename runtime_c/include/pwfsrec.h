@@ -62,10 +62,13 @@ typedef enum {
     PWFSREC_PATH_HYBRID = 4
 } pwfsrec_path;
 #define PWFSREC_N_PATHS 5
-/* AUTO: AVX-512 where the CPU has it, else AVX2 (+FMA, F16C), else the portable reference. A forced
- * variant the CPU lacks makes init return PWFSREC_E_CPU. Every variant gives the same bits. */
+/* AUTO: AVX512_BF16 where the CPU has it, else AVX-512, else AVX2 (+FMA, F16C), else the portable
+ * reference. AVX512_BF16 is the AVX-512 set with the bf16 convs (a model generated with
+ * --conv-precision bf16) on VDPBF16PS; the other SIMD sets run those convs as FMAs under FTZ+DAZ.
+ * A forced variant the CPU lacks makes init return PWFSREC_E_CPU. Every variant gives the same bits. */
 typedef enum {
-    PWFSREC_KERNELS_AUTO = 0, PWFSREC_KERNELS_REF = 1, PWFSREC_KERNELS_AVX512 = 2, PWFSREC_KERNELS_AVX2 = 3
+    PWFSREC_KERNELS_AUTO = 0, PWFSREC_KERNELS_REF = 1, PWFSREC_KERNELS_AVX512 = 2, PWFSREC_KERNELS_AVX2 = 3,
+    PWFSREC_KERNELS_AVX512_BF16 = 4
 } pwfsrec_kernels;
 /* What the worker does between frames: SPIN is the RTC choice (lowest wake-up latency, burns the
  * core); YIELD spins ~50 us then calls sched_yield() (shared machines, tests). */

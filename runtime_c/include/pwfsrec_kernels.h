@@ -24,6 +24,8 @@ static inline void pwfsrec_share(int32_t n, int part, int n_parts, int32_t *lo, 
 }
 
 int pwfsrec_cpu_has_avx512(void);
+/* AVX512_BF16 (VDPBF16PS) on top of pwfsrec_cpu_has_avx512() (the _avx512bf16 kernels). */
+int pwfsrec_cpu_has_avx512_bf16(void);
 /* AVX2, FMA and F16C (the _avx2 kernels), with the OS saving ymm state. */
 int pwfsrec_cpu_has_avx2(void);
 
@@ -64,6 +66,29 @@ pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, flo
 pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, float *out, int part,
                                          int n_parts);
 pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts);
+/* CONV2D with in_format BF16X2 (the bf16 chain, pwfsrec_model.h and docs/arithmetic.md section 4b);
+ * `in` points at the pair planes (uint32 words), `out` at F32 or BF16X2 planes per out_format. _ref:
+ * portable C99, each step an fmaf and the flush of S; _avx512 and _avx2: FMAs on the bf16 values
+ * widened to fp32 with MXCSR's FTZ and DAZ set for the call (restored before it returns);
+ * _avx512bf16: VDPBF16PS, one instruction per pair of steps. All four give the same bits. The F32
+ * kernels above also honour out_format. */
+pwfsrec_status pwfsrec_conv2d_bf16_ref(const pwfsrec_op *op, const void *in, void *out, int part, int n_parts);
+pwfsrec_status pwfsrec_conv2d_bf16_avx512(const pwfsrec_op *op, const void *in, void *out, int part, int n_parts);
+pwfsrec_status pwfsrec_conv2d_bf16_avx2(const pwfsrec_op *op, const void *in, void *out, int part, int n_parts);
+pwfsrec_status pwfsrec_conv2d_bf16_avx512bf16(const pwfsrec_op *op, const void *in, void *out, int part,
+                                              int n_parts);
+/* One step of the bf16 chain, S(acc + w x) (w, x bf16 values as floats, acc never subnormal). */
+float pwfsrec_bf16_step(float acc, float w, float x);
+/* bf16 bits of v: round to nearest even, a subnormal v to a zero of its sign, NaN to a quiet NaN
+ * (the top 16 bits with the quiet bit set), as VCVTNEPS2BF16. */
+static inline uint16_t pwfsrec_f32_to_bf16(float v)
+{
+    union { float f; uint32_t u; } b;
+    b.f = v;
+    if ((b.u & 0x7f800000u) == 0) return (uint16_t)((b.u >> 16) & 0x8000u);
+    if ((b.u & 0x7fffffffu) > 0x7f800000u) return (uint16_t)((b.u >> 16) | 0x0040u);
+    return (uint16_t)((b.u + 0x7fffu + ((b.u >> 16) & 1u)) >> 16);
+}
 
 /* RELU in place (unit = floats) and GATHER (unit = gathered values). */
 pwfsrec_status pwfsrec_relu_f32(const pwfsrec_op *op, float *buf, int part, int n_parts);

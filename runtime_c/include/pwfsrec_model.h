@@ -17,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 7u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 8u      /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
 #define PWFSREC_MAX_PRE_OPS 2     /* preprocessing ops per program: the hybrid has PRE_SLOPES and PRE_CNN */
@@ -36,6 +36,14 @@ typedef enum {
 
 typedef enum { PWFSREC_LAYOUT_FULL = 0, PWFSREC_LAYOUT_QUADRANTS = 1 } pwfsrec_layout;
 typedef enum { PWFSREC_W_F32 = 0, PWFSREC_W_F16 = 1, PWFSREC_W_BF16 = 2 } pwfsrec_wtype;
+/* How a conv tensor's values are stored (docs/arithmetic.md section 4b).
+ *   F32:    planar, one plane of plane_stride floats per channel.
+ *   BF16X2: channel pairs, one plane of plane_stride 32-bit words per pair j = 0 .. ceil(C/2) - 1;
+ *           word q of plane j holds bf16(x[2j][q]) in its low 16 bits and bf16(x[2j+1][q]) in its
+ *           high 16 bits (bf16 = round to nearest even, subnormals to signed zero); for odd C the
+ *           last plane's high halves are +0. Why: one 32-bit lane holds the two products a
+ *           bf16 dot-product instruction (VDPBF16PS) sums, and the tensor takes half the bytes. */
+typedef enum { PWFSREC_T_F32 = 0, PWFSREC_T_BF16X2 = 1 } pwfsrec_tensor_format;
 
 /* Geometry of a planar padded tensor; all conv tensors of one model share it. */
 typedef struct {
@@ -92,13 +100,29 @@ typedef struct {
  * the tiles between parts. Every tile starts between the plane's first and last real pixel and past
  * the previous tile's 16 lanes, so all its taps stay inside the plane and no pixel is written twice
  * (pwfsrec_init checks this and every mask bit). */
+/* in_format F32: the fp32 chain above. in_format BF16X2 (docs/arithmetic.md section 4b): the
+ * weights are bf16 values, the chain runs over channel pairs j in order, then ky, kx, and each
+ * (j, ky, kx) is two steps, the odd channel 2j+1 first:
+ *   acc = S(acc + w[co][2j+1][ky][kx] x[2j+1][p + tap]);  acc = S(acc + w[co][2j][ky][kx] x[2j][p + tap])
+ * S = round to nearest even at 24 bits with an unbounded exponent, then a result below 2^-126 in
+ * magnitude becomes a zero of its sign (the arithmetic of VDPBF16PS and of an FMA under FTZ+DAZ;
+ * the products of bf16 values are exact). With odd cin the pair of the last channel has a +0 weight
+ * and a +0 value in its high half, and its steps are taken like the others. No input of the chain
+ * is ever subnormal: the generator stores subnormal weights and biases as +0, and every bf16 value
+ * comes from the rounding above. out_format BF16X2 rounds each (ReLU'd) result to bf16 at the store. */
 typedef struct {
     pwfsrec_geom geom;        /* of in and out; c is informative (cin planes in, cout out) */
     int32_t cin, cout;        /* channels in and out, >= 1 */
     int32_t kernel, pad;      /* kernel = 2 pad + 1, pad <= geom.halo */
     int32_t relu;             /* 1: ReLU fused after the chain, (v > 0 ? v : +0) */
-    const float *w_oihw;      /* [cout][cin][k][k]: the reference kernel's plain layout */
-    const float *w_blocked;   /* per channel group (8,4,2,1 greedy): [cin][k][k][group], optimised */
+    int32_t in_format;        /* pwfsrec_tensor_format of in: F32 = the fp32 chain, BF16X2 = the bf16 one */
+    int32_t out_format;       /* pwfsrec_tensor_format of out */
+    const float *w_oihw;      /* [cout][cin'][k][k]: the reference kernel's plain layout; cin' = cin (F32
+                               * in) or cin rounded up to even (BF16X2 in: bf16 values, widened exactly,
+                               * the padding channel's +0) */
+    const float *w_blocked;   /* per channel group (8,4,2,1 greedy): [cin'][k][k][group], optimised */
+    const uint32_t *w_bf16x2; /* BF16X2 in: per channel group [cin'/2][k][k][group] words, bf16 of
+                               * w[co][2j] low, w[co][2j+1] high (the dot-product kernel); else NULL */
     const float *bias;        /* [cout] or NULL */
     const int32_t *tile_offset;   /* [n_tiles] plane offsets, strictly increasing by >= 16 */
     const uint16_t *tile_mask;    /* [n_tiles] nonzero lane masks */
