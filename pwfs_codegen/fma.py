@@ -9,14 +9,19 @@ fmaf on near-midpoint cases. The exact recipe (docs/arithmetic.md, section 1):
      gives the correctly rounded float32 of p + c.
   4. the result is float32(s_odd).
 Everything is vectorised: a, b, c broadcast against each other, one call per chain step.
+fma_odd returns s_odd itself, so that other roundings of the exact a*b + c (the bf16 chain's step
+with an unbounded exponent, pwfs_codegen/golden.py) can be derived from it.
 """
 import numpy as np
 
 _ONE = np.int64(1)
 
 
-def fmaf(a, b, c):
-    """Correctly rounded float32(a*b + c) for float32 arrays a, b, c (broadcast)."""
+def fma_odd(a, b, c):
+    """float64 s_odd: a*b + c for float32 arrays a, b, c (broadcast), rounded to odd at 53 bits (steps
+    1-3). Any rounding to 24 bits (RN32, or RN at 24 bits with an unbounded exponent) of s_odd is that
+    rounding of the exact a*b + c, since 53 >= 2*24 + 2. Non-finite sums are returned as float64 gives
+    them."""
     a = np.asarray(a, dtype=np.float32)
     b = np.asarray(b, dtype=np.float32)
     c = np.asarray(c, dtype=np.float32)
@@ -33,5 +38,9 @@ def fmaf(a, b, c):
         fix = (e != 0) & ((bits & _ONE) == 0) & np.isfinite(s)
         step = np.where(np.signbit(e) == np.signbit(s), _ONE, -_ONE)
         bits = np.where(fix, bits + step, bits)
-        s_odd = bits.view(np.float64)
-    return s_odd.astype(np.float32)
+        return bits.view(np.float64)
+
+
+def fmaf(a, b, c):
+    """Correctly rounded float32(a*b + c) for float32 arrays a, b, c (broadcast)."""
+    return fma_odd(a, b, c).astype(np.float32)
