@@ -12,7 +12,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from .fma import fmaf
+from .fma import fma_odd, fmaf
 
 # Status names, shared with runtime_c/include/pwfsrec.h (PWFSREC_<name>).
 OK = "OK"
@@ -103,6 +103,88 @@ def conv2d_chain(x, w, bias, padding):
     return acc
 
 
+# -- the bf16 convolutions (docs/arithmetic.md section 4b) -------------------------------------------
+TWO_M126 = 2.0 ** -126            # the smallest normal float32: the flush threshold of S and of bf16()
+_SCALE_UP = 2.0 ** 64             # moves every s_odd >= 2^-190 into float32's normal range (exact)
+
+
+def round_bf16(x):
+    """bf16 value (as float32) of float32 x, by pwfsrec_f32_to_bf16's rule: a subnormal (or zero) x
+    to a zero of its sign, else round to nearest, ties to even, at 8 significant bits, to infinity
+    past the largest bf16 (2^128 - 2^120); NaN stays NaN (its payload is not modelled: a NaN in a
+    hidden layer is zeroed by the next ReLU, and a NaN output is E_NONFINITE_OUTPUT).
+
+    The golden model's own construction, apart from the generator's integer rounding of the bit
+    pattern (pwfs_codegen/layout.py): the quantum 2^(e-8) of x's binade is a power of two, so x / q
+    and n * q are exact in float64 and np.rint (ties to even) is the only rounding."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        x = np.asarray(x, np.float32).astype(np.float64)          # (a signalling NaN warns here)
+        _, e = np.frexp(x)                    # 2^(e-1) <= |x| < 2^e
+        q = np.ldexp(1.0, e - 8)
+        r = np.rint(x / q) * q
+        r = np.where(np.abs(r) >= 2.0 ** 128, np.copysign(np.inf, x), r)
+        r = np.where(np.abs(x) < TWO_M126, np.copysign(0.0, x), r)
+        r = np.where(np.isinf(x), x, r)
+        return r.astype(np.float32)           # exact: every bf16 value is a float32
+
+
+def round_bf16_weights(w, what="weight"):
+    """round_bf16 of finite weights; ValueError where one rounds to infinity (the generator refuses it)."""
+    r = round_bf16(w)
+    if not np.all(np.isfinite(np.asarray(w, np.float32))):
+        raise ValueError(f"a {what} is NaN or infinite")
+    if np.isinf(r).any():
+        raise ValueError(f"a {what} rounds to infinity in bf16")
+    return r
+
+
+def flush_subnormal(v):
+    """float32 v with subnormals replaced by +0 (the bf16 conv's bias: the accumulator of S is never
+    subnormal, docs/arithmetic.md section 4b); zeros keep their sign."""
+    v = np.asarray(v, np.float32)
+    return np.where((v != 0) & (np.abs(v.astype(np.float64)) < TWO_M126), np.float32(0), v).astype(np.float32)
+
+
+def bf16_step(acc, w, x):
+    """S(acc + w x) for float32 arrays (broadcast): the exact sum rounded to nearest even at 24 bits
+    with an unbounded exponent, then a zero of its sign when that is below 2^-126 in magnitude.
+
+    From fma_odd's s_odd (the exact sum rounded to odd at 53 bits): its unbounded 24-bit rounding is
+    float32(s_odd * 2^64) / 2^64 (a power-of-two scaling is exact; below 2^-190 the scaled value is
+    subnormal and its rounding coarser, but anything there is tiny either way). Where that is not
+    tiny it lies in float32's normal range or overflows, where float32(s_odd) is the same rounding."""
+    s = fma_odd(w, x, acc)
+    with np.errstate(over="ignore", invalid="ignore"):
+        unbounded = (s * _SCALE_UP).astype(np.float32).astype(np.float64) / _SCALE_UP
+        tiny = np.abs(unbounded) < TWO_M126
+        return np.where(tiny, np.copysign(0.0, s), s).astype(np.float32)
+
+
+def conv2d_chain_bf16(x, w, bias, padding):
+    """The bf16 chain (section 4b): x [N, Cin, H, W] and w [Cout, Cin, k, k] bf16 values (float32),
+    bias [Cout] float32 or None -> [N, Cout, H, W] float32. acc = bias (subnormal -> +0) or +0; for
+    channel pair j in order, ky, kx: acc = S(acc + w[2j+1] x[2j+1]), then S(acc + w[2j] x[2j]); an odd
+    Cin gets a +0 weight and +0 value channel whose steps are taken like the others."""
+    n, cin, h, wd = x.shape
+    cout, cin2, k, k2 = w.shape
+    assert cin == cin2 and k == k2 and padding == (k - 1) // 2
+    cin_even = cin + cin % 2
+    xp = np.zeros((n, cin_even, h + 2 * padding, wd + 2 * padding), np.float32)
+    xp[:, :cin, padding:padding + h, padding:padding + wd] = x
+    wp = np.zeros((cout, cin_even, k, k), np.float32)
+    wp[:, :cin] = w
+    acc = np.zeros((n, cout, h, wd), np.float32)
+    if bias is not None:
+        acc[:] = flush_subnormal(bias)[None, :, None, None]
+    for j in range(cin_even // 2):
+        for ky in range(k):
+            for kx in range(k):
+                for ci in (2 * j + 1, 2 * j):          # the odd channel first
+                    acc = bf16_step(acc, wp[:, ci, ky, kx][None, :, None, None],
+                                    xp[:, ci, ky:ky + h, kx:kx + wd][:, None, :, :])
+    return acc
+
+
 def dilate_chebyshev(mask, r):
     """Pixels within Chebyshev distance r of a True pixel of `mask` (bool [H, W]), inside the image:
     a box sum of width 2r + 1 along each axis in turn (prefix sums), positive where any is True."""
@@ -188,8 +270,11 @@ def relu(v):
 class Golden:
     """Expected outputs for one model directory and/or one calibration directory."""
 
-    def __init__(self, model_dir=None, calib_dir=None, storage="fp32", saturation_adu=65535):
+    def __init__(self, model_dir=None, calib_dir=None, storage="fp32", saturation_adu=65535, conv_precision="fp32"):
+        if conv_precision not in ("fp32", "bf16"):
+            raise ValueError(f"conv_precision must be fp32 or bf16, not {conv_precision!r}")
         self.storage = storage
+        self.conv_precision = conv_precision
         self.saturation_adu = int(saturation_adu)
         self.model = None
         self.linear_base, self.cnn_output, self.flux = None, "modes", None
@@ -338,11 +423,19 @@ class Golden:
         assert t.shape[1] == m["input"]["channels"]
         layers = m["layers"] if upto is None else m["layers"][:upto]
         support = self.supports()
+        after_conv = False                  # with bf16: every conv after the first is a bf16 conv
         for li, L in enumerate(layers):
             kind = L["type"]
             if kind == "conv2d":
                 b = self._tensor(L["bias"]) if L.get("bias") else None
-                t = conv2d_chain(t, self._tensor(L["weight"]), b, L["padding"])
+                if self.conv_precision == "bf16" and after_conv:
+                    # section 4b: the conv before stored this tensor as bf16 (after its ReLU, with
+                    # which the rounding commutes); the first conv keeps the fp32 chain on the frame
+                    wgt = round_bf16_weights(self._tensor(L["weight"]), f"{L['name']} weight")
+                    t = conv2d_chain_bf16(round_bf16(t), wgt, b, L["padding"])
+                else:
+                    t = conv2d_chain(t, self._tensor(L["weight"]), b, L["padding"])
+                after_conv = True
                 # computed densely, but only the support is defined: zero elsewhere, which changes no
                 # output since nothing the output depends on reads there (section 4)
                 t = np.where(support[li][None, None], t, np.float32(0)).astype(np.float32)
@@ -364,7 +457,8 @@ class Golden:
 
     def cnn(self, frames, upto=None):
         """modes [N, n_modes] float32, status [N]; `upto` stops after that many layers (debugging:
-        a conv's output is then zero outside its support, see supports())."""
+        a conv's output is then zero outside its support, see supports(); with bf16 convs it is the
+        value before the bf16 rounding of the store, which the next conv applies)."""
         if upto is not None:
             return self.cnn_raw(frames, upto)
         return self._finish(*self.cnn_raw(frames))
