@@ -1,5 +1,5 @@
 # codegen: exported model (+ calibration) -> C99 sources in build/generated/ (pwfs_codegen/README.md).
-#   make generate [MODEL=dir] [CALIB=dir] [GEN_PREFIX=pwfsnet] [STORAGE=fp32|fp16|bf16]
+#   make generate [MODEL=dir] [CALIB=dir] [GEN_PREFIX=pwfsnet] [STORAGE=fp32|fp16|bf16] [CONV_PRECISION=fp32|bf16]
 # Without MODEL: DEFAULT_MODEL, for now a seeded random paper-shaped CNN built into build/ (the
 # trainer's fragment, included later, may set DEFAULT_MODEL to its default export plus a rule that
 # makes $(DEFAULT_MODEL)/manifest.json). Without CALIB: DEFAULT_CALIB, for now a seeded random
@@ -8,6 +8,8 @@ GEN_DIR := $(BUILD)/generated
 GEN_PREFIX ?= pwfsnet
 STORAGE ?= fp32
 SATURATION_ADU ?= 65535
+# bf16: the convs after the first read bf16 tensors with bf16 weights (docs/arithmetic.md section 4b)
+CONV_PRECISION ?= fp32
 CODEGEN_SRC := $(wildcard pwfs_codegen/*.py pwfs_codegen/templates/*.j2)
 DEFAULT_MODEL ?= $(BUILD)/models/random_paper_cnn
 DEFAULT_CALIB ?= $(BUILD)/calib/random_paper
@@ -16,7 +18,7 @@ GEN_MODEL = $(if $(MODEL),$(MODEL),$(DEFAULT_MODEL))
 # CALIB given on the command line (or environment) is used as is; mk/data.mk's default
 # ($(BUILD)/calib/default, made by `make calibrate`) is used once it exists, else DEFAULT_CALIB.
 GEN_CALIB = $(if $(filter command% environment%,$(origin CALIB)),$(CALIB),$(if $(wildcard $(CALIB)/metadata.json),$(CALIB),$(DEFAULT_CALIB)))
-GEN_ARGS = --model $(GEN_MODEL) --calib $(GEN_CALIB) --prefix $(GEN_PREFIX) --storage $(STORAGE) --saturation-adu $(SATURATION_ADU)
+GEN_ARGS = --model $(GEN_MODEL) --calib $(GEN_CALIB) --prefix $(GEN_PREFIX) --storage $(STORAGE) --saturation-adu $(SATURATION_ADU) --conv-precision $(CONV_PRECISION)
 GEN_FILES := $(GEN_DIR)/$(GEN_PREFIX).h $(GEN_DIR)/$(GEN_PREFIX).c $(GEN_DIR)/$(GEN_PREFIX)_weights.S
 GEN_STAMP := $(GEN_DIR)/.stamp
 

@@ -54,6 +54,8 @@ def array_body(a, per_line=8):
         items = [float_literal(v) for v in a.tolist()]
     elif a.dtype == np.uint16:
         items = ["0x%04x" % v for v in a.tolist()]
+    elif a.dtype == np.uint32:                # bf16 pairs: hex shows the two halves
+        items = ["0x%08xu" % v for v in a.tolist()]
     else:
         items = ["%d" % v for v in a.tolist()]
     lines = [", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line)]

@@ -38,7 +38,7 @@ class Arrays:
         self.names.add(name)
         arr = np.ascontiguousarray(arr)
         ctype = {np.dtype(np.float32): "float", np.dtype(np.int32): "int32_t",
-                 np.dtype(np.uint16): "uint16_t"}[arr.dtype]
+                 np.dtype(np.uint16): "uint16_t", np.dtype(np.uint32): "uint32_t"}[arr.dtype]
         entry = {"name": name, "ctype": ctype, "n": int(arr.size), "comment": comment}
         if arr.size >= BLOB_MIN_ELEMENTS:
             raw = arr.astype(arr.dtype.newbyteorder("<")).tobytes()
@@ -75,12 +75,53 @@ def _flux_plane(model, prefix):
             "max_json": repr(fc.max), "scale": repr(model.scale)}
 
 
-def _plan_cnn(model, arr, storage, prefix):
+F32, BF16X2 = "PWFSREC_T_F32", "PWFSREC_T_BF16X2"     # pwfsrec_tensor_format
+
+
+def _conv_formats(model, conv_precision):
+    """{conv layer index: [in_format, out_format]} (docs/arithmetic.md section 4b). fp32: all F32.
+    bf16: a conv reading the output of the conv before it (directly or through the ReLU fused into
+    that one) reads BF16X2 channel pairs, which that conv stores; the first conv keeps the fp32
+    chain on the fp32 preprocessed frame (measured on the shipped model at 150 nm: 0.048 nm RSS
+    change of its modes against fp32, 0.145 nm with that conv in bf16 too), and the last conv,
+    which feeds the gather or the linear, stores F32. A BF16X2 tensor may reach only a bf16 conv:
+    a standalone ReLU between two convs (the kernels' ReLU works on floats) is refused."""
+    layers = model.layers
+    convs = [i for i, lay in enumerate(layers) if lay.type == "conv2d"]
+    fmt = {i: [F32, F32] for i in convs}
+    if conv_precision == "fp32":
+        return fmt
+    for a, b in zip(convs, convs[1:]):
+        between = layers[a + 1:b]            # only relus: a conv never follows a vector (load_model)
+        rest = between[1:] if between and between[0].type == "relu" else between
+        if rest:
+            raise InputError(f"{os.path.join(model.dir, 'manifest.json')}: layer {rest[0].name!r}: a standalone "
+                             f"{rest[0].type} between convs {layers[a].name!r} and {layers[b].name!r}, whose "
+                             f"tensor --conv-precision bf16 stores as bf16 channel pairs that only a bf16 conv "
+                             f"reads; use --conv-precision fp32")
+        fmt[a][1], fmt[b][0] = BF16X2, BF16X2
+    return fmt
+
+
+def _format_note(fmt, lay, consumer):
+    """The generated op's comment on its tensor formats (bf16 generation only)."""
+    fin = ("BF16X2 (bf16 channel pairs; the bf16 chain, odd channel first)" if fmt[0] == BF16X2
+           else "F32 (the fp32 chain)")
+    fout = (f"BF16X2 (rounded to bf16 at the store, {(lay.cout + 1) // 2} pair planes, for {consumer})"
+            if fmt[1] == BF16X2 else f"F32 (for {consumer})")
+    return f"--conv-precision bf16: in {fin}, out {fout}; docs/arithmetic.md section 4b"
+
+
+def _plan_cnn(model, arr, storage, prefix, conv_precision="fp32"):
     c_in, h, w = model.input
     convs = [l for l in model.layers if l.type == "conv2d"]
     halo = max([l.pad for l in convs], default=0)
     c_max = max([c_in] + [l.cout for l in convs])
     g = L.geometry(c_in, h, w, halo)
+    formats = _conv_formats(model, conv_precision)
+    # Two ping-pong tensor buffers of c_max planes each. A BF16X2 tensor (--conv-precision bf16)
+    # takes ceil(C / 2) planes of plane_stride 32-bit words, the same geometry and halos, so fewer
+    # than an F32 tensor of C channels and within the same buffer: the plan does not change.
     tensor_floats = L.align(c_max * g["plane_stride"])
     bufs = [0, tensor_floats]
     vec_base = 2 * tensor_floats
@@ -106,10 +147,31 @@ def _plan_cnn(model, arr, storage, prefix):
         if lay.type == "conv2d":
             fuse = i + 1 < len(layers) and layers[i + 1].type == "relu"
             out = 1 - cur
-            wo = arr.add(f"{nm}_w_oihw", lay.weight, f"{lay.name}: [cout][cin][k][k]")
-            wb = arr.add(f"{nm}_w_blocked", L.conv_blocked(lay.weight),
-                         f"{lay.name}: channel groups {L.channel_groups(lay.cout)}, [cin][k][k][group]")
-            b = arr.add(f"{nm}_bias", lay.bias, lay.name) if lay.bias is not None else None
+            fmt = formats[i]
+            w16 = None
+            if fmt[0] == BF16X2:
+                try:
+                    tabs = L.conv_bf16_weights(lay.weight, lay.bias)
+                except ValueError as e:           # bf16 range
+                    raise InputError(f"{os.path.join(model.dir, 'manifest.json')}: layer {lay.name!r}: {e}") from None
+                cin2 = tabs["cin_even"]
+                pad_note = f", channel {lay.cin} the +0 padding" if cin2 != lay.cin else ""
+                wo = arr.add(f"{nm}_w_oihw", tabs["w_oihw"],
+                             f"{lay.name}: [cout][cin'][k][k], cin' = {cin2}: bf16 values widened{pad_note}")
+                wb = arr.add(f"{nm}_w_blocked", tabs["w_blocked"],
+                             f"{lay.name}: channel groups {L.channel_groups(lay.cout)}, [cin'][k][k][group], bf16 values")
+                w16 = arr.add(f"{nm}_w_bf16x2", tabs["w_bf16x2"],
+                              f"{lay.name}: channel groups {L.channel_groups(lay.cout)}, [cin'/2][k][k][group] "
+                              f"words: bf16 of channel 2j low, 2j+1 high")
+                b = (arr.add(f"{nm}_bias", tabs["bias"], f"{lay.name} (subnormals stored as +0)")
+                     if lay.bias is not None else None)
+            else:
+                wo = arr.add(f"{nm}_w_oihw", lay.weight, f"{lay.name}: [cout][cin][k][k]")
+                wb = arr.add(f"{nm}_w_blocked", L.conv_blocked(lay.weight),
+                             f"{lay.name}: channel groups {L.channel_groups(lay.cout)}, [cin][k][k][group]")
+                b = arr.add(f"{nm}_bias", lay.bias, lay.name) if lay.bias is not None else None
+            nxt = i + 2 if fuse else i + 1
+            consumer = f"{layers[nxt].type} {layers[nxt].name!r}" if nxt < len(layers) else "the output"
             offs, masks = L.tile_list(g, supports[i])
             n_sup = int(supports[i].sum())
             sup = (f"support: {n_sup} of {h * w} pixels ({100.0 * n_sup / (h * w):.1f} %), "
@@ -121,7 +183,12 @@ def _plan_cnn(model, arr, storage, prefix):
                         "cin": lay.cin, "cout": lay.cout, "kernel": lay.kernel, "pad": lay.pad,
                         "relu": int(fuse), "w_oihw": wo, "w_blocked": wb, "bias": b, "tile_offset": to,
                         "tile_mask": tm, "n_tiles": int(offs.size), "support": sup,
-                        "relu_name": layers[i + 1].name if fuse else None})
+                        "relu_name": layers[i + 1].name if fuse else None,
+                        # bf16 generation only: the fp32 op stays as it was (byte-identical C; the
+                        # fields' zero defaults are F32, F32, NULL)
+                        "in_format": fmt[0] if conv_precision == "bf16" else None, "out_format": fmt[1],
+                        "w_bf16x2": w16,
+                        "format_note": _format_note(fmt, lay, consumer) if conv_precision == "bf16" else None})
             cur, cur_c = out, lay.cout
             i += 2 if fuse else 1
             continue
@@ -192,8 +259,11 @@ def _plan_linear(kind, calib, arr, storage, base):
     return {"ops": [pre, lin], "out": out_off, "n_out": n_modes, "end": out_off + nb * 16, "tables": tables}
 
 
-def options_line(prefix, storage, saturation_adu):
-    return f"prefix={prefix} storage={storage} saturation_adu={int(saturation_adu)}"
+def options_line(prefix, storage, saturation_adu, conv_precision="fp32"):
+    """The generator's options as the header, pwfsrec_model.options and the build hash state them.
+    conv=bf16 is appended only for --conv-precision bf16, so fp32 builds keep their hashes."""
+    line = f"prefix={prefix} storage={storage} saturation_adu={int(saturation_adu)}"
+    return line + " conv=bf16" if conv_precision == "bf16" else line
 
 
 def make_build_hash(model_sha, calib_sha, options):
@@ -201,10 +271,13 @@ def make_build_hash(model_sha, calib_sha, options):
     return hashlib.sha256("\n".join([GENERATOR_VERSION, model_sha, calib_sha or "-", options]).encode()).hexdigest()
 
 
-def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", saturation_adu=65535):
+def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", saturation_adu=65535,
+             conv_precision="fp32"):
     check_prefix(prefix)
     if storage not in ("fp32", "fp16", "bf16"):
         raise InputError(f"--storage must be fp32, fp16 or bf16, not {storage!r}")
+    if conv_precision not in ("fp32", "bf16"):
+        raise InputError(f"--conv-precision must be fp32 or bf16, not {conv_precision!r}")
     if not (1 <= int(saturation_adu) <= 65536):
         raise InputError(f"--saturation-adu must be in 1..65536, not {saturation_adu}")
     model = load_model(model_dir)
@@ -216,7 +289,7 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
                              f"give its CALIB, or recompute it with `make calibrate` from this tree "
                              f"(the same KL basis on every machine)")
     arr = Arrays(prefix)
-    programs = {"cnn": _plan_cnn(model, arr, storage, prefix)}
+    programs = {"cnn": _plan_cnn(model, arr, storage, prefix, conv_precision)}
     if calib is not None:
         for kind in ("slopes", "frame"):
             try:
@@ -230,7 +303,7 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
         if base.cnn_output == "residual":
             programs["hybrid"] = plan_hybrid(programs["slopes_gc"], programs["cnn"])
     ws_floats = max(p["end"] for p in programs.values())
-    options = options_line(prefix, storage, saturation_adu)
+    options = options_line(prefix, storage, saturation_adu, conv_precision)
     build_hash = make_build_hash(model.model_hash, calib.calib_hash if calib else None, options)
     ctx = {
         "prefix": prefix, "PREFIX": prefix.upper(), "version": GENERATOR_VERSION, "options": options,

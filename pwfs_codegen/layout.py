@@ -203,3 +203,68 @@ def rows16(w, storage):
     full = np.zeros((nb * LANES, n_in), bits.dtype)
     full[:n_out] = bits
     return np.ascontiguousarray(full.reshape(nb, LANES, n_in).transpose(0, 2, 1)), nb
+
+
+# ---- bf16 convolutions (--conv-precision bf16; docs/arithmetic.md section 4b) -------------------------
+F32_EXP_MASK = 0x7F800000
+
+
+def f32_to_bf16_bits(v):
+    """float32 array -> uint16 bf16 bits by runtime_c's pwfsrec_f32_to_bf16 (VCVTNEPS2BF16): an
+    exponent field of 0 (zero or subnormal) to a zero of its sign, a NaN to the quiet NaN of its
+    top 16 bits, else round to nearest, ties to even, on the bit pattern (an overflow carries into
+    the exponent and gives the infinity of its sign). Integer operations on the bits, as the C does,
+    and apart from the golden model's rounding (pwfs_codegen/golden.py round_bf16) on purpose."""
+    u = np.asarray(v, np.float32).view(np.uint32).astype(np.uint64)      # no wrap-around in the sum
+    top = (u >> 16) & 0xFFFF
+    rounded = ((u + 0x7FFF + (top & 1)) >> 16) & 0xFFFF
+    out = np.where((u & F32_EXP_MASK) == 0, top & 0x8000, rounded)
+    out = np.where((u & 0x7FFFFFFF) > F32_EXP_MASK, top | 0x0040, out)
+    return out.astype(np.uint16)
+
+
+def bf16_bits_to_f32(b):
+    """uint16 bf16 bits -> their float32 values (exact: the bits are a float32's top half)."""
+    return (np.asarray(b, np.uint16).astype(np.uint32) << np.uint32(16)).view(np.float32)
+
+
+def conv_bf16_weights(w, bias):
+    """The tables of a conv with in_format BF16X2 (pwfsrec_model.h pwfsrec_conv_args) from float32
+    w [cout][cin][k][k] and bias [cout] or None: a dict of
+      w_oihw   float32 [cout][cin'][k][k], the bf16 values widened (exact), cin' = cin rounded up to
+               even, the padding channel's weights +0;
+      w_blocked conv_blocked of that array: per channel group (8,4,2,1) [cin'][k][k][group];
+      w_bf16x2 uint32 per channel group [cin'/2][k][k][group]: bf16 of channel 2j in the low 16 bits,
+               of 2j+1 in the high 16 bits (one word = the pair one VDPBF16PS lane multiplies);
+      bias     float32 [cout] with subnormals stored as +0 (the chain's accumulator is never
+               subnormal: S and VDPBF16PS read it so, and FTZ/DAZ FMAs differ on a negative one), or None;
+      cin_even cin'.
+    Refuses (ValueError) a weight that is not finite or rounds to infinity: every frame would end in
+    PWFSREC_E_NONFINITE_OUTPUT instead of the build failing here."""
+    w = np.asarray(w, np.float32)
+    bad = ~np.isfinite(w)
+    if bad.any():
+        raise ValueError(f"weight {_first(bad)} is {float(w[bad][0])!r}: weights must be finite")
+    bits = f32_to_bf16_bits(w)
+    over = (bits & np.uint16(0x7FFF)) == BF16_INF
+    if over.any():
+        raise ValueError(f"weight {_first(over)} = {float(w[over][0]):.9g} rounds to infinity in bfloat16 "
+                         f"(|w| >= {BF16_OVERFLOW:.8g}); use --conv-precision fp32")
+    cout, cin, k, _ = w.shape
+    cin_even = cin + cin % 2
+    padded = np.zeros((cout, cin_even, k, k), np.uint16)          # bits 0: +0
+    padded[:, :cin] = bits
+    w_oihw = bf16_bits_to_f32(padded)
+    words, c0 = [], 0
+    for g in channel_groups(cout):
+        grp = padded[c0:c0 + g].transpose(1, 2, 3, 0).astype(np.uint32)      # [cin'][k][k][g]
+        pairs = grp.reshape(cin_even // 2, 2, k, k, g)
+        words.append((pairs[:, 0] | (pairs[:, 1] << np.uint32(16))).reshape(-1))
+        c0 += g
+    b = None
+    if bias is not None:
+        src = np.ascontiguousarray(bias, np.float32)
+        sub = ((src.view(np.uint32) & np.uint32(F32_EXP_MASK)) == 0) & (src != 0)   # zeros keep their sign
+        b = np.where(sub, np.float32(0.0), src).astype(np.float32)
+    return {"w_oihw": w_oihw, "w_blocked": conv_blocked(w_oihw), "w_bf16x2": np.concatenate(words).astype(np.uint32),
+            "bias": b, "cin_even": cin_even}
