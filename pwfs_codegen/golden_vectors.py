@@ -1,5 +1,6 @@
 """python -m pwfs_codegen.golden_vectors --model DIR [--calib DIR] --out DIR [--storage fp32|fp16|bf16]
-[--prefix pwfsnet] [--saturation-adu 65535] [--frames N] [--sim-frames FRAMES.npy ...] [--seed S]
+[--conv-precision fp32|bf16] [--prefix pwfsnet] [--saturation-adu 65535] [--frames N]
+[--sim-frames FRAMES.npy ...] [--seed S]
 
 Writes the golden vectors pwfs-golden checks the C build against: input frames (uint16 and float32)
 and, for each path, the expected modes and status of the independent NumPy golden model
@@ -83,8 +84,8 @@ def float_frames(u16, seed):
 
 
 def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", saturation_adu=65535,
-                  n_frames=6, sim_frames=(), seed=0, log=print):
-    g = Golden(model_dir, calib_dir, storage, saturation_adu)
+                  n_frames=6, sim_frames=(), seed=0, log=print, conv_precision="fp32"):
+    g = Golden(model_dir, calib_dir, storage, saturation_adu, conv_precision)
     i0 = g.calib and np.load(os.path.join(calib_dir, "reference_frame.npy"))
     if i0 is None:
         i0 = np.load(os.path.join(model_dir, g.model["preprocess"]["reference_frame"]))
@@ -124,11 +125,11 @@ def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", s
             _, table, st = g.slopes_gc_tables(frames)
             summary[f"gain_tables_{kind}"] = sorted(set(table[st == "OK"].tolist()))
     bh = make_build_hash(model_hash(model_dir), calib_hash(calib_dir) if calib_dir else None,
-                         options_line(prefix, storage, saturation_adu))
+                         options_line(prefix, storage, saturation_adu, conv_precision))
     with open(os.path.join(out, "build_hash.txt"), "w") as f:
         f.write(bh + "\n")
     with open(os.path.join(out, "summary.json"), "w") as f:
-        json.dump({"storage": storage, "prefix": prefix, "paths": summary}, f, indent=2, sort_keys=True)
+        json.dump({"storage": storage, "conv_precision": conv_precision, "prefix": prefix, "paths": summary}, f, indent=2, sort_keys=True)
         f.write("\n")
     return bh
 
@@ -140,6 +141,8 @@ def main(argv=None):
     ap.add_argument("--calib")
     ap.add_argument("--out", required=True)
     ap.add_argument("--storage", default="fp32", choices=["fp32", "fp16", "bf16"])
+    ap.add_argument("--conv-precision", default="fp32", choices=["fp32", "bf16"],
+                    help="the generated build's (docs/arithmetic.md section 4b)")
     ap.add_argument("--prefix", default="pwfsnet")
     ap.add_argument("--saturation-adu", type=int, default=65535)
     ap.add_argument("--frames", type=int, default=6, help="synthetic frames (edge cases come on top)")
@@ -147,7 +150,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     try:
-        write_vectors(a.model, a.calib, a.out, a.storage, a.prefix, a.saturation_adu, a.frames, a.sim_frames, a.seed)
+        write_vectors(a.model, a.calib, a.out, a.storage, a.prefix, a.saturation_adu, a.frames, a.sim_frames, a.seed,
+                      conv_precision=a.conv_precision)
     except (InputError, ValueError, OSError) as e:
         print(f"golden_vectors: {e}", file=sys.stderr)
         return 2

@@ -28,7 +28,8 @@ def default_build(tmp_path_factory):
     a = shlex.split(open(args_file).read())
     opts = dict(zip(a[::2], a[1::2]))
     d = tmp_path_factory.mktemp("cli")
-    g = Golden(opts["--model"], opts["--calib"], opts["--storage"], int(opts["--saturation-adu"]))
+    g = Golden(opts["--model"], opts["--calib"], opts["--storage"], int(opts["--saturation-adu"]),
+               opts.get("--conv-precision", "fp32"))
     i0 = np.load(os.path.join(opts["--calib"], "reference_frame.npy"))
     frames = synthetic_frames(i0, 3, 21, int(opts["--saturation-adu"]), g.calib["valid"])[:3]
     np.save(d / "frames.npy", frames)
@@ -152,7 +153,8 @@ def test_info_is_the_identity_of_the_generated_build(default_build):
     assert info["calib_sha256"] == stated(r"\* calibration: sha256 ([0-9a-f]{64})") == calib_hash(o["--calib"])
     assert info["build_hash"] == stated(r"\* build hash: ([0-9a-f]{64})")
     assert info["options"] == stated(r"\* options: (.*)") == options_line(o["--prefix"], o["--storage"],
-                                                                           o["--saturation-adu"])
+                                                                           o["--saturation-adu"],
+                                                                           o.get("--conv-precision", "fp32"))
     assert info["build_hash"] == make_build_hash(info["model_sha256"], info["calib_sha256"], info["options"])
     assert info["model_name"] == json.load(open(os.path.join(o["--model"], "manifest.json")))["name"]
     defines = {k.lower(): int(v) for k, v in re.findall(r"#define \w+_N_MODES_(\w+) (\d+)", header)}
