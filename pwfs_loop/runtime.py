@@ -44,7 +44,7 @@ class _Options(C.Structure):
                                        "idle", "lock_memory", "sched_fifo")]
 
 
-KERNELS = {"auto": 0, "ref": 1, "avx512": 2, "avx2": 3}
+KERNELS = {"auto": 0, "ref": 1, "avx512": 2, "avx2": 3, "avx512bf16": 4}
 IDLE_YIELD = 1
 
 

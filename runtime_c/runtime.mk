@@ -35,11 +35,12 @@ RT_CORE_CFLAGS := $(filter-out -D_POSIX_C_SOURCE=% -pthread,$(RT_CFLAGS))
 RT_SIMD_OPT ?= -O3
 RT_AVX512_FLAGS := $(RT_SIMD_OPT) -mavx512f -mavx512bw -mavx512vl -mfma
 RT_AVX2_FLAGS := $(RT_SIMD_OPT) -mavx2 -mfma -mf16c
+RT_AVX512BF16_FLAGS := $(RT_AVX512_FLAGS) -mavx512bf16
 # The flags of runtime source $(1), the one definition for every build of it (the archives here and
 # pwfs_loop/loop.mk's PIC objects of libpwfsrec.so), so that no build compiles another code from it:
 # RT_CFLAGS for the POSIX layer alone, RT_CORE_CFLAGS for the rest, and an ISA's flags on its
 # kernels' files only. RT_MODEL_CFLAGS: a generated model's (plain C99 like the core).
-rt_src_cflags = $(if $(filter $(RT_POSIX_SRC),$(1)),$(RT_CFLAGS),$(RT_CORE_CFLAGS))$(if $(filter %_avx512.c,$(1)), $(RT_AVX512_FLAGS))$(if $(filter %_avx2.c,$(1)), $(RT_AVX2_FLAGS))
+rt_src_cflags = $(if $(filter $(RT_POSIX_SRC),$(1)),$(RT_CFLAGS),$(RT_CORE_CFLAGS))$(if $(filter %_avx512.c,$(1)), $(RT_AVX512_FLAGS))$(if $(filter %_avx512bf16.c,$(1)), $(RT_AVX512BF16_FLAGS))$(if $(filter %_avx2.c,$(1)), $(RT_AVX2_FLAGS))
 RT_MODEL_CFLAGS = $(RT_CORE_CFLAGS)
 RT_SRC_DEPS = $(RT_HEADERS) $(wildcard runtime_c/kernels/*.h runtime_c/src/*.h)
 RT_LIBS := -lm -pthread

@@ -121,6 +121,7 @@ typedef struct pwfsrec_ctx {
 #define PWFSREC_INFO_SCHED_FIFO 4u
 #define PWFSREC_INFO_AVX512 8u
 #define PWFSREC_INFO_AVX2 16u
+#define PWFSREC_INFO_AVX512_BF16 32u   /* with PWFSREC_INFO_AVX512: the bf16 convs on VDPBF16PS */
 
 /* Bytes of context storage a model needs (what <prefix>_CTX_BYTES states at compile time). */
 size_t pwfsrec_ctx_bytes(const pwfsrec_model *model);

@@ -62,10 +62,9 @@ pwfsrec_status pwfsrec_slopes_f32_ref(const pwfsrec_op *op, const float *frame, 
 
 /* CONV2D, planar padded tensors (pwfsrec_model.h), computed on the op's support only (the pixels of
  * its tile list; the others are not written). Unit = the support's 16-pixel tiles, in every variant. */
-pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts);
-pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, float *out, int part,
-                                         int n_parts);
-pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts);
+pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, void *out, int part, int n_parts);
+pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, void *out, int part, int n_parts);
+pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, void *out, int part, int n_parts);
 /* CONV2D with in_format BF16X2 (the bf16 chain, pwfsrec_model.h and docs/arithmetic.md section 4b);
  * `in` points at the pair planes (uint32 words), `out` at F32 or BF16X2 planes per out_format. _ref:
  * portable C99, each step an fmaf and the flush of S; _avx512 and _avx2: FMAs on the bf16 values

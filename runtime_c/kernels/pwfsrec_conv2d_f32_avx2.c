@@ -9,21 +9,15 @@
  * independent chains hide the FMA latency within the 16 ymm registers; the 8-channel group of the
  * [cin][k][k][group] weight layout runs as two 4-channel passes (weight stride WS = group size).
  * Each accumulator lane is one output's chain in (ci, ky, kx) order from its bias: the same bits as
- * pwfsrec_conv2d_f32_ref and _avx512. Compiled with -mavx2 -mfma -mf16c on this file only. */
+ * pwfsrec_conv2d_f32_ref and _avx512; the store (pwfsrec_conv_store_avx2.h) writes the op's
+ * out_format. Compiled with -mavx2 -mfma -mf16c on this file only. */
 #include <immintrin.h>
 
 #include "pwfsrec_kernels.h"
-
-/* the 8 bits of a tile mask that belong to half h, as a vmaskmovps lane mask */
-static inline __m256i half_mask(uint16_t tile_mask, int h)
-{
-    const __m256i bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
-    const __m256i m = _mm256_set1_epi32((int)((tile_mask >> (8 * h)) & 0xFFu));
-    return _mm256_cmpeq_epi32(_mm256_and_si256(m, bit), bit);
-}
+#include "pwfsrec_conv_store_avx2.h"
 
 #define CONV_TILES(NC, NT)                                                                          \
-static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, float *out,        \
+static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, void *out,         \
                                    const float *wg, int32_t ws, int32_t c0, int32_t t0, int32_t t1) \
 {                                                                                                    \
     const int32_t cin = a->cin, k = a->kernel, pad = a->pad;                                      \
@@ -52,15 +46,9 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, 
                 }                                                                                    \
             }                                                                                        \
         }                                                                                            \
-        for (int j = 0; j < 2 * NT; j++) {                                                           \
-            const __m256i m = half_mask(a->tile_mask[t + j / 2], j % 2);                            \
-            for (int c = 0; c < NC; c++) {                                                           \
-                __m256 v = acc[j][c];                                                                \
-                /* (v > 0 ? v : +0): compare-and-zero, not max, so -0 and NaN give +0 */             \
-                if (a->relu) v = _mm256_and_ps(v, _mm256_cmp_ps(v, zero, _CMP_GT_OQ));              \
-                _mm256_maskstore_ps(out + (size_t)(c0 + c) * ps + d[j / 2] + 8 * (j % 2) + tap0, m, v); \
-            }                                                                                        \
-        }                                                                                            \
+        for (int j = 0; j < 2 * NT; j++)                                                             \
+            pwfsrec_conv_store_avx2(a, out, c0, NC, acc[j], d[j / 2] + 8 * (j % 2) + tap0,            \
+                                    pwfsrec_half_mask_avx2(a->tile_mask[t + j / 2], j % 2));          \
     }                                                                                                \
 }
 
@@ -70,11 +58,12 @@ CONV_TILES(2, 1)
 CONV_TILES(1, 4)
 CONV_TILES(1, 1)
 
-pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts)
+pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, void *out, int part, int n_parts)
 {
     if (op == NULL || in == NULL || out == NULL) return PWFSREC_E_ARG;
     const pwfsrec_conv_args *a = &op->u.conv;
-    if (a->w_blocked == NULL || a->tile_offset == NULL || a->tile_mask == NULL) return PWFSREC_E_ARG;
+    if (a->w_blocked == NULL || a->tile_offset == NULL || a->tile_mask == NULL || a->in_format != PWFSREC_T_F32)
+        return PWFSREC_E_ARG;
     if (a->pad > a->geom.halo || a->kernel != 2 * a->pad + 1) return PWFSREC_E_ARG;
     int32_t t0, t1;
     pwfsrec_share(a->n_tiles, part, n_parts, &t0, &t1);

@@ -10,13 +10,15 @@
  * independent chains hide the 4-cycle FMA latency: per tap, NT loads and NC*NT FMAs with broadcast
  * weights ([cin][k][k][group] layout: the NC weights of a tap are contiguous).
  * Each accumulator is one output's chain in (ci, ky, kx) order from its bias: same bits as the
- * reference. Unit of work: 16-pixel tiles. */
+ * reference. The store (pwfsrec_conv_store_avx512.h) writes the op's out_format. Unit of work:
+ * 16-pixel tiles. */
 #include <immintrin.h>
 
 #include "pwfsrec_kernels.h"
+#include "pwfsrec_conv_store_avx512.h"
 
 #define CONV_TILES(NC, NT)                                                                          \
-static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, float *out,        \
+static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, void *out,         \
                                    const float *wg, int32_t c0, int32_t t0, int32_t t1)              \
 {                                                                                                    \
     const int32_t cin = a->cin, k = a->kernel, pad = a->pad;                                      \
@@ -45,15 +47,8 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, 
                 }                                                                                    \
             }                                                                                        \
         }                                                                                            \
-        for (int j = 0; j < NT; j++) {                                                               \
-            const __mmask16 m = (__mmask16)a->tile_mask[t + j];                                     \
-            for (int c = 0; c < NC; c++) {                                                           \
-                __m512 v = acc[j][c];                                                                \
-                /* (v > 0 ? v : +0): compare-and-zero, not max, so -0 and NaN give +0 */             \
-                if (a->relu) v = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(v, zero, _CMP_GT_OQ), v);   \
-                _mm512_mask_storeu_ps(out + (size_t)(c0 + c) * ps + d[j] + tap0, m, v);              \
-            }                                                                                        \
-        }                                                                                            \
+        for (int j = 0; j < NT; j++)                                                                 \
+            pwfsrec_conv_store_avx512(a, out, c0, NC, acc[j], d[j] + tap0, (__mmask16)a->tile_mask[t + j]); \
     }                                                                                                \
 }
 
@@ -66,12 +61,12 @@ CONV_TILES(4, 1)
 CONV_TILES(2, 1)
 CONV_TILES(1, 1)
 
-pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, float *out, int part,
-                                         int n_parts)
+pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, void *out, int part, int n_parts)
 {
     if (op == NULL || in == NULL || out == NULL) return PWFSREC_E_ARG;
     const pwfsrec_conv_args *a = &op->u.conv;
-    if (a->w_blocked == NULL || a->tile_offset == NULL || a->tile_mask == NULL) return PWFSREC_E_ARG;
+    if (a->w_blocked == NULL || a->tile_offset == NULL || a->tile_mask == NULL || a->in_format != PWFSREC_T_F32)
+        return PWFSREC_E_ARG;
     if (a->pad > a->geom.halo || a->kernel != 2 * a->pad + 1) return PWFSREC_E_ARG;
     int32_t t0, t1;
     pwfsrec_share(a->n_tiles, part, n_parts, &t0, &t1);

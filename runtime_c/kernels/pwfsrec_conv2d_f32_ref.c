@@ -2,18 +2,21 @@
  * section 4). in/out are planar padded tensors; the halo (>= pad) is zero, so out-of-image taps
  * read +0.0f and stay in the chain, exactly as the contract requires.
  *
+ * The result is stored in the op's out_format (fp32, or bf16 pairs for a bf16 conv after this one).
  * Only the conv's support is computed: the pixels whose bit is set in the generator's tile list
  * (tile_offset, tile_mask), the very set the SIMD kernels store; every other pixel of `out` is left
  * as it is. Unit of work: the tiles, split between parts as in the SIMD kernels. */
 #include <math.h>
 
 #include "pwfsrec_kernels.h"
+#include "pwfsrec_conv_store.h"
 
-pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, float *out, int part, int n_parts)
+pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, void *out, int part, int n_parts)
 {
     if (op == NULL || in == NULL || out == NULL) return PWFSREC_E_ARG;
     const pwfsrec_conv_args *a = &op->u.conv;
-    if (a->w_oihw == NULL || a->tile_offset == NULL || a->tile_mask == NULL) return PWFSREC_E_ARG;
+    if (a->w_oihw == NULL || a->tile_offset == NULL || a->tile_mask == NULL || a->in_format != PWFSREC_T_F32)
+        return PWFSREC_E_ARG;
     const int32_t cin = a->cin, cout = a->cout, k = a->kernel, pad = a->pad;
     const int32_t h = a->geom.h, w = a->geom.w, halo = a->geom.halo;
     const int32_t rs = a->geom.row_stride, ps = a->geom.plane_stride;
@@ -36,7 +39,7 @@ pwfsrec_status pwfsrec_conv2d_f32_ref(const pwfsrec_op *op, const float *in, flo
                             acc = fmaf(wc[(ci * k + ky) * k + kx], src[ky * rs + kx], acc);
                 }
                 if (a->relu) acc = (acc > 0.0f) ? acc : 0.0f;
-                out[(size_t)co * ps + (size_t)(y + halo) * rs + (x + halo)] = acc;
+                pwfsrec_conv_store_ref(a, out, co, q, acc);
             }
         }
     }

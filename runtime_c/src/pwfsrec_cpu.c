@@ -16,6 +16,20 @@ int pwfsrec_cpu_has_avx512(void)
 #endif
 }
 
+int pwfsrec_cpu_has_avx512_bf16(void)
+{
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+    if (!pwfsrec_cpu_has_avx512()) return 0;
+    /* CPUID.(EAX=7, ECX=1):EAX bit 5, read directly as not every compiler's table names it */
+    unsigned a, b, c, d;
+    if (__get_cpuid_max(0, NULL) < 7) return 0;
+    __cpuid_count(7, 1, a, b, c, d);
+    return (a >> 5) & 1u;
+#else
+    return 0;
+#endif
+}
+
 int pwfsrec_cpu_has_avx2(void)
 {
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))

@@ -99,14 +99,18 @@ static int op_fits(const pwfsrec_op *op, size_t ws_floats)
     case PWFSREC_OP_CONV2D: {
         const pwfsrec_conv_args *a = &op->u.conv;
         const int64_t planes = (int64_t)a->geom.plane_stride;
-        if (a->w_oihw == NULL || a->w_blocked == NULL || a->tile_offset == NULL || a->tile_mask == NULL ||
+        const int fmt_ok = (a->in_format == PWFSREC_T_F32 || a->in_format == PWFSREC_T_BF16X2) &&
+                           (a->out_format == PWFSREC_T_F32 || a->out_format == PWFSREC_T_BF16X2) &&
+                           ((a->in_format == PWFSREC_T_BF16X2) == (a->w_bf16x2 != NULL));
+        if (!fmt_ok || a->w_oihw == NULL || a->w_blocked == NULL || a->tile_offset == NULL || a->tile_mask == NULL ||
             a->cin <= 0 || a->cout <= 0 || a->kernel != 2 * a->pad + 1 || a->pad > a->geom.halo ||
             a->geom.h <= 0 || a->geom.w <= 0 || a->geom.row_stride != a->geom.w + 2 * a->geom.halo ||
             planes < (int64_t)(a->geom.h + 2 * a->geom.halo) * a->geom.row_stride + 16 || a->n_tiles < 0 ||
             !tiles_ok(a))
             return 0;
-        in_end = op->in + a->cin * planes;
-        out_end = op->out + a->cout * planes;
+        /* a BF16X2 tensor: one plane of 32-bit words per channel pair */
+        in_end = op->in + (a->in_format == PWFSREC_T_BF16X2 ? (a->cin + 1) / 2 : a->cin) * planes;
+        out_end = op->out + (a->out_format == PWFSREC_T_BF16X2 ? (a->cout + 1) / 2 : a->cout) * planes;
         break;
     }
     case PWFSREC_OP_RELU:
@@ -204,9 +208,11 @@ static void prefault_model(const pwfsrec_model *m)
                 prefault(op->u.gather.index, (size_t)op->u.gather.n * sizeof(int32_t));
             } else if (op->type == PWFSREC_OP_CONV2D) {
                 const pwfsrec_conv_args *a = &op->u.conv;
-                const size_t nw = (size_t)a->cout * a->cin * a->kernel * a->kernel * sizeof(float);
+                const size_t cin = a->in_format == PWFSREC_T_BF16X2 ? (size_t)(a->cin + 1) / 2 * 2 : (size_t)a->cin;
+                const size_t nw = (size_t)a->cout * cin * a->kernel * a->kernel * sizeof(float);
                 prefault(a->w_oihw, nw);
                 prefault(a->w_blocked, nw);
+                if (a->w_bf16x2) prefault(a->w_bf16x2, nw / 2);
             } else if (op->type == PWFSREC_OP_GAIN) {
                 prefault(op->u.gain.gains, (size_t)gain_flux_bins(&op->u.gain) * (size_t)op->u.gain.n_bins *
                                            (size_t)op->u.gain.n_values * sizeof(float));
@@ -223,11 +229,13 @@ pwfsrec_status pwfsrec_init(pwfsrec_ctx *ctx, size_t ctx_bytes, const pwfsrec_mo
     if (opt) o = *opt; else pwfsrec_options_default(&o);
     if (!model_ok(model)) return PWFSREC_E_MODEL;
     if (ctx_bytes < pwfsrec_ctx_bytes(model)) return PWFSREC_E_CTX_SIZE;
-    if ((o.threads != 1 && o.threads != 2) || o.kernels < PWFSREC_KERNELS_AUTO || o.kernels > PWFSREC_KERNELS_AVX2 ||
+    if ((o.threads != 1 && o.threads != 2) || o.kernels < PWFSREC_KERNELS_AUTO || o.kernels > PWFSREC_KERNELS_AVX512_BF16 ||
         (o.idle != PWFSREC_IDLE_SPIN && o.idle != PWFSREC_IDLE_YIELD))
         return PWFSREC_E_ARG;
     const int avx512 = pwfsrec_cpu_has_avx512();
     const int avx2 = pwfsrec_cpu_has_avx2();
+    const int avx512_bf16 = pwfsrec_cpu_has_avx512_bf16();
+    if (o.kernels == PWFSREC_KERNELS_AVX512_BF16 && !avx512_bf16) return PWFSREC_E_CPU;
     if (o.kernels == PWFSREC_KERNELS_AVX512 && !avx512) return PWFSREC_E_CPU;
     if (o.kernels == PWFSREC_KERNELS_AVX2 && !avx2) return PWFSREC_E_CPU;
     if (!pwfsrec_fpenv_ok()) return PWFSREC_E_FPENV;
@@ -241,10 +249,13 @@ pwfsrec_status pwfsrec_init(pwfsrec_ctx *ctx, size_t ctx_bytes, const pwfsrec_mo
     ctx->threads = o.threads;
     ctx->idle = o.idle;
     if (o.kernels == PWFSREC_KERNELS_AUTO)
-        ctx->kernels = avx512 ? PWFSREC_KERNELS_AVX512 : avx2 ? PWFSREC_KERNELS_AVX2 : PWFSREC_KERNELS_REF;
+        ctx->kernels = avx512_bf16 ? PWFSREC_KERNELS_AVX512_BF16 : avx512 ? PWFSREC_KERNELS_AVX512
+                     : avx2 ? PWFSREC_KERNELS_AVX2 : PWFSREC_KERNELS_REF;
     else
         ctx->kernels = o.kernels;   /* REF, or a SIMD variant checked above */
-    if (ctx->kernels == PWFSREC_KERNELS_AVX512) ctx->info |= PWFSREC_INFO_AVX512;
+    if (ctx->kernels == PWFSREC_KERNELS_AVX512 || ctx->kernels == PWFSREC_KERNELS_AVX512_BF16)
+        ctx->info |= PWFSREC_INFO_AVX512;
+    if (ctx->kernels == PWFSREC_KERNELS_AVX512_BF16) ctx->info |= PWFSREC_INFO_AVX512_BF16;
     if (ctx->kernels == PWFSREC_KERNELS_AVX2) ctx->info |= PWFSREC_INFO_AVX2;
     prefault_model(model);
     const pwfsrec_status st = pwfsrec_platform_start(ctx, &o);

@@ -65,7 +65,8 @@ static pwfsrec_status frame_check(const pwfsrec_model *m, int kernels, const voi
     const int32_t npx = m->frame_h * m->frame_w;
     if (!is_f32) {
         const uint16_t *f = (const uint16_t *)frame;
-        return kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_frame_check_u16_avx512(f, npx, m->saturation_adu, &t->total_u16)
+        return (kernels == PWFSREC_KERNELS_AVX512 || kernels == PWFSREC_KERNELS_AVX512_BF16)
+                   ? pwfsrec_frame_check_u16_avx512(f, npx, m->saturation_adu, &t->total_u16)
              : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_frame_check_u16_avx2(f, npx, m->saturation_adu, &t->total_u16)
              : pwfsrec_frame_check_u16(f, npx, m->saturation_adu, &t->total_u16);
     }
@@ -129,7 +130,8 @@ static float op_scale(const pwfsrec_op *op, const float scales[PWFSREC_MAX_PRE_O
     return *slopes_scale;
 }
 
-/* The dispatcher: ctx->kernels (fixed at init) picks the variant of each vectorised kernel. */
+/* The dispatcher: ctx->kernels (fixed at init) picks the variant of each vectorised kernel;
+ * AVX512_BF16 is the AVX-512 set but for the bf16 convs. */
 #define PICK(k, name, ...)                                                                          \
     ((k) == PWFSREC_KERNELS_AVX512 ? name##_avx512(__VA_ARGS__)                                     \
      : (k) == PWFSREC_KERNELS_AVX2 ? name##_avx2(__VA_ARGS__) : name##_ref(__VA_ARGS__))
@@ -138,7 +140,7 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
                              float scale, int part, int n_parts)
 {
     float *ws = ctx->ws;
-    const int k = ctx->kernels;
+    const int k = ctx->kernels == PWFSREC_KERNELS_AVX512_BF16 ? PWFSREC_KERNELS_AVX512 : ctx->kernels;
     switch (op->type) {
     case PWFSREC_OP_PRE_CNN:
     case PWFSREC_OP_PRE_FRAME: {
@@ -153,7 +155,11 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
         if (is_f32) return pwfsrec_slopes_f32_ref(op, (const float *)frame, scale, ws + op->out, part, n_parts);
         return pwfsrec_slopes_u16_ref(op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
     case PWFSREC_OP_CONV2D:
-        return PICK(k, pwfsrec_conv2d_f32, op, ws + op->in, ws + op->out, part, n_parts);
+        if (op->u.conv.in_format == PWFSREC_T_F32)
+            return PICK(k, pwfsrec_conv2d_f32, op, ws + op->in, ws + op->out, part, n_parts);
+        if (ctx->kernels == PWFSREC_KERNELS_AVX512_BF16)
+            return pwfsrec_conv2d_bf16_avx512bf16(op, ws + op->in, ws + op->out, part, n_parts);
+        return PICK(k, pwfsrec_conv2d_bf16, op, ws + op->in, ws + op->out, part, n_parts);
     case PWFSREC_OP_RELU:
         return pwfsrec_relu_f32(op, ws + op->in, part, n_parts);
     case PWFSREC_OP_GATHER:

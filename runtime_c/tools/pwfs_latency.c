@@ -1,5 +1,5 @@
 /* pwfs-latency --frames FRAMES.npy [--calls N] [--warmup W] [--path P] [--threads 1|2]
- *              [--kernels ref|avx2|avx512|all] [--idle yield|spin]
+ *              [--kernels ref|avx2|avx512|avx512bf16|all] [--idle yield|spin]
  *
  * Latency of the model linked into this binary, raw uint16 frame in to modes out, one
  * pwfsrec_reconstruct call timed at a time: for every path the model has (or --path), 1 and 2
@@ -27,16 +27,18 @@ extern const pwfsrec_model PWFS_MODEL;
 #define MODEL (&PWFS_MODEL)
 
 static const char *const PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
-#define N_VARIANTS 3
-static const int VARIANTS[N_VARIANTS] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX2, PWFSREC_KERNELS_AVX512};
-static const char *const VARIANT_NAMES[N_VARIANTS] = {"ref", "avx2", "avx512"};
+#define N_VARIANTS 4
+static const int VARIANTS[N_VARIANTS] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX2, PWFSREC_KERNELS_AVX512,
+                                         PWFSREC_KERNELS_AVX512_BF16};
+static const char *const VARIANT_NAMES[N_VARIANTS] = {"ref", "avx2", "avx512", "avx512bf16"};
 static const char USAGE[] = "usage: pwfs-latency --frames F.npy [--calls N] [--warmup W] "
-                            "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels ref|avx2|avx512|all] "
+                            "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels ref|avx2|avx512|avx512bf16|all] "
                             "[--idle yield|spin]";
 
 static int supported(int kernels)
 {
-    return kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_cpu_has_avx512()
+    return kernels == PWFSREC_KERNELS_AVX512_BF16 ? pwfsrec_cpu_has_avx512_bf16()
+         : kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_cpu_has_avx512()
          : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_cpu_has_avx2() : 1;
 }
 

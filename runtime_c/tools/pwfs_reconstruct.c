@@ -1,5 +1,5 @@
 /* pwfs-reconstruct --frames FRAMES.npy --out MODES.npy [--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2]
- *                  [--kernels auto|ref|avx2|avx512] [--status-out STATUS.npy]
+ *                  [--kernels auto|ref|avx2|avx512|avx512bf16] [--status-out STATUS.npy]
  * pwfs-reconstruct --info [--kernels ...]
  * Runs the built library (the model linked into libpwfsrec) over a stack of frames, uint16
  * [N, H, W] (or float32, through the float entry) and writes float32 [N, n_modes]. This is how
@@ -24,7 +24,7 @@ static const char *const PATH_NAME[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame",
 static int usage(const char *msg, const char *arg)
 {
     fprintf(stderr, "pwfs-reconstruct: %s%s\nusage: pwfs-reconstruct --frames F.npy --out M.npy "
-                    "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels auto|ref|avx2|avx512] "
+                    "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels auto|ref|avx2|avx512|avx512bf16] "
                     "[--status-out S.npy]\n       pwfs-reconstruct --info [--kernels ...]\n", msg, arg ? arg : "");
     return 2;
 }
@@ -52,7 +52,8 @@ static int print_info(const pwfsrec_model *m, const pwfsrec_options *opt)
     pwfsrec_ctx *ctx = mem;
     pwfsrec_status st = pwfsrec_init(ctx, pwfsrec_ctx_bytes(m), m, &o);
     if (st != PWFSREC_OK) { fprintf(stderr, "pwfs-reconstruct: init: %s\n", pwfsrec_status_string(st)); free(mem); return 2; }
-    const char *selected = (ctx->info & PWFSREC_INFO_AVX512) ? "avx512" : (ctx->info & PWFSREC_INFO_AVX2) ? "avx2" : "ref";
+    const char *selected = (ctx->info & PWFSREC_INFO_AVX512_BF16) ? "avx512bf16"
+                         : (ctx->info & PWFSREC_INFO_AVX512) ? "avx512" : (ctx->info & PWFSREC_INFO_AVX2) ? "avx2" : "ref";
     pwfsrec_shutdown(ctx);
     free(mem);
     fputs("{\"model_name\": ", stdout);
@@ -73,8 +74,9 @@ static int print_info(const pwfsrec_model *m, const pwfsrec_options *opt)
         printf("%s\"%s\": %d", first ? "" : ", ", PATH_NAME[p], n);
         first = 0;
     }
-    printf("}, \"kernels\": {\"cpu\": [\"ref\"%s%s], \"selected\": \"%s\"}}\n",
-           pwfsrec_cpu_has_avx2() ? ", \"avx2\"" : "", pwfsrec_cpu_has_avx512() ? ", \"avx512\"" : "", selected);
+    printf("}, \"kernels\": {\"cpu\": [\"ref\"%s%s%s], \"selected\": \"%s\"}}\n",
+           pwfsrec_cpu_has_avx2() ? ", \"avx2\"" : "", pwfsrec_cpu_has_avx512() ? ", \"avx512\"" : "",
+           pwfsrec_cpu_has_avx512_bf16() ? ", \"avx512bf16\"" : "", selected);
     return fflush(stdout) == 0 ? 0 : 2;
 }
 
@@ -114,7 +116,8 @@ int main(int argc, char **argv)
             else if (!strcmp(v, "ref")) opt.kernels = PWFSREC_KERNELS_REF;
             else if (!strcmp(v, "avx512")) opt.kernels = PWFSREC_KERNELS_AVX512;
             else if (!strcmp(v, "avx2")) opt.kernels = PWFSREC_KERNELS_AVX2;
-            else return usage("--kernels must be auto, ref, avx2 or avx512", NULL);
+            else if (!strcmp(v, "avx512bf16")) opt.kernels = PWFSREC_KERNELS_AVX512_BF16;
+            else return usage("--kernels must be auto, ref, avx2, avx512 or avx512bf16", NULL);
         }
         i++;
     }

@@ -52,15 +52,18 @@ static const pwfsrec_program *prog_of(const pwfsrec_model *m, int p)
 }
 
 /* Every kernel variant, in the order the checks run them; `supported` says whether this CPU runs it. */
-#define N_VARIANTS 3
-static const int VARIANTS[N_VARIANTS] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX2, PWFSREC_KERNELS_AVX512};
+#define N_VARIANTS 4
+static const int VARIANTS[N_VARIANTS] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX2, PWFSREC_KERNELS_AVX512,
+                                         PWFSREC_KERNELS_AVX512_BF16};
 static const char *variant_name(int kernels)
 {
-    return kernels == PWFSREC_KERNELS_AVX512 ? "avx512" : kernels == PWFSREC_KERNELS_AVX2 ? "avx2" : "ref";
+    return kernels == PWFSREC_KERNELS_AVX512_BF16 ? "avx512bf16" : kernels == PWFSREC_KERNELS_AVX512 ? "avx512"
+         : kernels == PWFSREC_KERNELS_AVX2 ? "avx2" : "ref";
 }
 static int supported(int kernels)
 {
-    return kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_cpu_has_avx512()
+    return kernels == PWFSREC_KERNELS_AVX512_BF16 ? pwfsrec_cpu_has_avx512_bf16()
+         : kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_cpu_has_avx512()
          : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_cpu_has_avx2() : 1;
 }
 
@@ -486,12 +489,30 @@ static void test_debug_run_ops_in_steps(void **s)
     free(fr.data);
 }
 
-static pwfsrec_status conv_variant(int kernels, const pwfsrec_op *op, const float *in, float *out, int part,
+static pwfsrec_status conv_variant(int kernels, const pwfsrec_op *op, const void *in, void *out, int part,
                                    int n_parts)
 {
-    return kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_conv2d_f32_avx512(op, in, out, part, n_parts)
-         : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_conv2d_f32_avx2(op, in, out, part, n_parts)
-         : pwfsrec_conv2d_f32_ref(op, in, out, part, n_parts);
+    if (op->u.conv.in_format == PWFSREC_T_BF16X2)
+        return kernels == PWFSREC_KERNELS_AVX512_BF16 ? pwfsrec_conv2d_bf16_avx512bf16(op, in, out, part, n_parts)
+             : kernels == PWFSREC_KERNELS_AVX512 ? pwfsrec_conv2d_bf16_avx512(op, in, out, part, n_parts)
+             : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_conv2d_bf16_avx2(op, in, out, part, n_parts)
+             : pwfsrec_conv2d_bf16_ref(op, in, out, part, n_parts);
+    const float *x = (const float *)in;
+    return (kernels == PWFSREC_KERNELS_AVX512 || kernels == PWFSREC_KERNELS_AVX512_BF16)
+               ? pwfsrec_conv2d_f32_avx512(op, x, out, part, n_parts)
+         : kernels == PWFSREC_KERNELS_AVX2 ? pwfsrec_conv2d_f32_avx2(op, x, out, part, n_parts)
+         : pwfsrec_conv2d_f32_ref(op, x, out, part, n_parts);
+}
+
+/* bits of one input word of a conv: a float (F32), or a bf16 pair (BF16X2) of v, the high half +0
+ * where the pair's odd channel is past cin */
+static uint32_t input_word(const pwfsrec_conv_args *a, size_t plane, float v, float v_odd)
+{
+    uint32_t u;
+    memcpy(&u, &v, sizeof u);
+    if (a->in_format != PWFSREC_T_BF16X2) return u;
+    const uint32_t hi = (2 * (int32_t)plane + 1 < a->cin) ? (uint32_t)pwfsrec_f32_to_bf16(v_odd) << 16 : 0u;
+    return (uint32_t)pwfsrec_f32_to_bf16(v) | hi;
 }
 
 /* The support contract, kernel by kernel, for every conv of the CNN: the input holds seeded values
@@ -513,8 +534,11 @@ static void test_conv_support(void **s)
         if (op->type != PWFSREC_OP_CONV2D) continue;
         const pwfsrec_conv_args *a = &op->u.conv;
         const int32_t ps = a->geom.plane_stride, rs = a->geom.row_stride, halo = a->geom.halo;
-        const size_t n_in = (size_t)a->cin * ps, n_out = (size_t)a->cout * ps;
-        float *in = NULL, *out = NULL, *want = malloc(n_out * sizeof(float));
+        /* words: a BF16X2 tensor has a plane per channel pair */
+        const size_t n_in = (size_t)(a->in_format == PWFSREC_T_BF16X2 ? (a->cin + 1) / 2 : a->cin) * ps;
+        const size_t n_out = (size_t)(a->out_format == PWFSREC_T_BF16X2 ? (a->cout + 1) / 2 : a->cout) * ps;
+        uint32_t *in = NULL;
+        float *out = NULL, *want = malloc(n_out * sizeof(float));
         assert_int_equal(posix_memalign((void **)&in, 64, n_in * sizeof(float)), 0);
         assert_int_equal(posix_memalign((void **)&out, 64, n_out * sizeof(float)), 0);
         unsigned char *sup = malloc((size_t)ps), *prev_sup = malloc((size_t)ps);
@@ -532,8 +556,10 @@ static void test_conv_support(void **s)
                     const int32_t q = (int32_t)(i % (size_t)ps), y = q / rs - halo, x = q % rs - halo;
                     seed = seed * 1664525u + 1013904223u;
                     const int real = y >= 0 && y < a->geom.h && x >= 0 && x < a->geom.w;
-                    in[i] = !real ? 0.0f : (prev && !prev_sup[q]) ? fills[f]
-                                         : (float)(seed >> 8) * (2.0f / 16777216.0f) - 1.0f;
+                    const float v = (float)(seed >> 8) * (2.0f / 16777216.0f) - 1.0f;
+                    const size_t plane = i / (size_t)ps;
+                    in[i] = !real ? 0u : (prev && !prev_sup[q]) ? input_word(a, plane, fills[f], fills[f])
+                                       : input_word(a, plane, v, -0.5f * v);
                 }
                 for (size_t i = 0; i < n_out; i++) memcpy(&out[i], &sentinel_bits, sizeof(float));
                 for (int part = 0; part < n_parts; part++)
@@ -810,7 +836,7 @@ static void test_bad_arguments(void **s)
     o.threads = 3;
     assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o), PWFSREC_E_ARG);
     o.threads = 1;
-    o.kernels = PWFSREC_KERNELS_AVX2 + 1;     /* no such variant */
+    o.kernels = PWFSREC_KERNELS_AVX512_BF16 + 1;     /* no such variant */
     assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o), PWFSREC_E_ARG);
     o.kernels = PWFSREC_KERNELS_AUTO;
     other.abi = 999;
