@@ -88,13 +88,17 @@ $(BUILD)/models/random_hybrid_quadrant/manifest.json: pwfs_codegen/random_model.
 	  --linear-base 4 --residual --name random_hybrid_quadrant
 
 # The floors' loops, one object per instruction set (bench_floor.c picks one at run time).
-BENCH_FLOOR_OBJ := $(BENCH_OBJ)/bench_floor.o $(BENCH_OBJ)/bench_floor_avx512.o $(BENCH_OBJ)/bench_floor_avx2.o
+BENCH_FLOOR_OBJ := $(BENCH_OBJ)/bench_floor.o $(BENCH_OBJ)/bench_floor_avx512.o $(BENCH_OBJ)/bench_floor_avx2.o \
+                   $(BENCH_OBJ)/bench_floor_avx512bf16.o
 $(BENCH_OBJ)/bench_floor.o: pwfs_bench/bench_floor.c pwfs_bench/bench_floor.h pwfs_bench/bench_floor_isa.h pwfs_bench/bench_util.h $(RT_HEADERS)
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) -c $< -o $@
 $(BENCH_OBJ)/bench_floor_avx512.o: pwfs_bench/bench_floor_avx512.c pwfs_bench/bench_floor_isa.h
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) $(RT_AVX512_FLAGS) -c $< -o $@
+$(BENCH_OBJ)/bench_floor_avx512bf16.o: pwfs_bench/bench_floor_avx512bf16.c pwfs_bench/bench_floor_isa.h
+	@mkdir -p $(@D)
+	$(CC) $(RT_CFLAGS) $(RT_AVX512BF16_FLAGS) -c $< -o $@
 $(BENCH_OBJ)/bench_floor_avx2.o: pwfs_bench/bench_floor_avx2.c pwfs_bench/bench_floor_isa.h
 	@mkdir -p $(@D)
 	$(CC) $(RT_CFLAGS) $(RT_AVX2_FLAGS) -c $< -o $@

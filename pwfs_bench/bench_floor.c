@@ -126,17 +126,19 @@ int bench_floor_bw(size_t bytes, int threads, int mode, double seconds, bench_bw
 
 static volatile float g_fma_sink;
 
-/* One timed block; returns its FLOPs. */
-static double fma_block(floor_isa isa, long iters)
+/* One timed block; returns its FLOPs. dpbf16: the VDPBF16PS loop instead of the FMA one. */
+static double fma_block(floor_isa isa, int dpbf16, long iters)
 {
     float sink = 0.0f;
-    const double flops = isa == ISA_AVX512 ? bench_fma_avx512(iters, &sink) : bench_fma_avx2(iters, &sink);
+    const double flops = dpbf16 ? bench_dpbf16_avx512bf16(iters, &sink)
+                       : isa == ISA_AVX512 ? bench_fma_avx512(iters, &sink) : bench_fma_avx2(iters, &sink);
     g_fma_sink = sink;
     return flops;
 }
 
 typedef struct {
     int cpu;
+    int dpbf16;
     double seconds;
     long reps;
     double best, median;     /* GFLOP/s */
@@ -150,12 +152,12 @@ static void *fma_thread(void *arg)
     double *g = malloc((size_t)max_reps * sizeof *g);
     if (g == NULL) return NULL;
     const floor_isa isa = pick_isa();
-    fma_block(isa, FMA_ITERS);            /* warm-up (licence / frequency transition) */
+    fma_block(isa, j->dpbf16, FMA_ITERS);   /* warm-up (licence / frequency transition) */
     long n = 0;
     const uint64_t start = bench_now_ns();
     while (n < max_reps) {
         const uint64_t t0 = bench_now_ns();
-        const double flops = fma_block(isa, FMA_ITERS);
+        const double flops = fma_block(isa, j->dpbf16, FMA_ITERS);
         const uint64_t t1 = bench_now_ns();
         g[n++] = flops / (double)(t1 - t0);                              /* flop/ns = GFLOP/s */
         if (n >= 10 && (double)(t1 - start) > j->seconds * 1e9) break;
@@ -170,17 +172,18 @@ static void *fma_thread(void *arg)
 
 
 
-int bench_floor_fma(int cpu, double seconds, bench_fma_result *r)
+static int peak_loop(int cpu, int dpbf16, double seconds, bench_fma_result *r)
 {
     memset(r, 0, sizeof *r);
     r->cpu = cpu;
-    if (pick_isa() == ISA_NONE) return -1;
+    if (pick_isa() == ISA_NONE || (dpbf16 && !pwfsrec_cpu_has_avx512_bf16())) return -1;
     fma_job j[2];
     memset(j, 0, sizeof j);
     const int nt = cpu < 0 ? 2 : 1;
     pthread_t th[2];
     for (int k = 0; k < nt; k++) {
         j[k].cpu = cpu < 0 ? k : cpu;
+        j[k].dpbf16 = dpbf16;
         j[k].seconds = seconds;
         if (pthread_create(&th[k], NULL, fma_thread, &j[k]) != 0) return -1;
     }
@@ -192,3 +195,7 @@ int bench_floor_fma(int cpu, double seconds, bench_fma_result *r)
     }
     return 0;
 }
+
+int bench_floor_fma(int cpu, double seconds, bench_fma_result *r) { return peak_loop(cpu, 0, seconds, r); }
+
+int bench_floor_dpbf16(int cpu, double seconds, bench_fma_result *r) { return peak_loop(cpu, 1, seconds, r); }

@@ -30,6 +30,10 @@ typedef struct {
  * and 1 concurrently, GFLOP/s summed). 0 on success; -1 on a CPU with neither. */
 int bench_floor_fma(int cpu, double seconds, bench_fma_result *r);
 
+/* The same with VDPBF16PS (4 FLOPs per lane per instruction): the peak of the bf16 convs' kernel.
+ * -1 on a CPU without AVX512_BF16. */
+int bench_floor_dpbf16(int cpu, double seconds, bench_fma_result *r);
+
 /* "avx512" or "avx2": the instruction set both floors use on this CPU (the widest the runtime's
  * kernels use, so each kernel is compared with a loop of its own width); NULL when neither runs. */
 const char *bench_floor_isa(void);

@@ -17,5 +17,8 @@ uint64_t bench_read_avx2(int mode, const unsigned char *p, size_t n);
  * lane per FMA) and stores a reduction of the accumulators in *sink. */
 double bench_fma_avx512(long iters, float *sink);
 double bench_fma_avx2(long iters, float *sink);
+/* `iters` rounds of independent VDPBF16PS (AVX512_BF16 only); returns the FLOPs done (4 per lane per
+ * instruction: two multiply-adds) and stores a reduction in *sink. */
+double bench_dpbf16_avx512bf16(long iters, float *sink);
 
 #endif

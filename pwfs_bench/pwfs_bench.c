@@ -7,6 +7,7 @@
  *   pwfs-bench layers --model ID --path cnn|slopes|frame|slopes_gc|hybrid --frames RING.npy [--calls N] [--json-out F.json]
  *   pwfs-bench floor-bw --bytes B --threads 1|2 [--seconds S] [--json-out F.json]
  *   pwfs-bench floor-fma [--seconds S] [--json-out F.json]
+ *   pwfs-bench floor-dpbf16 [--seconds S] [--json-out F.json]   (AVX512_BF16 only)
  *
  * `run` times pwfsrec_reconstruct (raw uint16 frame in, modes out) call by call with CLOCK_MONOTONIC,
  * cycling through a ring of distinct frames (RING.npy, uint16 [n, H, W]) so that no two consecutive
@@ -462,18 +463,20 @@ static int cmd_floor_bw(int argc, char **argv)
     return 0;
 }
 
-static int cmd_floor_fma(int argc, char **argv)
+/* floor-fma and floor-dpbf16: the peak loop on CPU 0, on CPU 1, then on both at once */
+static int cmd_floor_peak(int argc, char **argv, int dpbf16)
 {
     const double seconds = opt_num(argc, argv, "--seconds", 0.5);
+    int (*loop)(int, double, bench_fma_result *) = dpbf16 ? bench_floor_dpbf16 : bench_floor_fma;
     bench_fma_result c0, c1, both;
-    if (bench_floor_fma(0, seconds, &c0) != 0 || bench_floor_fma(1, seconds, &c1) != 0 ||
-        bench_floor_fma(-1, seconds, &both) != 0)
-        die("FMA loop failed (a CPU with neither AVX-512 nor AVX2)");
+    if (loop(0, seconds, &c0) != 0 || loop(1, seconds, &c1) != 0 || loop(-1, seconds, &both) != 0)
+        die(dpbf16 ? "VDPBF16PS loop failed (a CPU without AVX512_BF16)"
+                   : "FMA loop failed (a CPU with neither AVX-512 nor AVX2)");
     FILE *f = open_out(argc, argv);
     fprintf(f, "{\"isa\": \"%s\", \"cpu0\": {\"best_gflops\": %.2f, \"median_gflops\": %.2f, \"reps\": %ld}, "
                "\"cpu1\": {\"best_gflops\": %.2f, \"median_gflops\": %.2f, \"reps\": %ld}, "
                "\"both_concurrent\": {\"best_gflops\": %.2f, \"median_gflops\": %.2f, \"reps\": %ld}}\n",
-            bench_floor_isa(), c0.best_gflops, c0.median_gflops, c0.reps, c1.best_gflops, c1.median_gflops, c1.reps, both.best_gflops,
+            dpbf16 ? "avx512bf16" : bench_floor_isa(), c0.best_gflops, c0.median_gflops, c0.reps, c1.best_gflops, c1.median_gflops, c1.reps, both.best_gflops,
             both.median_gflops, both.reps);
     if (f != stdout) fclose(f);
     return 0;
@@ -485,8 +488,9 @@ int main(int argc, char **argv)
     if (argc >= 2 && !strcmp(argv[1], "run")) return cmd_run(argc, argv);
     if (argc >= 2 && !strcmp(argv[1], "layers")) return cmd_layers(argc, argv);
     if (argc >= 2 && !strcmp(argv[1], "floor-bw")) return cmd_floor_bw(argc, argv);
-    if (argc >= 2 && !strcmp(argv[1], "floor-fma")) return cmd_floor_fma(argc, argv);
+    if (argc >= 2 && !strcmp(argv[1], "floor-fma")) return cmd_floor_peak(argc, argv, 0);
+    if (argc >= 2 && !strcmp(argv[1], "floor-dpbf16")) return cmd_floor_peak(argc, argv, 1);
     fprintf(stderr, "usage: pwfs-bench list | run --model ID --path P --threads T --frames RING.npy --calls N ... | "
-                    "layers --model ID --path P --frames RING.npy | floor-bw --bytes B --threads T | floor-fma\n");
+                    "layers --model ID --path P --frames RING.npy | floor-bw --bytes B --threads T | floor-fma | floor-dpbf16\n");
     return 2;
 }
