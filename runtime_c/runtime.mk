@@ -286,7 +286,7 @@ $(BUILD)/example/rtc_loop: examples/rtc_loop.c $(RT_LIB) $(RT_PC)
 # EXTRA_C_TESTS with the sanitizers). Here: the worker and barrier under TSan (clang): the golden
 # harness, then pwfs-latency's hundreds of calls per context for many hand-offs to the worker, and
 # the caller's own two threads on the plain-C99 core (c99-run-part); valgrind's memcheck on the
-# small set (every kernel variant, 1 and 2 threads).
+# small set and on hyb_bf16 (the bf16 convs; every kernel variant valgrind runs, 1 and 2 threads).
 TSAN_BUILD := $(BUILD)/tsan
 .PHONY: test-runtime-sanitize test-tsan test-valgrind
 test-runtime-sanitize: test-tsan test-valgrind
@@ -296,8 +296,10 @@ test-tsan:
 	TSAN_OPTIONS="halt_on_error=1 second_deadlock_stack=1" $(TSAN_BUILD)/golden/small/pwfs-latency --frames $(TSAN_BUILD)/golden/small/vectors/frames_u16.npy --calls 300 --kernels all
 	$(MAKE) --no-print-directory BUILD=$(TSAN_BUILD) CC=clang EXTRA_CFLAGS="-fsanitize=thread -fno-omit-frame-pointer" $(TSAN_BUILD)/tests/c99_core
 	TSAN_OPTIONS="halt_on_error=1 second_deadlock_stack=1" $(TSAN_BUILD)/tests/c99_core
-test-valgrind: $(GOLDEN_ROOT)/small/pwfs-golden $(GOLDEN_ROOT)/small/pwfs-latency $(GOLDEN_ROOT)/small/vectors/build_hash.txt
+test-valgrind: $(GOLDEN_ROOT)/small/pwfs-golden $(GOLDEN_ROOT)/small/pwfs-latency $(GOLDEN_ROOT)/small/vectors/build_hash.txt \
+              $(GOLDEN_ROOT)/hyb_bf16/pwfs-golden $(GOLDEN_ROOT)/hyb_bf16/vectors/build_hash.txt
 	valgrind -q --error-exitcode=3 --leak-check=full --errors-for-leak-kinds=definite $(GOLDEN_ROOT)/small/pwfs-golden --dir $(GOLDEN_ROOT)/small/vectors
+	valgrind -q --error-exitcode=3 --leak-check=full --errors-for-leak-kinds=definite $(GOLDEN_ROOT)/hyb_bf16/pwfs-golden --dir $(GOLDEN_ROOT)/hyb_bf16/vectors
 	valgrind -q --error-exitcode=3 --leak-check=full --errors-for-leak-kinds=definite $(GOLDEN_ROOT)/small/pwfs-latency --frames $(GOLDEN_ROOT)/small/vectors/frames_u16.npy --calls 50 --warmup 5 --kernels all
 test: test-runtime-sanitize example
 
