@@ -838,7 +838,23 @@ static void test_bad_arguments(void **s)
     o.threads = 1;
     o.kernels = PWFSREC_KERNELS_AVX512_BF16 + 1;     /* no such variant */
     assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o), PWFSREC_E_ARG);
+    /* a forced variant this CPU lacks is PWFSREC_E_CPU; AUTO takes the widest it has */
+    for (int vi = 0; vi < N_VARIANTS; vi++) {
+        o.kernels = VARIANTS[vi];
+        const pwfsrec_status st = pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o);
+        assert_int_equal(st, supported(VARIANTS[vi]) ? PWFSREC_OK : PWFSREC_E_CPU);
+        if (st == PWFSREC_OK) pwfsrec_shutdown(mem);
+    }
     o.kernels = PWFSREC_KERNELS_AUTO;
+    assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), MODEL, &o), PWFSREC_OK);
+    {
+        const unsigned info = ((pwfsrec_ctx *)mem)->info;
+        const unsigned want = pwfsrec_cpu_has_avx512_bf16() ? PWFSREC_INFO_AVX512 | PWFSREC_INFO_AVX512_BF16
+                            : pwfsrec_cpu_has_avx512() ? PWFSREC_INFO_AVX512
+                            : pwfsrec_cpu_has_avx2() ? PWFSREC_INFO_AVX2 : 0u;
+        assert_int_equal(info & (PWFSREC_INFO_AVX512 | PWFSREC_INFO_AVX512_BF16 | PWFSREC_INFO_AVX2), want);
+    }
+    pwfsrec_shutdown(mem);
     other.abi = 999;
     assert_int_equal(pwfsrec_init(mem, pwfsrec_ctx_bytes(MODEL), &other, &o), PWFSREC_E_MODEL);
     memset(mem, 0, sizeof(pwfsrec_ctx));
