@@ -35,8 +35,12 @@ int main(void)
         const double us = (double)(t1.tv_sec - t0.tv_sec) * 1e6 + (double)(t1.tv_nsec - t0.tv_nsec) * 1e-3;
         if (i >= 10 && us > worst_us) worst_us = us;
     }
-    printf("rtc_loop: model %s, mode 0 = %.4f nm, worst %.1f us over 990 frames\n", pwfsnet_model.name,
-           (double)modes_nm[0], worst_us);
+    /* which kernel set AUTO picked: the bits are the same for every set, the speed is not */
+    const unsigned info = ctx.core.info;
+    const char *set = (info & PWFSREC_INFO_AVX512_BF16) ? "avx512bf16" : (info & PWFSREC_INFO_AVX512) ? "avx512"
+                    : (info & PWFSREC_INFO_AVX2) ? "avx2" : "ref";
+    printf("rtc_loop: model %s (%s), kernels %s, mode 0 = %.4f nm, worst %.1f us over 990 frames\n",
+           pwfsnet_model.name, pwfsnet_model.options, set, (double)modes_nm[0], worst_us);
     pwfsnet_shutdown(&ctx);
     return st == PWFSREC_OK ? 0 : 1;
 }
