@@ -78,8 +78,9 @@ static FILE *open_out(int argc, char **argv)
 /* ---- list: the linked models, with the weight bytes and FLOPs of each path ------------------- */
 /* flops: what the contract computes, each conv on its support pixels (docs/arithmetic.md section 4);
  * flops_dense: every conv on every pixel, as a model without the support would run; flops_conv: the
- * convs' share of flops. */
-typedef struct { double flops, flops_dense, flops_conv, bytes, bytes_stored; int wtype; int n_ops; } prog_cost;
+ * fp32 convs' share of flops (in_format F32), flops_conv_bf16: the bf16 convs' (in_format BF16X2,
+ * section 4b), kept apart because their floor is a different instruction's peak (VDPBF16PS). */
+typedef struct { double flops, flops_dense, flops_conv, flops_conv_bf16, bytes, bytes_stored; int wtype; int n_ops; } prog_cost;
 
 static double support_pixels(const pwfsrec_op *op)
 {
@@ -90,8 +91,9 @@ static double support_pixels(const pwfsrec_op *op)
 }
 
 /* One op's FLOPs (convs at their support pixels; flops_dense as if every pixel were computed) and
- * weight bytes (as used, and as stored with the padding rows of the 16-row blocks). */
-typedef struct { double flops, flops_dense, bytes, bytes_stored; } op_cost;
+ * weight bytes (as used, and as stored with the padding rows of the 16-row blocks); bf16: 1 for a
+ * conv with in_format BF16X2. */
+typedef struct { double flops, flops_dense, bytes, bytes_stored; int bf16; } op_cost;
 
 static op_cost cost_of_op(const pwfsrec_op *op)
 {
@@ -107,10 +109,14 @@ static op_cost cost_of_op(const pwfsrec_op *op)
         break;
     case PWFSREC_OP_CONV2D: {
         const pwfsrec_conv_args *a = &op->u.conv;
-        const double w = (double)a->cout * a->cin * a->kernel * a->kernel;
+        /* A bf16 conv runs cin' = cin rounded up to even channels (an odd cin's last pair has a +0
+         * padding channel whose steps are taken, section 4b) and reads its weights as bf16 pairs. */
+        c.bf16 = a->in_format == PWFSREC_T_BF16X2;
+        const int32_t cin_eff = c.bf16 ? (a->cin + 1) / 2 * 2 : a->cin;
+        const double w = (double)a->cout * cin_eff * a->kernel * a->kernel;
         c.flops = 2.0 * w * support_pixels(op);
         c.flops_dense = 2.0 * w * a->geom.h * a->geom.w;
-        c.bytes = c.bytes_stored = (w + (a->bias ? a->cout : 0)) * 4.0;
+        c.bytes = c.bytes_stored = w * (c.bf16 ? 2.0 : 4.0) + (a->bias ? a->cout * 4.0 : 0.0);
         break;
     }
     case PWFSREC_OP_LINEAR: {
@@ -146,7 +152,10 @@ static prog_cost cost_of(const pwfsrec_program *g)
         const op_cost o = cost_of_op(&g->ops[k]);
         c.flops += o.flops;
         c.flops_dense += o.flops_dense;
-        if (g->ops[k].type == PWFSREC_OP_CONV2D) c.flops_conv += o.flops;
+        if (g->ops[k].type == PWFSREC_OP_CONV2D) {
+            if (o.bf16) c.flops_conv_bf16 += o.flops;
+            else c.flops_conv += o.flops;
+        }
         c.bytes += o.bytes;
         c.bytes_stored += o.bytes_stored;
         if (g->ops[k].type == PWFSREC_OP_LINEAR) c.wtype = g->ops[k].u.linear.wtype;
@@ -180,10 +189,10 @@ static int cmd_list(int argc, char **argv)
             const prog_cost c = cost_of(progs[p]);
             const pwfsrec_op *op0 = &progs[p]->ops[0];
             fprintf(f, "%s\"%s\": {\"n_modes\": %d, \"n_ops\": %d, \"flops\": %.0f, \"flops_dense\": %.0f, "
-                       "\"flops_conv\": %.0f, \"bytes\": %.0f, \"bytes_stored\": %.0f, \"storage\": \"%s\", "
-                       "\"input\": \"%s\"}",
+                       "\"flops_conv\": %.0f, \"flops_conv_bf16\": %.0f, \"bytes\": %.0f, \"bytes_stored\": %.0f, "
+                       "\"storage\": \"%s\", \"input\": \"%s\"}",
                     first ? "" : ", ", PATH_NAMES[p], (int)progs[p]->n_out, c.n_ops, c.flops, c.flops_dense,
-                    c.flops_conv, c.bytes, c.bytes_stored, c.wtype >= 0 ? WT[c.wtype] : "none",
+                    c.flops_conv, c.flops_conv_bf16, c.bytes, c.bytes_stored, c.wtype >= 0 ? WT[c.wtype] : "none",
                     op0->type == PWFSREC_OP_PRE_CNN ? (op0->u.pre.layout == PWFSREC_LAYOUT_QUADRANTS ? "quadrants" : "full")
                     : op0->type == PWFSREC_OP_PRE_SLOPES ? "slopes" : "frame");
             first = 0;
@@ -329,9 +338,10 @@ static int cmd_run(int argc, char **argv)
         free(modes);
     }
     const unsigned info = ctx->info;
-    /* the variant init chose (ctx->kernels: 1 ref, 2 AVX-512, 3 AVX2 where the runtime has it) */
+    /* the variant init chose (ctx->kernels, pwfsrec_kernels) */
     const char *variant = ctx->kernels == PWFSREC_KERNELS_REF ? "ref" : ctx->kernels == PWFSREC_KERNELS_AVX512 ? "avx512"
-                        : ctx->kernels == 3 ? "avx2" : "other";
+                        : ctx->kernels == PWFSREC_KERNELS_AVX2 ? "avx2"
+                        : ctx->kernels == PWFSREC_KERNELS_AVX512_BF16 ? "avx512bf16" : "other";
     pwfsrec_shutdown(ctx);
 
     bench_sort_u64(lat, (size_t)calls);
@@ -418,8 +428,8 @@ static int cmd_layers(int argc, char **argv)
         const double d = (double)bench_pct(l, (size_t)rounds, 0.5);
         const op_cost c = cost_of_op(&g->ops[k]);
         fprintf(f, "%s\n  {\"name\": \"%s\", \"p50_ns\": %.0f, \"flops\": %.0f, "
-                   "\"flops_dense\": %.0f, \"bytes\": %.0f, \"gflops\": %.2f, \"gbps\": %.2f}",
-                k ? "," : "", g->ops[k].name, d, c.flops, c.flops_dense, c.bytes_stored,
+                   "\"flops_dense\": %.0f, \"bf16_conv\": %s, \"bytes\": %.0f, \"gflops\": %.2f, \"gbps\": %.2f}",
+                k ? "," : "", g->ops[k].name, d, c.flops, c.flops_dense, c.bf16 ? "true" : "false", c.bytes_stored,
                 d > 0 ? c.flops / d : 0.0, d > 0 ? c.bytes_stored / d : 0.0);
     }
     fprintf(f, "\n]}\n");
