@@ -5,7 +5,9 @@
 # The kernels come from their own prefixed generations in $(BENCH_GEN) (fp32, fp16, bf16 storage):
 # bp_<storage> = the paper-size model + the calibration (CNN, slopes and full-frame paths),
 # bq_<storage> = the random quadrant model (CNN only), bs_<storage> = the shipped (default) model on its
-# calibration, all linked into one driver.
+# calibration; bp_bf16c and bs_bf16c = the paper and shipped builds again with `--conv-precision bf16
+# --storage bf16` (every conv after the first in bf16, docs/arithmetic.md section 4b: the fast
+# configuration), all linked into one driver.
 BENCH_OUT ?= $(BUILD)/bench
 BENCH_GEN := $(BUILD)/bench/gen
 BENCH_OBJ := $(BUILD)/bench/obj
@@ -59,12 +61,14 @@ BENCH_SRC := pwfs_bench/pwfs_bench.c pwfs_bench/bench_util.c pwfs_bench/bench_ut
 .PHONY: bench bench-smoke bench-build bench-force
 bench-force:
 
-# $(1) build name, $(2) storage, $(3) prefix, $(4) model dir, $(5) calibration dir or empty
+# $(1) build name, $(2) storage, $(3) prefix, $(4) model dir, $(5) calibration dir or empty,
+# $(6) conv precision or empty (fp32: the option left out, so the fp32 builds' .args, and so their
+# generations, stay as they were)
 define BENCH_MODEL_BUILD
 $(BENCH_GEN)/$(1)/.args: bench-force
 	@mkdir -p $$(@D)
-	@echo '--model $(4) $(if $(5),--calib $(5)) --prefix $(3) --storage $(2)' | cmp -s - $$@ || \
-	  echo '--model $(4) $(if $(5),--calib $(5)) --prefix $(3) --storage $(2)' > $$@
+	@echo '--model $(4) $(if $(5),--calib $(5)) --prefix $(3) --storage $(2)$(if $(6), --conv-precision $(6))' | cmp -s - $$@ || \
+	  echo '--model $(4) $(if $(5),--calib $(5)) --prefix $(3) --storage $(2)$(if $(6), --conv-precision $(6))' > $$@
 $(BENCH_GEN)/$(1)/.stamp: $(CODEGEN_SRC) $(BENCH_GEN)/$(1)/.args $(4)/manifest.json $(if $(5),$(5)/metadata.json) | $(VENV_STAMP)
 	$$(PY) -m pwfs_codegen generate $$$$(cat $(BENCH_GEN)/$(1)/.args) --out $$(@D) > /dev/null
 	@touch $$@
@@ -80,6 +84,10 @@ endef
 $(foreach s,$(BENCH_STORAGES),$(eval $(call BENCH_MODEL_BUILD,paper_$(s),$(s),bp_$(s),$(BENCH_PAPER_MODEL),$(BENCH_CALIB))))
 $(foreach s,$(BENCH_STORAGES),$(eval $(call BENCH_MODEL_BUILD,quad_$(s),$(s),bq_$(s),$(BENCH_QUAD_MODEL),)))
 $(eval $(call BENCH_MODEL_BUILD,shipped,$(BENCH_SHIPPED_STORAGE),bs_$(BENCH_SHIPPED_STORAGE),$(BENCH_SHIPPED_MODEL),$(BENCH_SHIPPED_CALIB)))
+# The bf16-conv builds (kernels["cnn_paper_bf16c_*"], kernels["shipped_bf16"]): the same models and
+# calibrations; in the smoke tree the same random models, so it has the same ids.
+$(eval $(call BENCH_MODEL_BUILD,paper_bf16c,bf16,bp_bf16c,$(BENCH_PAPER_MODEL),$(BENCH_CALIB),bf16))
+$(eval $(call BENCH_MODEL_BUILD,shipped_bf16c,bf16,bs_bf16c,$(BENCH_SHIPPED_MODEL),$(BENCH_SHIPPED_CALIB),bf16))
 
 # The smoke run's stand-in for a released hybrid model: a seeded random quadrant CNN with a 4-table
 # gain-scheduled linear base and a residual output (pwfs_codegen/random_model.py).
@@ -116,7 +124,8 @@ bench-build: $(BENCH_BIN) $(BENCH_OPENBLAS_BIN)
 BENCH_ARGS = --bin $(BENCH_BIN) --openblas-bin $(BENCH_OPENBLAS_BIN) --paper-model $(BENCH_PAPER_MODEL) \
   --quad-model $(BENCH_QUAD_MODEL) --calib $(BENCH_CALIB) --frames-from $(BENCH_FRAMES_FROM) \
   --lock $(BENCH_LOCK) --fifo $(BENCH_FIFO) --shipped-model $(BENCH_SHIPPED_MODEL) \
-  --shipped-calib $(BENCH_SHIPPED_CALIB) --shipped-id bs_$(BENCH_SHIPPED_STORAGE)
+  --shipped-calib $(BENCH_SHIPPED_CALIB) --shipped-id bs_$(BENCH_SHIPPED_STORAGE) --shipped-bf16-id bs_bf16c \
+  --paper-bf16c-id bp_bf16c
 bench: bench-build | $(VENV_STAMP)
 	$(PY) pwfs_bench/bench.py --out $(BENCH_OUT) $(BENCH_ARGS) --calls $(BENCH_CALLS) --calls-1t $(BENCH_CALLS_1T) \
 	  --warmup $(BENCH_WARMUP) --max-seconds $(BENCH_MAX_S) --min-calls $(BENCH_MIN_CALLS) \

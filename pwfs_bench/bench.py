@@ -64,11 +64,16 @@ class Bench(FloorRuns, KernelRuns, PeerRuns):
         if not lst["avx512"]:
             self.notes.append("this CPU has no AVX-512: the kernels ran their AVX2 variants (the widest it runs) "
                               "and the floors are AVX2 loops")
+        if "avx512_bf16" in machine["cpu_flags"]:
+            self.floors["dpbf16"] = []
+        else:
+            self.notes.append("this CPU has no AVX512_BF16: the bf16 convs ran as FMAs under FTZ+DAZ (2 per channel "
+                              "pair) and their floor is at the FMA peak; no floors.dpbf16")
         paper0 = models[f"{a.paper_prefix}_fp32"]
         h, w = paper0["frame_h"], paper0["frame_w"]
         ring, ring_info = make_ring(h, w, a.ring, a.frames_from, a.calib, seed=5)
         for m in models.values():
-            if m["id"] != a.shipped_id and (m["frame_h"], m["frame_w"]) != (h, w):
+            if m["id"] not in (a.shipped_id, a.shipped_bf16_id) and (m["frame_h"], m["frame_w"]) != (h, w):
                 raise SystemExit(f"bench: model {m['id']} has a {m['frame_h']}x{m['frame_w']} frame, "
                                  f"the paper model {h}x{w}; one ring serves all")
         self.ring_path = os.path.join(self.raw, "ring.npy")
@@ -78,6 +83,7 @@ class Bench(FloorRuns, KernelRuns, PeerRuns):
             f"{a.calls_1t} (1 thread), warm-up {a.warmup}, per-kernel cap "
             f"{str(a.max_seconds) + ' s' if a.max_seconds > 0 else 'none'}")
         self.fma()
+        self.dpbf16()
         model_dirs = {"paper": a.paper_model, "quad": a.quad_model}
         for fam, which, path in FAMILIES:
             for storage in STORAGES:
@@ -90,6 +96,16 @@ class Bench(FloorRuns, KernelRuns, PeerRuns):
                     self.run_kernel(fam, mid, path, storage, threads, cost)
                 if storage == "fp32":
                     self.layers(fam, mid, path)
+            if fam == "cnn_paper":
+                # the same paper model with every conv after the first in bf16 (and bf16 storage)
+                mid = a.paper_bf16c_id
+                if mid in models and path in models[mid]["paths"]:
+                    cost = dict(models[mid]["paths"][path])
+                    for threads in (2, 1):
+                        self.run_kernel(fam, mid, path, "bf16", threads, cost, name=f"{fam}_bf16c_{threads}t",
+                                        conv_precision="bf16")
+                else:
+                    self.notes.append(f"{fam} bf16c: not built ({mid} not linked or lacks the {path} path)")
             if fam.startswith("cnn"):
                 for engine in ("onnxruntime", "torch"):
                     try:
@@ -112,12 +128,16 @@ class Bench(FloorRuns, KernelRuns, PeerRuns):
                         log(f"OpenBLAS ({ct or 'default'}) on {fam} failed: {ex}")
         self.run_shipped(models)
         self.fma()
+        self.dpbf16()
         self.refloor_shipped()
         checks = self.bit_exact(a.calib)
         machine["loadavg_end"] = list(os.getloadavg())
         machine["steal_whole_run"] = steal_between(stat0, read_stat())
         machine["fma_peak_gflops_per_core"] = round(self.peak_per_core(), 2)
         machine["fma_peak_gflops_2_cores"] = round(2 * self.peak_per_core(), 2)
+        dp = self.dpbf16_peak_per_core()
+        machine["dpbf16_peak_gflops_per_core"] = round(dp, 2) if dp else None
+        machine["dpbf16_peak_gflops_2_cores"] = round(2 * dp, 2) if dp else None
         machine["openblas_corenames"] = sorted({p["corename"] for p in self.peers.values() if "corename" in p})
         machine["openblas_default_corename"] = next((p["corename"] for n, p in self.peers.items()
                                                      if n.startswith("openblas") and not p["coretype_requested"]), None)
@@ -191,6 +211,10 @@ def main(argv=None):
     ap.add_argument("--shipped-model", required=True, help="the default model's directory (manifest.json)")
     ap.add_argument("--shipped-calib", required=True, help="its calibration")
     ap.add_argument("--shipped-id", default="bs_fp32", help="its build linked into --bin")
+    ap.add_argument("--shipped-bf16-id", default="bs_bf16c",
+                    help="its --conv-precision bf16 --storage bf16 build (kernels[\"shipped_bf16\"])")
+    ap.add_argument("--paper-bf16c-id", default="bp_bf16c",
+                    help="the paper model's --conv-precision bf16 --storage bf16 build (cnn_paper_bf16c_*)")
     ap.add_argument("--shipped-calls", type=int, default=100000, help="measured calls of the shipped entry")
     ap.add_argument("--shipped-max-seconds", type=float, default=0, help="cap for the shipped entry (0: none)")
     ap.add_argument("--smoke", action="store_true", help="short floors (for make test)")

@@ -69,7 +69,7 @@ class KernelRuns:
     outputs' file in self.checks."""
 
     def run_kernel(self, fam, model_id, path, storage, threads, cost, name=None, calls=None, max_seconds=None,
-                   ring_path=None):
+                   ring_path=None, conv_precision="fp32"):
         name = name or f"{fam}_{storage}_{threads}t"
         if calls is None:
             calls = self.a.calls if threads == 2 else self.a.calls_1t
@@ -87,9 +87,9 @@ class KernelRuns:
         stats, hist = summarize(lat)
         bw = self.bandwidth(cost["bytes"], threads)
         bw_floor = bw["min_ns"] * cost["bytes"] / bw["bytes"] * 1e-3           # best pass, rounded-up buffer scaled
-        comp_floor = cost["flops"] / (self.peak_per_core() * threads) * 1e-3     # flop / (flop/ns) -> us
+        comp_floor = self.compute_floor_us(cost, threads)      # bf16 convs at their peak, the rest at the FMA one
         floor = max(bw_floor, comp_floor)
-        e = {"kernel": fam, "threads": threads, "dtype": storage, "path": path}
+        e = {"kernel": fam, "threads": threads, "dtype": storage, "conv_precision": conv_precision, "path": path}
         e.update(stats)
         e.update({
             "floor_us": round(floor, 3), "floor_kind": "bandwidth" if bw_floor >= comp_floor else "compute",
@@ -99,6 +99,11 @@ class KernelRuns:
             "p50_over_compute_floor": round(stats["p50_us"] / comp_floor, 3),
             "bytes": int(cost["bytes"]), "bytes_stored": int(cost["bytes_stored"]), "flops": int(cost["flops"]),
             "flops_dense": int(cost["flops_dense"]), "flops_conv": int(cost["flops_conv"]),
+            "flops_conv_bf16": int(cost["flops_conv_bf16"]),
+            # the peaks this entry's compute floor used: the best measured so far (the machine's
+            # final figures may be higher: the FMA and VDPBF16PS loops run again at the end)
+            "floor_peaks_gflops_per_core": {"fma": round(self.peak_per_core(), 3),
+                                            "bf16_convs": round(self.bf16_conv_peak_per_core(), 3)},
             "n_modes": cost["n_modes"], "model": meta["model_name"], "build_hash": meta["build_hash"][:16],
             "calls_requested": meta["calls_requested"], "warmup": meta["warmup"], "ring_frames": meta["ring_frames"],
             "failed_calls": meta["failed_calls"], "kernels_variant": meta["kernels"],
@@ -118,72 +123,102 @@ class KernelRuns:
         return e
 
     def refloor_shipped(self):
-        """The shipped entry's conv floor at the run's final FMA peak: the peak is the best of every
-        FMA measurement, and the one after the kernels may beat the one before them."""
-        if getattr(self, "shipped_entry", None) is None:
-            return
-        e, flops_conv = self.shipped_entry
-        conv_floor = flops_conv / (self.peak_per_core() * 2) * 1e-3
-        floor = conv_floor + e["floor_weights_bandwidth_us"]
-        e.update({"floor_us": round(floor, 3), "floor_convs_compute_us": round(conv_floor, 3),
-                  "p50_over_floor": round(e["p50_us"] / floor, 3)})
+        """The shipped entries' conv floors at the run's final peaks: each peak is the best of every
+        measurement of it, and the one after the kernels may beat the one before them."""
+        for e, cost in getattr(self, "shipped_entries", []):
+            self._shipped_floor(e, cost)
 
-    def run_shipped(self, models):
-        """kernels["shipped"]: the default model as an RTC calls it, raw uint16 frame -> modes on 2
-        threads, its hybrid path when it has one (else cnn); floor = its convs at the FMA peak plus
-        its weight bytes (the slopes rows the hybrid reads included) at the read bandwidth, the ops
-        running one after the other. Then the ONNX Runtime peer of the same frame -> modes work."""
-        a = self.a
-        mid = a.shipped_id
-        if mid not in models:
-            self.notes.append(f"shipped: {mid} not linked into {a.bin}")
-            return
-        man = read_manifest(a.shipped_model)
-        residual = man.get("linear_base") is not None and man.get("cnn_output") == "residual"
-        paths = models[mid]["paths"]
-        if residual and "hybrid" not in paths:
-            raise SystemExit(f"bench: {a.shipped_model} is a residual model but {mid} has no hybrid path "
-                             "(generated without a calibration?)")
-        path = "hybrid" if "hybrid" in paths else "cnn"
-        h, w = models[mid]["frame_h"], models[mid]["frame_w"]
-        if os.path.realpath(a.shipped_calib) == os.path.realpath(a.calib) and (h, w) == self.ring_hw:
-            ring_path = self.ring_path
-        else:
-            ring, info = make_ring(h, w, a.ring, a.frames_from, a.shipped_calib, seed=5)
-            ring_path = os.path.join(self.raw, "ring_shipped.npy")
-            np.save(ring_path, ring)
-            self.notes.append(f"shipped: its own ring of {info['frames']} frames ({info['source']}, "
-                              f"calibration {os.path.relpath(a.shipped_calib, ROOT)})")
-        self.shipped_ring = ring_path
-        cost = dict(paths[path])
-        e = self.run_kernel("shipped", mid, path, models[mid]["paths"][path]["storage"], 2, cost, name="shipped",
-                            calls=a.shipped_calls, max_seconds=a.shipped_max_seconds, ring_path=ring_path)
+    def _shipped_floor(self, e, cost):
+        """floor_us = the fp32 convs at the FMA peak + the bf16 convs at the VDPBF16PS peak (the FMA
+        peak where the CPU lacks AVX512_BF16) + the weights at the read bandwidth, on 2 cores."""
         bw = self.bandwidth(cost["bytes"], 2)
         bw_floor = bw["min_ns"] * cost["bytes"] / bw["bytes"] * 1e-3
-        conv_floor = cost["flops_conv"] / (self.peak_per_core() * 2) * 1e-3
-        floor = conv_floor + bw_floor
-        u = e["unpreempted"] or {}
-        e.update({
-            "floor_us": round(floor, 3), "floor_kind": "sum: convs at the FMA peak + weights at the read bandwidth",
-            "floor_convs_compute_us": round(conv_floor, 3), "floor_weights_bandwidth_us": round(bw_floor, 3),
-            "p50_over_floor": round(e["p50_us"] / floor, 3),
-            "p999_unpreempted_us": u.get("p999_us"),
-            "preempted_fraction": round(u.get("calls_preempted", 0) / e["calls"], 6) if u else None,
-            "model_dir": os.path.relpath(a.shipped_model, ROOT), "calib": os.path.relpath(a.shipped_calib, ROOT),
-            "cnn_output": man.get("cnn_output", "modes"), "input_layout": man["input"]["layout"],
-            "linear_base": (_linear_base_entry(man["linear_base"]) if residual else None),
-        })
-        self.shipped_entry = (e, cost["flops_conv"])
-        log(f"shipped ({path}): floor {floor:.1f} us = convs {conv_floor:.1f} + weights {bw_floor:.1f} us "
-            f"(x{e['p50_over_floor']:.2f}); p99.9 unpreempted {e['p999_unpreempted_us']} us, preempted "
-            f"{e['preempted_fraction']}")
+        conv32, conv16 = self.convs_floor_us(cost, 2)
+        floor = conv32 + conv16 + bw_floor
+        e["floor_peaks_gflops_per_core"] = {"fma": round(self.peak_per_core(), 3),
+                                            "bf16_convs": round(self.bf16_conv_peak_per_core(), 3)}
+        e.update({"floor_us": round(floor, 3), "floor_convs_compute_us": round(conv32 + conv16, 3),
+                  "floor_convs_fp32_compute_us": round(conv32, 3), "floor_convs_bf16_compute_us": round(conv16, 3),
+                  "floor_weights_bandwidth_us": round(bw_floor, 3), "p50_over_floor": round(e["p50_us"] / floor, 3)})
+        return floor
+
+    def run_shipped(self, models):
+        """kernels["shipped"] and kernels["shipped_bf16"]: the default model as an RTC calls it, raw uint16
+        frame -> modes on 2 threads, its hybrid path when it has one (else cnn), as built in the library's
+        storage (bs_<storage>) and with --conv-precision bf16 --storage bf16 (bs_bf16c); floor = its convs
+        at their peaks plus its weight bytes (the slopes rows the hybrid reads included) at the read
+        bandwidth, the ops running one after the other. Then the ONNX Runtime peer of the same frame ->
+        modes work (one peer: the same model), against which both get their C / ORT ratio."""
+        a = self.a
+        man = read_manifest(a.shipped_model)
+        residual = man.get("linear_base") is not None and man.get("cnn_output") == "residual"
+        self.shipped_entries = []
+        ring_path = None
+        for name, mid, conv_precision in (("shipped", a.shipped_id, "fp32"), ("shipped_bf16", a.shipped_bf16_id, "bf16")):
+            if mid not in models:
+                self.notes.append(f"{name}: {mid} not linked into {a.bin}")
+                continue
+            paths = models[mid]["paths"]
+            if residual and "hybrid" not in paths:
+                raise SystemExit(f"bench: {a.shipped_model} is a residual model but {mid} has no hybrid path "
+                                 "(generated without a calibration?)")
+            path = "hybrid" if "hybrid" in paths else "cnn"
+            if ring_path is None:
+                h, w = models[mid]["frame_h"], models[mid]["frame_w"]
+                if os.path.realpath(a.shipped_calib) == os.path.realpath(a.calib) and (h, w) == self.ring_hw:
+                    ring_path = self.ring_path
+                else:
+                    ring, info = make_ring(h, w, a.ring, a.frames_from, a.shipped_calib, seed=5)
+                    ring_path = os.path.join(self.raw, "ring_shipped.npy")
+                    np.save(ring_path, ring)
+                    self.notes.append(f"shipped: its own ring of {info['frames']} frames ({info['source']}, "
+                                      f"calibration {os.path.relpath(a.shipped_calib, ROOT)})")
+                self.shipped_ring = ring_path
+            cost = dict(paths[path])
+            e = self.run_kernel("shipped", mid, path, paths[path]["storage"], 2, cost, name=name,
+                                calls=a.shipped_calls, max_seconds=a.shipped_max_seconds, ring_path=ring_path,
+                                conv_precision=conv_precision)
+            floor = self._shipped_floor(e, cost)
+            u = e["unpreempted"] or {}
+            e.update({
+                "floor_kind": "sum: fp32 convs at the FMA peak + bf16 convs at the "
+                              + ("VDPBF16PS" if self.dpbf16_peak_per_core() else "FMA (no AVX512_BF16: 2 FMAs per pair)")
+                              + " peak + weights at the read bandwidth",
+                "p999_unpreempted_us": u.get("p999_us"),
+                "preempted_fraction": round(u.get("calls_preempted", 0) / e["calls"], 6) if u else None,
+                "model_dir": os.path.relpath(a.shipped_model, ROOT), "calib": os.path.relpath(a.shipped_calib, ROOT),
+                "cnn_output": man.get("cnn_output", "modes"), "input_layout": man["input"]["layout"],
+                "linear_base": (_linear_base_entry(man["linear_base"]) if residual else None),
+            })
+            self.shipped_entries.append((e, cost))
+            log(f"{name} ({path}): floor {floor:.1f} us = convs {e['floor_convs_fp32_compute_us']:.1f} (fp32) + "
+                f"{e['floor_convs_bf16_compute_us']:.1f} (bf16) + weights {e['floor_weights_bandwidth_us']:.1f} us "
+                f"(x{e['p50_over_floor']:.2f}); p99.9 unpreempted {e['p999_unpreempted_us']} us, preempted "
+                f"{e['preempted_fraction']}")
+        if "shipped" in self.kernels and "shipped_bf16" in self.checks and os.path.isfile(self.checks["shipped_bf16"]) \
+                and os.path.isfile(self.checks["shipped"]):
+            # the bf16 convs' effect on the modes, on the ring's first frames (docs/arithmetic.md 4b)
+            got, ref = np.load(self.checks["shipped_bf16"]), np.load(self.checks["shipped"])
+            k = min(len(got), len(ref))
+            self.kernels["shipped_bf16"]["max_abs_diff_vs_shipped_nm"] = float(
+                np.max(np.abs(got[:k].astype(np.float64) - ref[:k])))
+        if ring_path is None:
+            return
         try:
             self.engine("onnxruntime", "shipped", a.shipped_model, name="onnxruntime_shipped", ring_path=ring_path,
-                        c_check="shipped", extra=["--shipped-calib", a.shipped_calib])
+                        c_check="shipped" if "shipped" in self.checks else "shipped_bf16",
+                        extra=["--shipped-calib", a.shipped_calib])
             p = self.peers["onnxruntime_shipped"]
-            p["c_over_ort_p50"] = round(e["p50_us"] / p["p50_us"], 4)
-            e["c_over_onnxruntime_p50"] = p["c_over_ort_p50"]
-            log(f"shipped: C / ONNX Runtime (p50) = {p['c_over_ort_p50']:.3f}")
+            for name in ("shipped", "shipped_bf16"):
+                e = self.kernels.get(name)
+                if e is None:
+                    continue
+                e["c_over_onnxruntime_p50"] = round(e["p50_us"] / p["p50_us"], 4)
+                log(f"{name}: C / ONNX Runtime (p50) = {e['c_over_onnxruntime_p50']:.3f}")
+            if "shipped" in self.kernels:
+                p["c_over_ort_p50"] = self.kernels["shipped"]["c_over_onnxruntime_p50"]
+            if "shipped_bf16" in self.kernels:
+                p["c_bf16_over_ort_p50"] = self.kernels["shipped_bf16"]["c_over_onnxruntime_p50"]
         except (RuntimeError, subprocess.SubprocessError) as ex:
             self.notes.append(f"onnxruntime on the shipped model failed: {ex}")
             log(f"onnxruntime on the shipped model failed: {ex}")
@@ -222,6 +257,8 @@ class KernelRuns:
         for o in d["ops"]:
             o["p50_us"] = round(o["p50_ns"] / 1e3, 2)
             o["fma_peak_fraction"] = round(o["gflops"] / peak, 3) if peak and o["flops"] else None
+            if o.get("bf16_conv"):          # its own instruction's peak (the FMA one without AVX512_BF16)
+                o["bf16_peak_fraction"] = round(o["gflops"] / self.bf16_conv_peak_per_core(), 3)
         self.layer_profiles[fam] = d
         log(f"layers {fam}: " + ", ".join(f"{o['name']} {o['p50_us']:.0f} us" for o in d["ops"]))
 

@@ -125,6 +125,44 @@ class FloorRuns:
         """GFLOP/s of one core: the best single-core run of all FMA measurements."""
         return max(max(r["cpu0"]["best_gflops"], r["cpu1"]["best_gflops"]) for r in self.floors["fma"])
 
+    def dpbf16(self):
+        """floors["dpbf16"], beside floors["fma"] and measured the same way (pwfs-bench floor-dpbf16:
+        the VDPBF16PS peak), on a CPU with AVX512_BF16 only: there the bf16 convs run on VDPBF16PS;
+        elsewhere floor-dpbf16 refuses, the runtime runs those convs as FMAs and there is no entry."""
+        if "dpbf16" not in self.floors:
+            return
+        p = os.path.join(self.raw, f"floor_dpbf16_{len(self.floors['dpbf16'])}.json")
+        run_json([self.a.bin, "floor-dpbf16", "--seconds", self.secs(0.5, 0.05), "--json-out", p])
+        r = load_json(p)
+        r["loadavg"] = list(os.getloadavg())
+        self.floors["dpbf16"].append(r)
+        log(f"VDPBF16PS peak: cpu0 {r['cpu0']['best_gflops']:.0f}, cpu1 {r['cpu1']['best_gflops']:.0f}, both at once "
+            f"{r['both_concurrent']['best_gflops']:.0f} GFLOP/s (best)")
+
+    def dpbf16_peak_per_core(self):
+        """GFLOP/s of one core on the bf16 convs' FLOPs (2 per multiply-add, as everywhere): the best
+        single-core VDPBF16PS run where the CPU has AVX512_BF16; else None."""
+        runs = self.floors.get("dpbf16")
+        if not runs:
+            return None
+        return max(max(r["cpu0"]["best_gflops"], r["cpu1"]["best_gflops"]) for r in runs)
+
+    def bf16_conv_peak_per_core(self):
+        """The peak the bf16 convs' floor uses: VDPBF16PS where the CPU has it, else the FMA peak (the
+        emulation does 2 FMAs per channel pair, the 4 FLOPs the pair counts)."""
+        return self.dpbf16_peak_per_core() or self.peak_per_core()
+
+    def compute_floor_us(self, cost, threads):
+        """FLOPs at the peaks, us on `threads` cores: the bf16 convs' (flops_conv_bf16) at the bf16
+        conv peak, everything else (fp32 convs, linears, preprocessing) at the FMA peak."""
+        bf16 = cost.get("flops_conv_bf16", 0)
+        return ((cost["flops"] - bf16) / self.peak_per_core() + bf16 / self.bf16_conv_peak_per_core()) / threads * 1e-3
+
+    def convs_floor_us(self, cost, threads):
+        """The convs alone (the shipped entries' sum floor): (fp32 part, bf16 part), us."""
+        return (cost["flops_conv"] / (self.peak_per_core() * threads) * 1e-3,
+                cost.get("flops_conv_bf16", 0) / (self.bf16_conv_peak_per_core() * threads) * 1e-3)
+
     def bandwidth(self, nbytes, threads):
         key = f"{int(nbytes)}_{threads}t"
         if key not in self.floors["bandwidth"]:
