@@ -52,12 +52,13 @@ def plots(doc, out):
             c[c == 0] = np.nan
             e = kernels.get(n) or peers.get(n)
             lbl = f"{n} (p50 {e['p50_us']:.0f}, max {e['max_us']:.0f} us, n={e['calls']})"
-            ls = "--" if n in peers else ("-" if n.endswith("_2t") or n == "shipped" else ":")
+            ls = "--" if n in peers else ("-" if n.endswith("_2t") or n.startswith("shipped") else ":")
             ax.step(centers, c, where="mid", ls=ls, lw=1.3, label=lbl)
-        fl = [kernels[n]["floor_us"] for n in names if n in kernels and (n.endswith("fp32_2t") or n == "shipped")]
-        for f in fl:
-            ax.axvline(f, color="k", lw=0.8, alpha=0.6)
-            ax.text(f, 0.98, "fp32 floor, 2 cores ", rotation=90, va="top", ha="right", fontsize=7,
+        fl = [(kernels[n]["floor_us"], "bf16-conv" if kernels[n].get("conv_precision") == "bf16" else "fp32")
+              for n in names if n in kernels and (n.endswith(("fp32_2t", "bf16c_2t")) or n.startswith("shipped"))]
+        for f, what in fl:
+            ax.axvline(f, color="k", lw=0.8, alpha=0.6, ls="-" if what == "fp32" else "-.")
+            ax.text(f, 0.98, f"{what} floor, 2 cores ", rotation=90, va="top", ha="right", fontsize=7,
                     transform=ax.get_xaxis_transform())
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -73,6 +74,11 @@ def plots(doc, out):
         plt.close(fig)
         pngs.append(os.path.basename(p))
     return pngs
+
+
+def _dtype(k):
+    """The dtype column: the storage, and the bf16 convs where the build has them."""
+    return k["dtype"] + (" + bf16 convs" if k.get("conv_precision") == "bf16" else "")
 
 
 def _fmt(v, nd=1):
@@ -104,43 +110,58 @@ def render_md(doc, pngs):
           "| kernel | dtype | thr | calls | p50 us | p90 | p99 | p99.9 | p99.99 | max | floor us | p50 / floor | steal % | preempted |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for n, k in doc["kernels"].items():
-        L.append(f"| {k['kernel']} | {k['dtype']} | {k['threads']} | {k['calls']:,} | {k['p50_us']:,.1f} | {k['p90_us']:,.1f} | "
+        L.append(f"| {n} | {_dtype(k)} | {k['threads']} | {k['calls']:,} | {k['p50_us']:,.1f} | {k['p90_us']:,.1f} | "
                  f"{k['p99_us']:,.1f} | {k['p999_us']:,.1f} | {k['p9999_us']:,.1f} | {k['max_us']:,.1f} | "
                  f"{k['floor_us']:,.1f} ({k['floor_kind'][0]}) | {k['p50_over_floor']:.2f} | {_fmt(k['steal_pct'], 2)} | "
                  f"{k['rusage']['involuntary_ctxsw']:,} |")
     L += ["", "steal %: the hypervisor's steal ticks over all CPUs during the kernel's measured calls (/proc/stat); "
           "preempted: involuntary context switches of the bench process in that time (getrusage).",
           "", "floor = max(bandwidth floor, compute floor) for the same number of cores: (b) the best pass of a "
-          "plain read loop over a buffer of the kernel's weight bytes, (c) FLOPs / (best measured single-core FMA "
-          "peak x threads), the FLOPs counting each conv at its support pixels only (MFLOP dense: at every pixel, "
-          "for comparison; pwfs_bench/README.md). Both for every kernel:", "",
-          "| kernel | dtype | thr | weight bytes | MFLOP | MFLOP dense | bandwidth floor us | x | compute floor us | x |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+          "plain read loop over a buffer of the kernel's weight bytes, (c) FLOPs / (best measured single-core peak "
+          "x threads): the bf16 convs' FLOPs (MFLOP bf16 convs, counting cin rounded up to even) at the VDPBF16PS "
+          "peak (the FMA peak on a CPU without AVX512_BF16), all others at the FMA peak; the FLOPs count each conv "
+          "at its support pixels only (MFLOP dense: at every pixel, for comparison; pwfs_bench/README.md). Both "
+          "for every kernel:", "",
+          "| kernel | dtype | thr | weight bytes | MFLOP | MFLOP bf16 convs | MFLOP dense | bandwidth floor us | x | "
+          "compute floor us | x |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for n, k in doc["kernels"].items():
-        L.append(f"| {k['kernel']} | {k['dtype']} | {k['threads']} | {k['bytes']:,} | {k['flops'] / 1e6:,.1f} | "
-                 f"{k['flops_dense'] / 1e6:,.1f} | "
+        L.append(f"| {n} | {_dtype(k)} | {k['threads']} | {k['bytes']:,} | {k['flops'] / 1e6:,.1f} | "
+                 f"{k.get('flops_conv_bf16', 0) / 1e6:,.1f} | {k['flops_dense'] / 1e6:,.1f} | "
                  f"{k['bandwidth_floor_us']:,.1f} | {k['p50_over_bandwidth_floor']:.2f} | {k['compute_floor_us']:,.1f} | "
                  f"{k['p50_over_compute_floor']:.2f} |")
-    sh = doc["kernels"].get("shipped")
-    if sh:
+    shs = [(n, doc["kernels"][n]) for n in ("shipped", "shipped_bf16") if n in doc["kernels"]]
+    if shs:
+        sh = shs[0][1]
         ort = doc["peers"].get("onnxruntime_shipped")
         L += ["", "## The shipped reconstructor (the default model as an RTC calls it)", "",
               f"`{sh['model_dir']}` ({sh['model']}, {sh['input_layout']} input, cnn_output {sh['cnn_output']}) on "
-              f"`{sh['calib']}`, path **{sh['path']}**, {sh['dtype']}, 2 threads: raw uint16 frame in, modes out. "
-              "Floor = the convs' FLOPs at the FMA peak + the weight bytes (the slopes reconstructor rows the hybrid "
-              "reads included) at the read bandwidth, the ops running one after the other.", "",
-              "| path | calls | p50 us | p99.9 us | p99.9 unpreempted us | preempted | floor us (convs + weights) | "
-              "p50 / floor | ONNX Runtime p50 us | C / ORT (p50) |", "|---|---|---|---|---|---|---|---|---|---|",
-              f"| {sh['path']} | {sh['calls']:,} | {sh['p50_us']:,.1f} | {sh['p999_us']:,.1f} | "
-              f"{_fmt(sh['p999_unpreempted_us'])} | {100 * (sh['preempted_fraction'] or 0):.2f} % | "
-              f"{sh['floor_us']:,.1f} ({sh['floor_convs_compute_us']:,.1f} + {sh['floor_weights_bandwidth_us']:,.1f}) | "
-              f"{sh['p50_over_floor']:.2f} | {_fmt(ort['p50_us']) if ort else '-'} | "
-              f"{_fmt(ort['c_over_ort_p50'], 3) if ort else '-'} |"]
+              f"`{sh['calib']}`, path **{sh['path']}**, 2 threads: raw uint16 frame in, modes out; `shipped` as the "
+              "library builds it, `shipped_bf16` generated with `--conv-precision bf16 --storage bf16` (every conv "
+              "after the first in bf16, docs/arithmetic.md section 4b). Floor = the fp32 convs' FLOPs at the FMA "
+              "peak + the bf16 convs' at the VDPBF16PS peak (the FMA peak without AVX512_BF16) + the weight bytes "
+              "(the slopes reconstructor rows the hybrid reads included) at the read bandwidth, the ops running "
+              "one after the other.", "",
+              "| entry | path | dtype | kernels | calls | p50 us | p99.9 us | p99.9 unpreempted us | preempted | "
+              "floor us (fp32 convs + bf16 convs + weights) | p50 / floor | ONNX Runtime p50 us | C / ORT (p50) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for n, e in shs:
+            L.append(f"| {n} | {e['path']} | {_dtype(e)} | {e['kernels_variant']} | {e['calls']:,} | {e['p50_us']:,.1f} | "
+                     f"{e['p999_us']:,.1f} | {_fmt(e['p999_unpreempted_us'])} | "
+                     f"{100 * (e['preempted_fraction'] or 0):.2f} % | {e['floor_us']:,.1f} "
+                     f"({e['floor_convs_fp32_compute_us']:,.1f} + {e['floor_convs_bf16_compute_us']:,.1f} + "
+                     f"{e['floor_weights_bandwidth_us']:,.1f}) | {e['p50_over_floor']:.2f} | "
+                     f"{_fmt(ort['p50_us']) if ort else '-'} | {_fmt(e.get('c_over_onnxruntime_p50'), 3)} |")
+        b = doc["kernels"].get("shipped_bf16")
+        if b and "max_abs_diff_vs_shipped_nm" in b:
+            L += ["", f"shipped_bf16's modes against shipped's on the first ring frames: max |diff| "
+                  f"{b['max_abs_diff_vs_shipped_nm']:.3g} nm."]
         if ort:
             ov = ort.get("session_run_overhead") or {}
-            L += ["", f"ONNX Runtime peer: {ort.get('onnx', '')}; timed from Python around `sess.run` of the raw "
-                  f"frame (an empty `sess.run` costs {_fmt(ov.get('p50_us'))} us p50 here); max |diff| vs the C "
-                  f"path {ort.get('max_abs_diff_vs_c_nm', float('nan')):.2g} nm (|modes| up to "
+            L += ["", f"ONNX Runtime peer (fp32, the same model for both entries): {ort.get('onnx', '')}; timed "
+                  f"from Python around `sess.run` of the raw frame (an empty `sess.run` costs "
+                  f"{_fmt(ov.get('p50_us'))} us p50 here); max |diff| vs the C path "
+                  f"{ort.get('max_abs_diff_vs_c_nm', float('nan')):.2g} nm (|modes| up to "
                   f"{ort.get('max_abs_c_nm', float('nan')):.3g} nm)."]
     L += ["", "## Peers (same matrices, same model, same run)", "",
           "| peer | threads | calls | p50 us | p90 | p99 | p99.9 | p99.99 | max | what ran |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -192,8 +213,17 @@ def render_md(doc, pngs):
                  f"CPU 0 {r['cpu0']['best_gflops']:.1f} GFLOP/s best ({r['cpu0']['median_gflops']:.1f} median), CPU 1 "
                  f"{r['cpu1']['best_gflops']:.1f} ({r['cpu1']['median_gflops']:.1f}), both at once "
                  f"{r['both_concurrent']['best_gflops']:.1f} ({r['both_concurrent']['median_gflops']:.1f}).")
-    L.append(f"- Compute floors use the best single-core value x threads: {m['fma_peak_gflops_per_core']:.1f} GFLOP/s "
-             f"per core, {m['fma_peak_gflops_2_cores']:.1f} on 2 cores.")
+    for i, r in enumerate(doc["floors"].get("dpbf16", [])):
+        L.append(f"- VDPBF16PS peak ({'start' if i == 0 else 'end'} of the run; AVX512_BF16, 16 independent zmm "
+                 f"accumulators, 64 FLOPs per instruction): CPU 0 {r['cpu0']['best_gflops']:.1f} GFLOP/s best "
+                 f"({r['cpu0']['median_gflops']:.1f} median), CPU 1 {r['cpu1']['best_gflops']:.1f} "
+                 f"({r['cpu1']['median_gflops']:.1f}), both at once {r['both_concurrent']['best_gflops']:.1f} "
+                 f"({r['both_concurrent']['median_gflops']:.1f}).")
+    L.append(f"- Compute floors use the best single-core value x threads: FMA {m['fma_peak_gflops_per_core']:.1f} GFLOP/s "
+             f"per core, {m['fma_peak_gflops_2_cores']:.1f} on 2 cores; "
+             + (f"VDPBF16PS {m['dpbf16_peak_gflops_per_core']:.1f} per core, {m['dpbf16_peak_gflops_2_cores']:.1f} "
+                "on 2 cores (the bf16 convs)." if m.get("dpbf16_peak_gflops_per_core")
+                else "no AVX512_BF16: the bf16 convs at the FMA peak (2 FMAs per channel pair)."))
     L += ["", "Read loop (floor = best pass of the better of two patterns: one sequential stream per thread, or 8 "
           "interleaved streams per thread, each for half the time):", "",
           "| read buffer | threads | pattern | passes | best us | GB/s (best) | median us | GB/s (median) | p99 us |",

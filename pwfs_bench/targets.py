@@ -50,6 +50,17 @@ def targets(kernels, peers, fifo):
         if ortq:
             add("quadrant CNN fp32: >= 3 x faster than ONNX Runtime (median)", ortq["p50_us"] >= 3 * q["p50_us"],
                 f"ONNX Runtime {ortq['p50_us']:.1f} us / {q['p50_us']:.1f} us = x{ortq['p50_us'] / q['p50_us']:.2f}")
+    # the issue's full-frame target, on the fp32 build and on the bf16-conv one
+    for key, label in (("cnn_paper_fp32_2t", "fp32"), ("cnn_paper_bf16c_2t", "bf16 convs + bf16 storage")):
+        k = K.get(key)
+        if k:
+            add(f"paper CNN {label}: median <= 600 us on 2 cores", k["p50_us"] <= 600.0,
+                f"median {k['p50_us']:.1f} us (floor {k['floor_us']:.1f} us, {k['floor_kind']})")
+    ort_s = P.get("onnxruntime_shipped")
+    for key, label in (("shipped", "shipped"), ("shipped_bf16", "shipped, bf16 convs + bf16 storage")):
+        e = K.get(key)
+        if e:
+            shipped_targets(add, e, ort_s, label)
     for fam in ("cnn_paper", "cnn_quadrant"):
         k2, k1 = K.get(f"{fam}_fp32_2t"), K.get(f"{fam}_fp32_1t")
         if k2 and k1:
@@ -69,6 +80,28 @@ def targets(kernels, peers, fifo):
             if fifo > 0 else "not requested (BENCH_FIFO=0: on this shared 2-core VM two SCHED_FIFO "
                              "spinners would starve the other users' work); make bench BENCH_FIFO=80")
     return T
+
+
+def shipped_targets(add, e, ort, label):
+    """The issue's targets of the shipped reconstructor (2 threads, raw frame -> modes): median <= 150 us,
+    p99.9 over the unpreempted calls <= 250 us, >= 6 x faster than ONNX Runtime on the same work (median),
+    tails: p99.9 <= 1.5 x median (every call counted; the unpreempted ratio beside it)."""
+    p50 = e["p50_us"]
+    add(f"{label}: median <= 150 us", p50 <= 150.0,
+        f"median {p50:.1f} us, floor {e['floor_us']:.1f} us (x{e['p50_over_floor']:.2f}), kernels {e['kernels_variant']}")
+    pu = e.get("p999_unpreempted_us")
+    add(f"{label}: p99.9 unpreempted <= 250 us", None if pu is None else pu <= 250.0,
+        "no unpreempted calls" if pu is None else
+        f"p99.9 over the {e['unpreempted'].get('calls', 0):,} unpreempted calls {pu:.1f} us "
+        f"({100 * (e['preempted_fraction'] or 0):.2f} % of calls preempted)")
+    if ort:
+        add(f"{label}: >= 6 x faster than ONNX Runtime (median)", ort["p50_us"] >= 6 * p50,
+            f"ONNX Runtime {ort['p50_us']:.1f} us / {p50:.1f} us = x{ort['p50_us'] / p50:.2f}")
+    else:
+        add(f"{label}: >= 6 x faster than ONNX Runtime (median)", None, "no ONNX Runtime peer in this run")
+    add(f"{label}: tails p99.9 <= 1.5 x median", e["p999_us"] <= 1.5 * p50,
+        f"p99.9 {e['p999_us']:.1f} us = x{e['p999_us'] / p50:.2f} of the median"
+        + (f"; unpreempted x{pu / p50:.2f}" if pu is not None else ""))
 
 
 def unpreempted_detail(ours, peer):
