@@ -39,10 +39,58 @@ def test_json_has_the_issue_5_schema(smoke):
         for key in KERNEL_KEYS:
             assert key in k, f"{name} lacks {key}"
         assert k["threads"] in (1, 2) and k["dtype"] in ("fp32", "fp16", "bf16")
+        assert k["conv_precision"] in ("fp32", "bf16")
         assert all(isinstance(k[q], (int, float)) for q in KERNEL_KEYS[2:])
     for dtype in ("fp32", "fp16", "bf16"):
         for threads in (1, 2):
             assert f"mvm_slopes_{dtype}_{threads}t" in smoke["kernels"]
+    for threads in (1, 2):
+        assert f"cnn_paper_bf16c_{threads}t" in smoke["kernels"]
+    assert {"shipped", "shipped_bf16"} <= set(smoke["kernels"])
+
+
+def test_bf16_conv_entries_and_floors(smoke):
+    """The bf16-conv builds (bp_bf16c, bs_bf16c: --conv-precision bf16 --storage bf16) count their bf16
+    convs' FLOPs apart (flops_conv_bf16 > 0, only the first conv left in fp32: flops_conv > 0), the fp32
+    builds have none; every compute floor is the fp32 FLOPs at the FMA peak plus the bf16 convs' at the
+    VDPBF16PS peak, measured (floors.dpbf16) exactly where the CPU has AVX512_BF16, else the FMA peak."""
+    m, K = smoke["machine"], smoke["kernels"]
+    has_bf16 = "avx512_bf16" in m["cpu_flags"]
+    assert ("dpbf16" in smoke["floors"]) == has_bf16
+    assert (m["dpbf16_peak_gflops_per_core"] is not None) == has_bf16
+    fma = m["fma_peak_gflops_per_core"]
+    dp = m["dpbf16_peak_gflops_per_core"] if has_bf16 else fma
+    if has_bf16:
+        runs = smoke["floors"]["dpbf16"]
+        assert len(runs) == 2 and all(r["isa"] == "avx512bf16" for r in runs)
+        assert dp == pytest.approx(max(max(r["cpu0"]["best_gflops"], r["cpu1"]["best_gflops"]) for r in runs),
+                                   abs=0.01)
+        assert dp > 0
+    else:
+        assert any("AVX512_BF16" in n for n in smoke["notes"])
+    for name, k in K.items():
+        bf16 = name.startswith("cnn_paper_bf16c_") or name == "shipped_bf16"
+        assert k["conv_precision"] == ("bf16" if bf16 else "fp32"), name
+        assert k["floor_us"] > 0 and k["compute_floor_us"] > 0, name
+        if bf16:
+            assert k["flops_conv_bf16"] > 0 and k["flops_conv"] > 0 and k["dtype"] == "bf16", name
+        else:
+            assert k["flops_conv_bf16"] == 0, name
+        # the peaks known when the entry ran (the run's final ones, in machine, can only be higher)
+        pk = k["floor_peaks_gflops_per_core"]
+        assert 0 < pk["fma"] <= fma + 0.01 and 0 < pk["bf16_convs"] <= dp + 0.01, name
+        assert pk["bf16_convs"] > pk["fma"] if has_bf16 else pk["bf16_convs"] == pk["fma"], name
+        if name.startswith("shipped"):      # refloored at the final peaks
+            assert pk == {"fma": pytest.approx(fma, abs=0.01), "bf16_convs": pytest.approx(dp, abs=0.01)}, name
+            continue
+        want = ((k["flops"] - k["flops_conv_bf16"]) / pk["fma"] + k["flops_conv_bf16"] / pk["bf16_convs"]) \
+            / k["threads"] * 1e-3
+        assert k["compute_floor_us"] == pytest.approx(want, rel=2e-3, abs=2e-3), name
+    # the same paper network: its first conv's FLOPs stay fp32, the rest move to the bf16 count (an odd
+    # cin counted rounded up to even, so never fewer)
+    p32, p16 = K["cnn_paper_fp32_2t"], K["cnn_paper_bf16c_2t"]
+    assert p16["flops_conv"] < p32["flops_conv"] <= p16["flops_conv"] + p16["flops_conv_bf16"]
+    assert p16["kernels_variant"] == ("avx512bf16" if has_bf16 else p32["kernels_variant"])
 
 
 def test_peers_and_histograms(smoke):
@@ -66,6 +114,12 @@ def test_peers_and_histograms(smoke):
 def test_report_and_plots_exist(smoke):
     md = open(os.path.join(OUT, "latency.md")).read()
     assert "## Targets" in md and "## Kernels" in md
+    for t in ("paper CNN fp32: median <= 600 us", "paper CNN bf16 convs + bf16 storage: median <= 600 us",
+              "shipped: median <= 150 us", "shipped, bf16 convs + bf16 storage: median <= 150 us",
+              "shipped, bf16 convs + bf16 storage: p99.9 unpreempted <= 250 us",
+              "shipped, bf16 convs + bf16 storage: >= 6 x faster than ONNX Runtime (median)",
+              "shipped, bf16 convs + bf16 storage: tails p99.9 <= 1.5 x median"):
+        assert t in md, t
     for fam in ("cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame", "shipped"):
         p = os.path.join(OUT, f"hist_{fam}.png")
         assert os.path.getsize(p) > 1000
@@ -107,12 +161,14 @@ def test_unpreempted_tails_partition_the_calls(smoke):
     assert "## Tails with and without preemption" in open(os.path.join(OUT, "latency.md")).read()
 
 
-def test_shipped_entry(smoke):
-    """kernels["shipped"]: the smoke's default model is a residual model with a linear base, so the
-    hybrid path ran, on 2 threads, the requested calls; its statistics, preemption counts and floor
-    hold together (the floor is the convs' compute floor plus the weights' bandwidth floor, the
+@pytest.mark.parametrize("name", ["shipped", "shipped_bf16"])
+def test_shipped_entry(smoke, name):
+    """kernels["shipped"] and kernels["shipped_bf16"] (the same model, --conv-precision bf16 --storage
+    bf16): the smoke's default model is a residual model with a linear base, so the hybrid path ran,
+    on 2 threads, the requested calls; its statistics, preemption counts and floor hold together (the
+    floor is the convs' compute floor, fp32 and bf16 parts, plus the weights' bandwidth floor, the
     weights counting the slopes rows the hybrid reads)."""
-    e = smoke["kernels"]["shipped"]
+    e = smoke["kernels"][name]
     assert e["path"] == "hybrid" and e["kernel"] == "shipped" and e["threads"] == 2
     assert e["cnn_output"] == "residual" and e["input_layout"] == "quadrants"
     assert e["linear_base"] == {"n_modes": 400, "gain_tables": 4}
@@ -126,7 +182,22 @@ def test_shipped_entry(smoke):
         assert u["p50_us"] <= e["p999_unpreempted_us"] <= e["max_us"]
     assert 0 < e["floor_convs_compute_us"] and 0 < e["floor_weights_bandwidth_us"]
     assert e["floor_us"] == pytest.approx(e["floor_convs_compute_us"] + e["floor_weights_bandwidth_us"], abs=2e-3)
+    assert e["floor_convs_compute_us"] == pytest.approx(
+        e["floor_convs_fp32_compute_us"] + e["floor_convs_bf16_compute_us"], abs=2e-3)
     assert e["p50_over_floor"] == pytest.approx(e["p50_us"] / e["floor_us"], rel=1e-2)
+    peak = smoke["machine"]["fma_peak_gflops_per_core"]
+    dp = smoke["machine"]["dpbf16_peak_gflops_per_core"] or peak
+    assert e["floor_convs_fp32_compute_us"] == pytest.approx(e["flops_conv"] / (2 * peak) * 1e-3, rel=1e-3)
+    assert e["floor_convs_bf16_compute_us"] == pytest.approx(e["flops_conv_bf16"] / (2 * dp) * 1e-3, rel=1e-3,
+                                                             abs=1e-3)
+    assert sum(smoke["histograms"]["series"][name]["counts"]) == e["calls"]
+    ort = smoke["peers"]["onnxruntime_shipped"]
+    assert e["c_over_onnxruntime_p50"] == pytest.approx(e["p50_us"] / ort["p50_us"], rel=1e-3)
+    if name == "shipped_bf16":
+        # the same model: the bf16 convs move the modes by rounding only (random weights: a loose bound)
+        assert e["flops_conv_bf16"] > 0 and e["dtype"] == "bf16"
+        assert 0 <= e["max_abs_diff_vs_shipped_nm"] <= 0.05 * ort["max_abs_c_nm"]
+        return
     # weights: the quadrant CNN's (4 x 16 x 25 + 2 x 16 x 16 x 25 + 16 x 25 conv weights, biases, the fc)
     # plus 400 rows of the 5616 slopes, plus one gain table and the three edges
     cnn = smoke["kernels"]["cnn_quadrant_fp32_2t"]
@@ -154,7 +225,8 @@ def test_shipped_onnxruntime_peer(smoke):
     assert p["max_abs_diff_vs_c_nm"] <= 1e-4 * p["max_abs_c_nm"]
     assert 0 < p["session_run_overhead"]["p50_us"] < p["p50_us"]
     md = open(os.path.join(OUT, "latency.md")).read()
-    assert "## The shipped reconstructor" in md and "| hybrid | 300 |" in md
+    assert "## The shipped reconstructor" in md
+    assert "| shipped | hybrid | fp32 |" in md and "| shipped_bf16 | hybrid | bf16 + bf16 convs |" in md
 
 
 @pytest.mark.parametrize("flux_bins", [1, 3])
