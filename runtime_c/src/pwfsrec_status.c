@@ -11,7 +11,7 @@ const char *pwfsrec_status_string(pwfsrec_status st)
     case PWFSREC_E_CTX_SIZE: return "context storage is smaller than this model needs";
     case PWFSREC_E_ARG: return "an argument or option is out of range";
     case PWFSREC_E_PATH: return "this model was generated without that path (no calibration given; slopes_gc and hybrid also need the manifest's linear_base, hybrid a residual network)";
-    case PWFSREC_E_CPU: return "the requested kernel variant needs AVX-512, which this CPU lacks";
+    case PWFSREC_E_CPU: return "the requested kernel set needs an instruction set this CPU lacks (AVX2, AVX-512 or AVX512_BF16)";
     case PWFSREC_E_THREAD: return "the worker thread could not be started (a library without the POSIX layer has none: set start_worker = 0)";
     case PWFSREC_E_FPENV: return "floating-point environment is not round-to-nearest without FTZ/DAZ";
     case PWFSREC_E_SATURATED: return "frame has a saturated pixel";

@@ -2,13 +2,14 @@
 against build/bin/pwfs-reconstruct on every path the built model has, and sim_ref's frame chain
 (build/lib/libpwfsloop_sim.so) against `pwfs-sim frame`, noiseless and noisy; the noisy frames'
 statistics against the photometry."""
+import json
 import os
 import subprocess
 
 import numpy as np
 import pytest
 
-from pwfs_loop.runtime import Runtime, RuntimeStatusError
+from pwfs_loop.runtime import KERNELS, Runtime, RuntimeStatusError
 from pwfs_loop.wfs import Wfs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -66,6 +67,27 @@ def test_runtime_binding_is_bit_exact_with_the_cli(rt, tmp_path):
         f32 = fr[:2].astype(np.float32) * np.float32(0.37)
         for i in range(2):
             assert np.array_equal(rt.reconstruct(f32[i], path).view(np.uint32), want32[i].view(np.uint32))
+
+
+def test_runtime_binding_every_kernel_set_gives_the_same_bits(rt):
+    """Each kernel set the CPU runs (pwfs-reconstruct --info) gives AUTO's bits on every path; a set
+    it lacks is refused at init with the status string, not run."""
+    cpu = json.loads(subprocess.run([CLI, "--info"], capture_output=True, text=True, check=True).stdout)["kernels"]["cpu"]
+    fr = frames_for(rt, 2, 3)
+    want = {p: [rt.reconstruct(f, p).copy() for f in fr] for p in rt.paths}
+    for k in sorted(set(KERNELS) - {"auto"}):
+        if k not in cpu:
+            with pytest.raises(RuntimeStatusError) as e:
+                Runtime(SO, kernels=k)
+            assert "this CPU lacks" in e.value.status_name, e.value.status_name
+            continue
+        r = Runtime(SO, kernels=k)
+        try:
+            for p in rt.paths:
+                for i, f in enumerate(fr):
+                    assert np.array_equal(r.reconstruct(f, p).view(np.uint32), want[p][i].view(np.uint32)), (k, p)
+        finally:
+            r.close()
 
 
 def test_runtime_binding_refuses_what_it_would_have_to_copy(rt):
