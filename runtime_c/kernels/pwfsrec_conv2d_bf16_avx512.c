@@ -11,6 +11,7 @@
 #include <immintrin.h>
 
 #include "pwfsrec_kernels.h"
+#include "pwfsrec_conv_groups.h"
 #include "pwfsrec_conv_store_avx512.h"
 
 #define CONV_TILES(NC, NT)                                                                          \
@@ -68,26 +69,7 @@ __attribute__((noinline)) static void conv_groups(const pwfsrec_conv_args *a, co
 {
     const int32_t taps = (a->cin + 1) / 2 * 2 * a->kernel * a->kernel;   /* floats per channel */
     const float *wg = a->w_blocked;
-    int32_t c0 = 0, left = a->cout;
-    /* channel groups 8, 4, 2, 1 in the generator's greedy order (pwfs_codegen/layout.py) */
-    for (int32_t g = 8; g >= 1; g /= 2) {
-        while (left >= g) {
-            int32_t t = t0;
-            switch (g) {   /* multi-tile blocks first, then the left-over tiles one by one */
-            case 8:  conv_tiles_8_3(a, x, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 3 * 3;
-                     conv_tiles_8_1(a, x, out, wg, c0, t, t1); break;
-            case 4:  conv_tiles_4_4(a, x, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 4 * 4;
-                     conv_tiles_4_1(a, x, out, wg, c0, t, t1); break;
-            case 2:  conv_tiles_2_8(a, x, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 8 * 8;
-                     conv_tiles_2_1(a, x, out, wg, c0, t, t1); break;
-            default: conv_tiles_1_8(a, x, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 8 * 8;
-                     conv_tiles_1_1(a, x, out, wg, c0, t, t1); break;
-            }
-            wg += (size_t)taps * g;
-            c0 += g;
-            left -= g;
-        }
-    }
+    PWFSREC_CONV_GROUPS_AVX512(a, x, out, wg, taps, t0, t1);
 }
 
 pwfsrec_status pwfsrec_conv2d_bf16_avx512(const pwfsrec_op *op, const void *in, void *out, int part, int n_parts)

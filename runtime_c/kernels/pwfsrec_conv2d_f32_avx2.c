@@ -14,6 +14,7 @@
 #include <immintrin.h>
 
 #include "pwfsrec_kernels.h"
+#include "pwfsrec_conv_groups.h"
 #include "pwfsrec_conv_store_avx2.h"
 
 #define CONV_TILES(NC, NT)                                                                          \
@@ -69,25 +70,6 @@ pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, vo
     pwfsrec_share(a->n_tiles, part, n_parts, &t0, &t1);
     const int32_t taps = a->cin * a->kernel * a->kernel;
     const float *wg = a->w_blocked;
-    int32_t c0 = 0, left = a->cout;
-    /* channel groups 8, 4, 2, 1 in the generator's greedy order (pwfs_codegen/layout.py) */
-    for (int32_t g = 8; g >= 1; g /= 2) {
-        while (left >= g) {
-            int32_t t = t0;
-            switch (g) {   /* multi-tile blocks first, then the left-over tiles one by one */
-            case 8:  conv_tiles_4_1(a, in, out, wg, 8, c0, t0, t1);          /* channels 0..3 */
-                     conv_tiles_4_1(a, in, out, wg + 4, 8, c0 + 4, t0, t1);  /* channels 4..7 */
-                     break;
-            case 4:  conv_tiles_4_1(a, in, out, wg, 4, c0, t0, t1); break;
-            case 2:  conv_tiles_2_2(a, in, out, wg, 2, c0, t, t1); t = t0 + (t1 - t0) / 2 * 2;
-                     conv_tiles_2_1(a, in, out, wg, 2, c0, t, t1); break;
-            default: conv_tiles_1_4(a, in, out, wg, 1, c0, t, t1); t = t0 + (t1 - t0) / 4 * 4;
-                     conv_tiles_1_1(a, in, out, wg, 1, c0, t, t1); break;
-            }
-            wg += (size_t)taps * g;
-            c0 += g;
-            left -= g;
-        }
-    }
+    PWFSREC_CONV_GROUPS_AVX2(a, in, out, wg, taps, t0, t1);
     return PWFSREC_OK;
 }

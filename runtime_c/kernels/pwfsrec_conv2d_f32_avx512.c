@@ -15,6 +15,7 @@
 #include <immintrin.h>
 
 #include "pwfsrec_kernels.h"
+#include "pwfsrec_conv_groups.h"
 #include "pwfsrec_conv_store_avx512.h"
 
 #define CONV_TILES(NC, NT)                                                                          \
@@ -72,25 +73,6 @@ pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, 
     pwfsrec_share(a->n_tiles, part, n_parts, &t0, &t1);
     const int32_t taps = a->cin * a->kernel * a->kernel;
     const float *wg = a->w_blocked;
-    int32_t c0 = 0, left = a->cout;
-    /* channel groups 8, 4, 2, 1 in the generator's greedy order (pwfs_codegen/layout.py) */
-    for (int32_t g = 8; g >= 1; g /= 2) {
-        while (left >= g) {
-            int32_t t = t0;
-            switch (g) {   /* multi-tile blocks first, then the left-over tiles one by one */
-            case 8:  conv_tiles_8_3(a, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 3 * 3;
-                     conv_tiles_8_1(a, in, out, wg, c0, t, t1); break;
-            case 4:  conv_tiles_4_4(a, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 4 * 4;
-                     conv_tiles_4_1(a, in, out, wg, c0, t, t1); break;
-            case 2:  conv_tiles_2_8(a, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 8 * 8;
-                     conv_tiles_2_1(a, in, out, wg, c0, t, t1); break;
-            default: conv_tiles_1_8(a, in, out, wg, c0, t, t1); t = t0 + (t1 - t0) / 8 * 8;
-                     conv_tiles_1_1(a, in, out, wg, c0, t, t1); break;
-            }
-            wg += (size_t)taps * g;
-            c0 += g;
-            left -= g;
-        }
-    }
+    PWFSREC_CONV_GROUPS_AVX512(a, in, out, wg, taps, t0, t1);
     return PWFSREC_OK;
 }
