@@ -55,14 +55,7 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const uint32_t *i
     }                                                                                                \
 }
 
-CONV_TILES(8, 3)
-CONV_TILES(4, 4)
-CONV_TILES(2, 8)
-CONV_TILES(1, 8)
-CONV_TILES(8, 1)
-CONV_TILES(4, 1)
-CONV_TILES(2, 1)
-CONV_TILES(1, 1)
+PWFSREC_CONV_BLOCKS_AVX512(CONV_TILES)
 
 __attribute__((noinline)) static void conv_groups(const pwfsrec_conv_args *a, const uint32_t *x, void *out,
                                                   int32_t t0, int32_t t1)
@@ -81,9 +74,6 @@ pwfsrec_status pwfsrec_conv2d_bf16_avx512(const pwfsrec_op *op, const void *in, 
     if (a->pad > a->geom.halo || a->kernel != 2 * a->pad + 1) return PWFSREC_E_ARG;
     int32_t t0, t1;
     pwfsrec_share(a->n_tiles, part, n_parts, &t0, &t1);
-    const unsigned int csr = _mm_getcsr();
-    _mm_setcsr(csr | 0x8040u);             /* FTZ (bit 15) and DAZ (bit 6) */
-    conv_groups(a, (const uint32_t *)in, out, t0, t1);
-    _mm_setcsr(csr);
+    PWFSREC_WITH_FTZ_DAZ(conv_groups(a, (const uint32_t *)in, out, t0, t1));
     return PWFSREC_OK;
 }

@@ -50,14 +50,7 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const uint32_t *i
     }                                                                                                \
 }
 
-CONV_TILES(8, 3)
-CONV_TILES(4, 4)
-CONV_TILES(2, 8)
-CONV_TILES(1, 8)
-CONV_TILES(8, 1)
-CONV_TILES(4, 1)
-CONV_TILES(2, 1)
-CONV_TILES(1, 1)
+PWFSREC_CONV_BLOCKS_AVX512(CONV_TILES)
 
 pwfsrec_status pwfsrec_conv2d_bf16_avx512bf16(const pwfsrec_op *op, const void *in, void *out, int part,
                                               int n_parts)

@@ -53,11 +53,7 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, 
     }                                                                                                \
 }
 
-CONV_TILES(4, 1)
-CONV_TILES(2, 2)
-CONV_TILES(2, 1)
-CONV_TILES(1, 4)
-CONV_TILES(1, 1)
+PWFSREC_CONV_BLOCKS_AVX2(CONV_TILES)
 
 pwfsrec_status pwfsrec_conv2d_f32_avx2(const pwfsrec_op *op, const float *in, void *out, int part, int n_parts)
 {

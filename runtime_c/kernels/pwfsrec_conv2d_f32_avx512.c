@@ -53,14 +53,7 @@ static void conv_tiles_##NC##_##NT(const pwfsrec_conv_args *a, const float *in, 
     }                                                                                                \
 }
 
-CONV_TILES(8, 3)
-CONV_TILES(4, 4)
-CONV_TILES(2, 8)
-CONV_TILES(1, 8)
-CONV_TILES(8, 1)
-CONV_TILES(4, 1)
-CONV_TILES(2, 1)
-CONV_TILES(1, 1)
+PWFSREC_CONV_BLOCKS_AVX512(CONV_TILES)
 
 pwfsrec_status pwfsrec_conv2d_f32_avx512(const pwfsrec_op *op, const float *in, void *out, int part, int n_parts)
 {

@@ -56,4 +56,19 @@
         }                                                                                        \
     } while (0)
 
+/* The blocks each ISA's kernels instantiate: M(NC, NT) defines conv_tiles_<NC>_<NT> */
+#define PWFSREC_CONV_BLOCKS_AVX512(M) M(8, 3) M(4, 4) M(2, 8) M(1, 8) M(8, 1) M(4, 1) M(2, 1) M(1, 1)
+#define PWFSREC_CONV_BLOCKS_AVX2(M) M(4, 1) M(2, 2) M(2, 1) M(1, 4) M(1, 1)
+
+/* `call` with MXCSR's FTZ (bit 15) and DAZ (bit 6) set, the caller's MXCSR restored after: the bf16
+ * convs' FMA kernels. `call` must be a function the compiler does not inline (the writes of MXCSR
+ * do not order the arithmetic around them). Needs <immintrin.h>. */
+#define PWFSREC_WITH_FTZ_DAZ(call)                                                                 \
+    do {                                                                                         \
+        const unsigned int csr_ = _mm_getcsr();                                                  \
+        _mm_setcsr(csr_ | 0x8040u);                                                              \
+        call;                                                                                    \
+        _mm_setcsr(csr_);                                                                        \
+    } while (0)
+
 #endif
