@@ -303,13 +303,14 @@ test-valgrind: $(GOLDEN_ROOT)/small/pwfs-golden $(GOLDEN_ROOT)/small/pwfs-latenc
 	valgrind -q --error-exitcode=3 --leak-check=full --errors-for-leak-kinds=definite $(GOLDEN_ROOT)/small/pwfs-latency --frames $(GOLDEN_ROOT)/small/vectors/frames_u16.npy --calls 50 --warmup 5 --kernels all
 test: test-runtime-sanitize example
 
-# ---- -O0 build of the small set: optimisation changes no bit (every variant, its own build tree) --
+# ---- -O0 build of the small and hyb_bf16 sets: optimisation changes no bit (every variant, own tree) --
 # OPT=-O0 for the runtime, the model and the harness, RT_SIMD_OPT=-O0 for the intrinsics kernels.
 O0_BUILD := $(BUILD)/o0
 .PHONY: test-o0
 test-o0:
-	$(MAKE) --no-print-directory BUILD=$(O0_BUILD) OPT="-O0 -g" RT_SIMD_OPT=-O0 $(O0_BUILD)/tests/golden_small
+	$(MAKE) --no-print-directory BUILD=$(O0_BUILD) OPT="-O0 -g" RT_SIMD_OPT=-O0 $(O0_BUILD)/tests/golden_small $(O0_BUILD)/tests/golden_hyb_bf16
 	$(O0_BUILD)/tests/golden_small
+	$(O0_BUILD)/tests/golden_hyb_bf16
 test: test-o0
 
 # ---- Fuzz target on the frame-input path (libFuzzer, clang), short run in make test --------------
