@@ -39,6 +39,9 @@ def parse(argv):
     ap.add_argument("--modes", type=int, default=400, help="KL modes estimated (default 400)")
     ap.add_argument("--calib", help="calibration directory (default: the one the dataset names)")
     ap.add_argument("--map", action="store_true", help="add the Gaussian prior (MAP)")
+    ap.add_argument("--prior-rms", choices=["fixed", "start"], default="fixed",
+                    help="MAP: the prior as it is (fixed) or scaled per frame to the RSS of its "
+                    "starting estimate (start: empirical Bayes, pwfs_bound/estimate.py)")
     ap.add_argument("--prior-data", help="dataset whose coeffs.npy gives the prior variances "
                                          "(default: --data)")
     ap.add_argument("--pixels", choices=["all", "valid"], default="all",
@@ -154,6 +157,8 @@ def check_inputs(a):
         prior = pf
     elif a.prior_data:
         raise BadInput("--prior-data needs --map")
+    if a.prior_rms != "fixed" and not a.map:
+        raise BadInput("--prior-rms needs --map")
     if a.max_iter < 1 or a.batch < 1 or a.save_every < 1 or not a.gtol > 0:
         raise BadInput("--max-iter, --batch, --save-every and --gtol must be positive")
     out = Path(a.out)
@@ -177,6 +182,8 @@ def check_inputs(a):
         "gtol": a.gtol, "pixels": a.pixels, "dtype": "float64" if a.float64 else "float32",
         "magnitude": float(meta["magnitude"]), "start": str(start.resolve()),
     }
+    if a.prior_rms != "fixed":      # only then, so that earlier partial results still resume
+        config["prior_rms"] = a.prior_rms
     return config, pd, device, out
 
 
@@ -195,7 +202,7 @@ def _atomic_save_json(path: Path, obj):
 def run(a) -> int:
     config, pd, device, out = check_inputs(a)
     import torch
-    from .estimate import LIKELIHOOD, DetectorModel, Estimator, prior_variances
+    from .estimate import LIKELIHOOD, DetectorModel, Estimator, prior_scale_from_start, prior_variances
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     sidecar = out.with_suffix(".json")
@@ -239,7 +246,10 @@ def run(a) -> int:
     for s in range(0, len(todo), a.batch):
         rows = todo[s:s + a.batch]
         fi = [idx[i] for i in rows]
-        c, res = estimator.estimate(np.asarray(frames[fi]), np.asarray(lin[fi], np.float64))
+        start_rows = np.asarray(lin[fi], np.float64)
+        scale = (prior_scale_from_start(start_rows, prior[:n]) if config.get("prior_rms") == "start"
+                 else None)
+        c, res = estimator.estimate(np.asarray(frames[fi]), start_rows, scale)
         for j, i in enumerate(rows):
             est[i] = c[j].astype(np.float32)
             r = res[j]

@@ -11,6 +11,11 @@ over every detector pixel (or, with pixels="valid", over the slopes' valid pixel
 images only: the dim pixels between them hold < 1 e- where the Gaussian form is poor), the
 variance depending on the model (not on the data). With `prior`,
 1/2 sum_i c_i^2 / sigma_i^2 is added (MAP; sigma_i^2 = mean of c_i^2 over a dataset's coeffs.npy).
+Optionally each frame's sigma_i^2 is scaled by a factor of its own (`prior_scale`, the CLI's
+`--prior-rms start`): the training maps are one PSD shape times an RMS drawn uniformly in 0-200 nm,
+so given the RMS the coefficients have variances sigma_i^2 RMS^2 / E[RMS^2]; a 10 nm frame under the
+whole mixture's prior is nearly unregularised. The factor is an estimate from the frame itself
+(empirical Bayes): RSS(start)^2 / sum_i sigma_i^2, floored.
 
 Optimiser. A batched L-BFGS (memory 10) written here rather than torch.optim.LBFGS, so that every
 frame has its own curvature history, line search, stopping test and iteration count while the
@@ -125,12 +130,15 @@ class Estimator:
     def _c_of_z(self, z, c0):
         return c0 + torch.linalg.solve_triangular(self.L.T, z.T, upper=True).T
 
-    def _loss_grad(self, z, c0, y):
-        """[B] loss and [B, n] gradient in z at z [B, n] for frames y [B, H, W]."""
+    def _loss_grad(self, z, c0, y, prec=None):
+        """[B] loss and [B, n] gradient in z at z [B, n] for frames y [B, H, W]; prec [B, n]: each
+        frame's prior precisions (None: self.prior_prec for all)."""
         z = z.detach().requires_grad_()
         c = self._c_of_z(z, c0)
         f = self.det.nll(self.optics.frame_from_coeffs(c), y, self.mask)
-        if self.prior_prec is not None:
+        if prec is not None:
+            f = f + 0.5 * (c * c * prec).sum(dim=1)
+        elif self.prior_prec is not None:
             f = f + 0.5 * (c * c * self.prior_prec).sum(dim=1)
         g, = torch.autograd.grad(f.sum(), z)
         return f.detach(), g.detach()
@@ -144,15 +152,23 @@ class Estimator:
                 f = f + 0.5 * (c * c * self.prior_prec).sum(dim=1)
         return f
 
-    def estimate(self, frames_adu: np.ndarray, c_start: np.ndarray):
-        """frames_adu [B, H, W] uint16, c_start [B, >= n] nm -> (c [B, n] float64 nm, [FrameResult])."""
+    def estimate(self, frames_adu: np.ndarray, c_start: np.ndarray, prior_scale=None):
+        """frames_adu [B, H, W] uint16, c_start [B, >= n] nm -> (c [B, n] float64 nm, [FrameResult]).
+        prior_scale [B]: each frame's factor on the prior variances (MAP only; None: 1). The
+        whitening keeps the common prior: it only preconditions, the objective is each frame's."""
         t_start = time.perf_counter()
         y = torch.as_tensor(np.asarray(frames_adu, np.float64), device=self.device)
         c0 = torch.as_tensor(np.asarray(c_start, np.float64)[:, :self.n], device=self.device)
         B, n = c0.shape
+        prec = None
+        if prior_scale is not None:
+            if self.prior_prec is None:
+                raise ValueError("prior_scale needs a prior")
+            sc = torch.as_tensor(np.asarray(prior_scale, np.float64), device=self.device)
+            prec = self.prior_prec[None, :] / sc[:, None]
         res = [FrameResult() for _ in range(B)]
         z = torch.zeros(B, n, dtype=torch.float64, device=self.device)
-        f, g = self._loss_grad(z, c0, y)
+        f, g = self._loss_grad(z, c0, y, prec)
         for b in range(B):
             res[b].loss_start = float(f[b])
             res[b].evaluations = 1
@@ -195,7 +211,7 @@ class Estimator:
                     break
                 idx = [active[k] for k in pending]
                 zt = z[idx] + t[pending, None] * d[pending]
-                ft, gt = self._loss_grad(zt, c0[idx], y[idx])
+                ft, gt = self._loss_grad(zt, c0[idx], y[idx], None if prec is None else prec[idx])
                 still = []
                 for j, k in enumerate(pending):
                     b = active[k]
@@ -240,6 +256,14 @@ class Estimator:
             res[b].grad_norm = float(g[b].norm())
             res[b].seconds = dt
         return c.cpu().numpy(), res
+
+
+def prior_scale_from_start(c_start: np.ndarray, prior_var: np.ndarray, floor_nm: float = 5.0) -> np.ndarray:
+    """Each frame's factor on the prior variances, RSS(c_start)^2 / sum_i sigma_i^2 over the
+    estimated modes, the RSS floored at floor_nm (a noise-level start must not pin the prior at 0)."""
+    c = np.asarray(c_start, np.float64)[:, :len(prior_var)]
+    rss2 = np.maximum((c * c).sum(axis=1), floor_nm ** 2)
+    return rss2 / float(np.sum(prior_var))
 
 
 def prior_variances(coeffs_path) -> np.ndarray:

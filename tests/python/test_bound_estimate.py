@@ -12,7 +12,7 @@ import torch
 
 from conftest import ROOT, make_dataset
 
-from pwfs_bound.estimate import DetectorModel, Estimator, prior_variances
+from pwfs_bound.estimate import DetectorModel, Estimator, prior_scale_from_start, prior_variances
 from pwfs_bound.optics import params_of, read_metadata
 
 N_FRAMES = 6
@@ -116,6 +116,28 @@ def test_cli_start_from_given_estimates(noisy, tmp_path):
     assert np.all(np.isfinite(e_t)) and e_t.mean() < e_l.mean() * 1.5
 
 
+def test_prior_scaled_per_frame(calib, noisy):
+    """--prior-rms start: the factor is RSS(start)^2 / sum sigma^2 (floored at 5 nm); a factor of 1
+    is exactly the fixed prior, and a tighter prior pulls the estimate towards zero."""
+    pv = prior_variances(noisy.path / "coeffs.npy")
+    n = calib.kl_modes.shape[0]
+    start = np.array([[3.0, 4.0] + [0.0] * (n - 2), [0.0] * n])
+    assert np.allclose(prior_scale_from_start(start, pv[:n]), [25.0 / pv[:n].sum()] * 2)   # 5 nm floor
+    start[0, :2] = [30.0, 40.0]
+    assert np.isclose(prior_scale_from_start(start, pv[:n])[0], 2500.0 / pv[:n].sum())
+    meta = noisy.meta
+    det = DetectorModel.from_params(params_of(meta), meta["magnitude"])
+    est = Estimator(calib.path, n, det, prior_var=pv, dtype=torch.float64)
+    fr, lin = noisy.frames[:2], noisy.linear_slopes[:2]
+    c_fixed, _ = est.estimate(fr, lin)
+    c_one, _ = est.estimate(fr, lin, np.ones(2))
+    assert np.array_equal(c_fixed, c_one)
+    c_tight, _ = est.estimate(fr, lin, np.full(2, 1e-3))
+    assert (np.linalg.norm(c_tight, axis=1) < np.linalg.norm(c_fixed, axis=1)).all()
+    with pytest.raises(ValueError):
+        Estimator(calib.path, n, det, dtype=torch.float64).estimate(fr, lin, np.ones(2))
+
+
 def test_cli_map_uses_the_prior(noisy, tmp_path):
     out = tmp_path / "map.npy"
     r = run_cli("--data", noisy.path, "--frames", 2, "--out", out, "--modes", 40, "--map")
@@ -151,6 +173,8 @@ def test_bad_input(sim, calib, calib_frac, noisy, tmp_path):
                                     tmp_path / "nodir" / "x.npy", "--modes", 50)
     assert "--indices" in _bad(o, "--data", noisy.path, "--frames", 2, "--out", out,
                                "--indices", "0,9", "--modes", 50)
+    assert "--prior-rms needs --map" in _bad(o, "--data", noisy.path, "--frames", 2, "--out", out,
+                                             "--modes", 50, "--prior-rms", "start")
     _bad(o, "--data", noisy.path, "--out", out)  # --frames missing: argparse's message, one line
     np.save(tmp_path / "short.npy", np.zeros((N_FRAMES - 1, 50), np.float32))
     assert "does not cover" in _bad(o, "--data", noisy.path, "--frames", 2, "--out", out, "--modes", 50,
