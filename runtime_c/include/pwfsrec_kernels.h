@@ -57,6 +57,10 @@ pwfsrec_status pwfsrec_flux_plane_f32(const pwfsrec_op *op, float scale, float *
 pwfsrec_status pwfsrec_slopes_sum_u16(const pwfsrec_op *op, const uint16_t *frame, uint64_t *sum);
 pwfsrec_status pwfsrec_slopes_u16_ref(const pwfsrec_op *op, const uint16_t *frame, float inv_n,
                                       float *out, int part, int n_parts);
+pwfsrec_status pwfsrec_slopes_u16_avx512(const pwfsrec_op *op, const uint16_t *frame, float inv_n,
+                                         float *out, int part, int n_parts);
+pwfsrec_status pwfsrec_slopes_u16_avx2(const pwfsrec_op *op, const uint16_t *frame, float inv_n,
+                                       float *out, int part, int n_parts);
 pwfsrec_status pwfsrec_slopes_f32_ref(const pwfsrec_op *op, const float *frame, float inv_n,
                                       float *out, int part, int n_parts);
 

@@ -153,7 +153,7 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
     }
     case PWFSREC_OP_PRE_SLOPES:
         if (is_f32) return pwfsrec_slopes_f32_ref(op, (const float *)frame, scale, ws + op->out, part, n_parts);
-        return pwfsrec_slopes_u16_ref(op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
+        return PICK(k, pwfsrec_slopes_u16, op, (const uint16_t *)frame, scale, ws + op->out, part, n_parts);
     case PWFSREC_OP_CONV2D:
         if (op->u.conv.in_format == PWFSREC_T_F32)
             return PICK(k, pwfsrec_conv2d_f32, op, ws + op->in, ws + op->out, part, n_parts);
