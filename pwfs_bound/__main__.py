@@ -39,9 +39,14 @@ def parse(argv):
     ap.add_argument("--modes", type=int, default=400, help="KL modes estimated (default 400)")
     ap.add_argument("--calib", help="calibration directory (default: the one the dataset names)")
     ap.add_argument("--map", action="store_true", help="add the Gaussian prior (MAP)")
-    ap.add_argument("--prior-rms", choices=["fixed", "start"], default="fixed",
-                    help="MAP: the prior as it is (fixed) or scaled per frame to the RSS of its "
-                    "starting estimate (start: empirical Bayes, pwfs_bound/estimate.py)")
+    ap.add_argument("--model", choices=["kl", "field"], default="kl",
+                    help="unknowns: the KL coefficients only (kl), or those and the rest of the "
+                    "map on the pupil grid under the maps' own PSD prior (field, needs --map; "
+                    "pwfs_bound/phase_prior.py)")
+    ap.add_argument("--prior-rms", choices=["fixed", "start", "truth"], default="fixed",
+                    help="MAP: the prior as it is (fixed: the dataset's RMS mixture) or scaled per "
+                    "frame to the RMS its starting estimate implies (start: empirical Bayes) or to "
+                    "the map's true RMS (truth, the dataset's rms_nm.npy: an oracle, field only)")
     ap.add_argument("--prior-data", help="dataset whose coeffs.npy gives the prior variances "
                                          "(default: --data)")
     ap.add_argument("--pixels", choices=["all", "valid"], default="all",
@@ -159,6 +164,23 @@ def check_inputs(a):
         raise BadInput("--prior-data needs --map")
     if a.prior_rms != "fixed" and not a.map:
         raise BadInput("--prior-rms needs --map")
+    if a.model == "field":
+        if not a.map:
+            raise BadInput("--model field is a MAP estimate (its prior is the maps' PSD): add --map")
+        if a.prior_data:
+            raise BadInput("--model field takes its prior from the maps' PSD, not --prior-data")
+        if meta.get("source", {}).get("kind") != "phase_screen":
+            raise BadInput(f"--model field: the dataset's maps are not pwfs-sim phase screens "
+                           f"(source {meta.get('source', {}).get('kind')!r}): their PSD is unknown")
+        for k in ("fvalue", "screen_oversize", "rms_min_nm", "rms_max_nm"):
+            if k not in pd:
+                raise BadInput(f"--data {data}: metadata.json params lack {k}")
+        prior = None
+    if a.prior_rms == "truth":
+        if a.model != "field":
+            raise BadInput("--prior-rms truth needs --model field")
+        if not (data / "rms_nm.npy").is_file():
+            raise BadInput(f"--prior-rms truth: {data}/rms_nm.npy is missing")
     if a.max_iter < 1 or a.batch < 1 or a.save_every < 1 or not a.gtol > 0:
         raise BadInput("--max-iter, --batch, --save-every and --gtol must be positive")
     out = Path(a.out)
@@ -184,6 +206,10 @@ def check_inputs(a):
     }
     if a.prior_rms != "fixed":      # only then, so that earlier partial results still resume
         config["prior_rms"] = a.prior_rms
+    if a.model != "kl":
+        config["model"] = a.model
+        config["prior"] = "maps' PSD (fvalue %g, screen %d x pupil)" % (pd["fvalue"],
+                                                                       pd["screen_oversize"])
     return config, pd, device, out
 
 
@@ -202,7 +228,8 @@ def _atomic_save_json(path: Path, obj):
 def run(a) -> int:
     config, pd, device, out = check_inputs(a)
     import torch
-    from .estimate import LIKELIHOOD, DetectorModel, Estimator, prior_scale_from_start, prior_variances
+    from .estimate import (LIKELIHOOD, DetectorModel, Estimator, mixture_rms_nm,
+                           prior_scale_from_start, prior_variances)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     sidecar = out.with_suffix(".json")
@@ -231,14 +258,23 @@ def run(a) -> int:
     frames = np.load(data / "frames.npy", mmap_mode="r")
     lin = np.load(config["start"], mmap_mode="r")
     det = DetectorModel.from_params(pd, config["magnitude"])
-    prior = prior_variances(config["prior"]) if config["prior"] else None
+    field = config.get("model") == "field"
+    prior = prior_variances(config["prior"]) if config["prior"] and not field else None
     t0 = time.perf_counter()
+    map_prior = None
+    if field:
+        from .phase_prior import MapPrior
+        map_prior = MapPrior(config["calibration"], n, pd["fvalue"], pd["screen_oversize"],
+                             device=device)
+        rms_true = np.load(data / "rms_nm.npy") if config.get("prior_rms") == "truth" else None
     estimator = Estimator(config["calibration"], n, det, prior_var=prior,
                           dtype=torch.float64 if a.float64 else torch.float32, device=device,
-                          max_iter=a.max_iter, gtol=a.gtol, pixels=config["pixels"])
+                          max_iter=a.max_iter, gtol=a.gtol, pixels=config["pixels"],
+                          map_prior=map_prior)
     setup_s = time.perf_counter() - t0
     todo = [i for i, r in enumerate(records) if r is None]
-    print(f"bound: {len(todo)} frames to estimate ({n} modes, {'MAP' if prior is not None else 'ML'},"
+    kind = "MAP, field" if field else ("MAP" if prior is not None else "ML")
+    print(f"bound: {len(todo)} frames to estimate ({n} modes, {kind},"
           f" {config['dtype']} on {device}); set-up {setup_s:.1f} s", file=sys.stderr)
     since_save = 0
     t_run = time.perf_counter()
@@ -247,15 +283,26 @@ def run(a) -> int:
         rows = todo[s:s + a.batch]
         fi = [idx[i] for i in rows]
         start_rows = np.asarray(lin[fi], np.float64)
-        scale = (prior_scale_from_start(start_rows, prior[:n]) if config.get("prior_rms") == "start"
-                 else None)
-        c, res = estimator.estimate(np.asarray(frames[fi]), start_rows, scale)
+        scale, r_nm = None, None
+        if field:
+            mode = config.get("prior_rms", "fixed")
+            if mode == "truth":
+                r_nm = np.asarray(rms_true[fi], np.float64)
+            elif mode == "start":
+                r_nm = map_prior.scale_from_start(start_rows)
+            else:
+                r_nm = np.full(len(fi), mixture_rms_nm(pd["rms_min_nm"], pd["rms_max_nm"]))
+        elif config.get("prior_rms") == "start":
+            scale = prior_scale_from_start(start_rows, prior[:n])
+        c, res = estimator.estimate(np.asarray(frames[fi]), start_rows, scale, r_nm)
         for j, i in enumerate(rows):
             est[i] = c[j].astype(np.float32)
             r = res[j]
             records[i] = {"index": fi[j], "iterations": r.iterations, "evaluations": r.evaluations,
                           "loss_start": r.loss_start, "loss_final": r.loss_final,
                           "grad_norm": r.grad_norm, "reason": r.reason, "seconds": r.seconds}
+            if r_nm is not None:
+                records[i]["prior_rms_nm"] = float(r_nm[j])
         done_now += len(rows)
         since_save += len(rows)
         el = time.perf_counter() - t_run

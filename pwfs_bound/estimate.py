@@ -24,7 +24,8 @@ z = L^T (c - c0), L L^T = J^T W J (+ prior precision), J = N_ph g sum(I0) D the 
 from the calibration's interaction_frame.npy and W = 1/var of the flat-wavefront frame: near the
 linear regime the Hessian in z is ~ the identity, so the first step is a Gauss-Newton step and the
 gradient norm in z is the distance to the optimum in units of the linear Cramer-Rao errors.
-Line search: backtracking (halving from t = 1, at most 12 times) to the Armijo condition
+Line search: backtracking from t = 1 (at most 12 times, each to the minimum of the parabola through
+f(z), its slope and the rejected f(z + t d), kept in [0.1 t, 0.5 t]) to the Armijo condition
 f(z + t d) <= f(z) + 1e-4 t g.d. Start: c0 = the dataset's linear estimate (linear_slopes.npy).
 Stopping, per frame, whichever first: ||grad_z||_2 < gtol (default 0.05: the predicted further
 decrease 1/2 ||grad_z||^2 is ~1e-3 nats) -> "gtol"; a decrease of NLL below ftol (1e-6 nats) over
@@ -91,13 +92,19 @@ class Estimator:
     def __init__(self, calib_dir, n_modes: int, detector: DetectorModel,
                  prior_var: np.ndarray | None = None, dtype=torch.float32, device="cpu",
                  max_iter: int = 50, gtol: float = 0.05, ftol: float = 1e-6, memory: int = 10,
-                 pixels: str = "all"):
+                 pixels: str = "all", map_prior=None):
         self.optics = PyramidOptics(calib_dir, n_modes=n_modes, dtype=dtype, device=device)
         self.det = detector
         self.n = n_modes
         self.device = device
         self.max_iter, self.gtol, self.ftol, self.memory = max_iter, gtol, ftol, memory
         self.prior_prec = None
+        # map_prior (phase_prior.MapPrior): the maps' Gaussian on the pupil grid; the unknowns are
+        # the n coefficients and the latent v of the rest, x = [z (n), v (2 M^2)] per frame.
+        self.map_prior = map_prior
+        if map_prior is not None and (prior_var is not None or map_prior.n != n_modes):
+            raise ValueError("map_prior replaces prior_var and must have n_modes modes")
+        self.dim = n_modes + (map_prior.dim if map_prior is not None else 0)
         if prior_var is not None:
             self.prior_prec = torch.as_tensor(1.0 / np.asarray(prior_var[:n_modes], np.float64),
                                               device=device)
@@ -120,30 +127,97 @@ class Estimator:
         J = D * (detector.n_photons * detector.gain_adu * float(I0.sum()))
         w = 1.0 / var0 if self.mask is None else self.mask / var0
         H0 = J.T @ (J * w[:, None])
+        self.H_data = H0  # J^T W J: the map prior's whitening adds Sigma^-1 / r^2 per frame
         if self.prior_prec is not None:
             H0 = H0 + torch.diag(self.prior_prec)
         H0 = H0 + 1e-9 * torch.trace(H0) / n_modes * torch.eye(n_modes, dtype=H0.dtype,
                                                                device=device)
         self.L = torch.linalg.cholesky(H0)  # H0 = L L^T
+        if map_prior is not None:
+            self.latent_fisher = self._latent_fisher(var0, I0, detector)
 
-    # c = c0 + L^{-T} z
-    def _c_of_z(self, z, c0):
-        return c0 + torch.linalg.solve_triangular(self.L.T, z.T, upper=True).T
+    def _latent_fisher(self, var0, I0, detector, n_freq: int = 24, eps_nm: float = 2.0):
+        """[M, M]: the data term's curvature along each latent component of the map prior at a
+        1 nm map scale, at the flat wavefront, in the diagonal Fourier approximation:
+        A_k^2 / sigma_eff^2 * s(|k|), s the Fisher information of a unit-amplitude cosine of
+        frequency k on the pupil, (N_ph g)^2 sum_pixels (d frame / d amplitude)^2 / var,
+        measured by central differences on cosines at n_freq radial frequencies (two orientations
+        and random phases each) and interpolated in log-log. It preconditions the latent part:
+        with v = u / sqrt(1 + r^2 F) the Hessian in u is ~ the identity."""
+        mp = self.map_prior
+        P, M = mp.P, mp.M
+        gen = np.random.default_rng(0)
+        k_max = M / math.sqrt(2.0)
+        ks = np.geomspace(1.0, k_max, n_freq)
+        yy, xx = np.divmod(np.asarray(mp.pupil_idx.cpu()), P)
+        probes, kk = [], []
+        for k in ks:
+            for _ in range(2):
+                th, ph = gen.uniform(0, 2 * np.pi, 2)
+                cos = np.cos(2 * np.pi * k * (np.cos(th) * xx + np.sin(th) * yy) / M + ph)
+                probes.append(cos - cos.mean())
+                kk.append(k)
+        pr = torch.as_tensor(np.array(probes), dtype=self.optics.dtype, device=self.device)
+        w = (1.0 / var0).to(self.device)
+        if self.mask is not None:
+            w = w * self.mask
+        scale = detector.n_photons * detector.gain_adu
+        s = []
+        with torch.no_grad():
+            for b in range(0, len(pr), 8):
+                x = pr[b:b + 8] * eps_nm
+                d = (self.optics.frame_from_pupil_opd(x) - self.optics.frame_from_pupil_opd(-x))
+                d = d.double().flatten(1) * (scale / (2 * eps_nm))
+                # per unit amplitude: the probe's own mean square over the pupil is ~1/2
+                amp2 = (pr[b:b + 8].double() ** 2).mean(dim=1) * 2.0
+                s.append((d * d * w).sum(dim=1) / amp2)
+        s = torch.cat(s).cpu().numpy()
+        ls = np.log(np.maximum(s.reshape(n_freq, 2).mean(axis=1), 1e-300))
+        f = np.where(np.arange(M) < M // 2, np.arange(M), np.arange(M) - M).astype(np.float64)
+        kabs = np.sqrt(f[None, :] ** 2 + f[:, None] ** 2)
+        s_k = np.exp(np.interp(np.log(np.maximum(kabs, 1.0)), np.log(ks), ls))
+        A2 = (mp.A.cpu().numpy() / mp.sigma_eff) ** 2
+        self.latent_sensitivity = (ks, np.exp(ls))  # kept for inspection
+        return torch.as_tensor(A2 * s_k, dtype=torch.float64, device=self.device)
 
-    def _loss_grad(self, z, c0, y, prec=None):
-        """[B] loss and [B, n] gradient in z at z [B, n] for frames y [B, H, W]; prec [B, n]: each
-        frame's prior precisions (None: self.prior_prec for all)."""
-        z = z.detach().requires_grad_()
-        c = self._c_of_z(z, c0)
-        f = self.det.nll(self.optics.frame_from_coeffs(c), y, self.mask)
-        if prec is not None:
-            f = f + 0.5 * (c * c * prec).sum(dim=1)
+    # Per-frame quantities of a batch: y (frames), c0 (start), prec (prior precisions or None),
+    # L (per-frame whitening factor or None: self.L), r (map RMS scale, map prior only).
+    @staticmethod
+    def _take(ctx: dict, idx) -> dict:
+        return {k: (None if v is None else v[idx]) for k, v in ctx.items()}
+
+    def _c_of_z(self, z, ctx):
+        """c = c0 + L^{-T} z over the first n entries of z."""
+        zc = z[:, :self.n]
+        if ctx.get("L") is None:
+            return ctx["c0"] + torch.linalg.solve_triangular(self.L.T, zc.T, upper=True).T
+        Lt = ctx["L"].transpose(1, 2)
+        return ctx["c0"] + torch.linalg.solve_triangular(Lt, zc[:, :, None], upper=True)[:, :, 0]
+
+    def _objective(self, z, ctx):
+        c = self._c_of_z(z, ctx)
+        if self.map_prior is not None:
+            mp = self.map_prior
+            v = z[:, self.n:].reshape(-1, 2, mp.M, mp.M) * ctx["pv"][:, None]
+            opd, prior = mp.opd_and_prior(c, v, ctx["r"])
+            return self.det.nll(self.optics.frame_from_pupil_opd(opd.to(self.optics.dtype)),
+                                ctx["y"], self.mask) + prior
+        f = self.det.nll(self.optics.frame_from_coeffs(c), ctx["y"], self.mask)
+        if ctx.get("prec") is not None:
+            f = f + 0.5 * (c * c * ctx["prec"]).sum(dim=1)
         elif self.prior_prec is not None:
             f = f + 0.5 * (c * c * self.prior_prec).sum(dim=1)
+        return f
+
+    def _loss_grad(self, z, ctx):
+        """[B] loss and [B, dim] gradient in z at z [B, dim] for the frames of ctx."""
+        z = z.detach().requires_grad_()
+        f = self._objective(z, ctx)
         g, = torch.autograd.grad(f.sum(), z)
         return f.detach(), g.detach()
 
     def loss(self, c: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """KL model: the objective at coefficients c [B, n] for frames y (no map prior)."""
         with torch.no_grad():
             c = c.to(self.device, torch.float64)
             f = self.det.nll(self.optics.frame_from_coeffs(c), y.to(self.device, torch.float64),
@@ -152,23 +226,37 @@ class Estimator:
                 f = f + 0.5 * (c * c * self.prior_prec).sum(dim=1)
         return f
 
-    def estimate(self, frames_adu: np.ndarray, c_start: np.ndarray, prior_scale=None):
+    def estimate(self, frames_adu: np.ndarray, c_start: np.ndarray, prior_scale=None,
+                 scale_nm=None):
         """frames_adu [B, H, W] uint16, c_start [B, >= n] nm -> (c [B, n] float64 nm, [FrameResult]).
         prior_scale [B]: each frame's factor on the prior variances (MAP only; None: 1). The
-        whitening keeps the common prior: it only preconditions, the objective is each frame's."""
+        whitening keeps the common prior: it only preconditions, the objective is each frame's.
+        scale_nm [B]: with the map prior, each frame's map RMS scale r (required there); the
+        whitening is then each frame's, J^T W J + Sigma^-1 / r^2."""
         t_start = time.perf_counter()
         y = torch.as_tensor(np.asarray(frames_adu, np.float64), device=self.device)
         c0 = torch.as_tensor(np.asarray(c_start, np.float64)[:, :self.n], device=self.device)
         B, n = c0.shape
-        prec = None
+        ctx = {"y": y, "c0": c0, "prec": None, "L": None, "r": None, "pv": None}
         if prior_scale is not None:
             if self.prior_prec is None:
                 raise ValueError("prior_scale needs a prior")
             sc = torch.as_tensor(np.asarray(prior_scale, np.float64), device=self.device)
-            prec = self.prior_prec[None, :] / sc[:, None]
+            ctx["prec"] = self.prior_prec[None, :] / sc[:, None]
+        if self.map_prior is not None:
+            if scale_nm is None:
+                raise ValueError("the map prior needs each frame's scale_nm")
+            r = torch.as_tensor(np.asarray(scale_nm, np.float64), device=self.device)
+            if not bool(torch.all(r > 0)):
+                raise ValueError("scale_nm must be positive")
+            ctx["r"] = r
+            ctx["pv"] = 1.0 / torch.sqrt(1.0 + (r * r)[:, None, None] * self.latent_fisher[None])
+            H = self.H_data[None] + self.map_prior.Sigma_inv[None] / (r * r)[:, None, None]
+            ctx["L"] = torch.linalg.cholesky(H)
+        n = self.dim
         res = [FrameResult() for _ in range(B)]
         z = torch.zeros(B, n, dtype=torch.float64, device=self.device)
-        f, g = self._loss_grad(z, c0, y, prec)
+        f, g = self._loss_grad(z, ctx)
         for b in range(B):
             res[b].loss_start = float(f[b])
             res[b].evaluations = 1
@@ -196,7 +284,7 @@ class Estimator:
                 r = gamma * q
                 for (s_, y_), (rho, a) in zip(zip(S, Y), reversed(alphas)):
                     r += (a - rho * float(y_ @ r)) * s_
-                if float(r @ g[b]) <= 0:
+                if float(r @ g[b]) > 0:  # -r is a descent direction
                     d[k] = -r
                 else:  # not a descent direction: reset the memory
                     hist[b] = ([], [])
@@ -211,7 +299,7 @@ class Estimator:
                     break
                 idx = [active[k] for k in pending]
                 zt = z[idx] + t[pending, None] * d[pending]
-                ft, gt = self._loss_grad(zt, c0[idx], y[idx], None if prec is None else prec[idx])
+                ft, gt = self._loss_grad(zt, self._take(ctx, idx))
                 still = []
                 for j, k in enumerate(pending):
                     b = active[k]
@@ -220,8 +308,13 @@ class Estimator:
                         accepted[k] = (zt[j], ft[j], gt[j])
                     else:
                         still.append(k)
-                for k in still:
-                    t[k] *= 0.5
+                        # safeguarded quadratic backtracking: the minimum of the parabola through
+                        # f(0), f'(0) and f(t), kept in [0.1 t, 0.5 t]
+                        tk, fk = float(t[k]), float(ft[j])
+                        curv = fk - float(f[b]) - float(slope[k]) * tk
+                        t_q = -float(slope[k]) * tk * tk / (2 * curv) if (
+                            math.isfinite(fk) and curv > 0) else 0.5 * tk
+                        t[k] = min(max(t_q, 0.1 * tk), 0.5 * tk)
                 pending = still
             next_active = []
             for k, b in enumerate(active):
@@ -249,7 +342,8 @@ class Estimator:
                 else:
                     next_active.append(b)
             active = next_active
-        c = self._c_of_z(z, c0).detach()
+        self.last_z, self.last_ctx = z, ctx  # for diagnostics
+        c = self._c_of_z(z, ctx).detach()
         dt = (time.perf_counter() - t_start) / B
         for b in range(B):
             res[b].loss_final = float(f[b])
@@ -264,6 +358,12 @@ def prior_scale_from_start(c_start: np.ndarray, prior_var: np.ndarray, floor_nm:
     c = np.asarray(c_start, np.float64)[:, :len(prior_var)]
     rss2 = np.maximum((c * c).sum(axis=1), floor_nm ** 2)
     return rss2 / float(np.sum(prior_var))
+
+
+def mixture_rms_nm(rms_min_nm: float, rms_max_nm: float) -> float:
+    """sqrt(E[RMS^2]) of an RMS drawn uniformly in [rms_min_nm, rms_max_nm] (pwfs-sim dataset)."""
+    a, b = rms_min_nm, rms_max_nm
+    return math.sqrt((a * a + a * b + b * b) / 3.0)
 
 
 def prior_variances(coeffs_path) -> np.ndarray:
