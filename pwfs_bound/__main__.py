@@ -58,6 +58,9 @@ def parse(argv):
     ap.add_argument("--indices", help="comma-separated frame indices instead of the first N")
     ap.add_argument("--batch", type=int, default=4, help="frames optimised together")
     ap.add_argument("--save-every", type=int, default=4, help="frames between partial saves")
+    ap.add_argument("--trace", type=int, default=0, metavar="K",
+                    help="also write FILE.trace.npy: float32 [N, max_iter/K + 1, min(modes, 400)], "
+                    "each frame's iterate at iterations 0, K, 2K, ... (the last one carried on)")
     ap.add_argument("--float64", action="store_true", help="optics in float64 (default float32)")
     ap.add_argument("--device", default="auto", help="cpu, cuda or auto (cuda when present)")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -183,6 +186,8 @@ def check_inputs(a):
             raise BadInput(f"--prior-rms truth: {data}/rms_nm.npy is missing")
     if a.max_iter < 1 or a.batch < 1 or a.save_every < 1 or not a.gtol > 0:
         raise BadInput("--max-iter, --batch, --save-every and --gtol must be positive")
+    if a.trace < 0 or (a.trace and a.max_iter % a.trace):
+        raise BadInput(f"--trace {a.trace}: must divide --max-iter {a.max_iter}")
     out = Path(a.out)
     if out.suffix != ".npy":
         raise BadInput(f"--out {out}: must end in .npy")
@@ -206,6 +211,8 @@ def check_inputs(a):
     }
     if a.prior_rms != "fixed":      # only then, so that earlier partial results still resume
         config["prior_rms"] = a.prior_rms
+    if a.trace:
+        config["trace_every"] = a.trace
     if a.model != "kl":
         config["model"] = a.model
         config["prior"] = "maps' PSD (fvalue %g, screen %d x pupil)" % (pd["fvalue"],
@@ -237,13 +244,22 @@ def run(a) -> int:
     part_json = out.with_name(out.stem + ".partial.json")
     n, idx = config["n_modes"], config["indices"]
     est = np.full((len(idx), n), np.nan, np.float32)
+    K = config.get("trace_every", 0)
+    trace = (np.full((len(idx), a.max_iter // K + 1, min(n, 400)), np.nan, np.float32) if K
+             else None)
+    trace_out = out.with_name(out.stem + ".trace.npy")
+    part_trace = out.with_name(out.stem + ".partial.trace.npy")
     records = [None] * len(idx)
     if part_json.is_file() and part_npy.is_file():
         try:
             pj = json.loads(part_json.read_text())
             pa = np.load(part_npy)
-            if pj.get("config") == config and pa.shape == est.shape:
+            pt = np.load(part_trace) if trace is not None else None
+            if pj.get("config") == config and pa.shape == est.shape and (
+                    pt is None or pt.shape == trace.shape):
                 records = pj["frames"]
+                if pt is not None:
+                    trace[:] = pt
                 for i, r in enumerate(records):
                     if r is not None:
                         est[i] = pa[i]
@@ -270,7 +286,7 @@ def run(a) -> int:
     estimator = Estimator(config["calibration"], n, det, prior_var=prior,
                           dtype=torch.float64 if a.float64 else torch.float32, device=device,
                           max_iter=a.max_iter, gtol=a.gtol, pixels=config["pixels"],
-                          map_prior=map_prior)
+                          map_prior=map_prior, keep_trace=trace is not None)
     setup_s = time.perf_counter() - t0
     todo = [i for i, r in enumerate(records) if r is None]
     kind = "MAP, field" if field else ("MAP" if prior is not None else "ML")
@@ -297,6 +313,11 @@ def run(a) -> int:
         c, res = estimator.estimate(np.asarray(frames[fi]), start_rows, scale, r_nm)
         for j, i in enumerate(rows):
             est[i] = c[j].astype(np.float32)
+            if trace is not None:
+                iters = [t[0] for t in estimator.trace[j]]
+                for m in range(trace.shape[1]):
+                    last = max(k for k, it in enumerate(iters) if it <= m * K)
+                    trace[i, m] = estimator.trace[j][last][2][:trace.shape[2]]
             r = res[j]
             records[i] = {"index": fi[j], "iterations": r.iterations, "evaluations": r.evaluations,
                           "loss_start": r.loss_start, "loss_final": r.loss_final,
@@ -312,11 +333,15 @@ def run(a) -> int:
               f"~{left * el / done_now:.0f} s left", file=sys.stderr)
         if since_save >= a.save_every and left > 0:
             _atomic_save_npy(part_npy, est)
+            if trace is not None:
+                _atomic_save_npy(part_trace, trace)
             _atomic_save_json(part_json, {"config": config, "frames": records})
             since_save = 0
     secs = [r["seconds"] for r in records]
     its = [r["iterations"] for r in records]
     _atomic_save_npy(out, est)
+    if trace is not None:
+        _atomic_save_npy(trace_out, trace)
     _atomic_save_json(sidecar, {
         "kind": "pwfs-bound-estimate", "config": config, "likelihood": LIKELIHOOD,
         "optimiser": "batched L-BFGS (memory 10) in whitened coordinates, Armijo backtracking; "
@@ -324,7 +349,7 @@ def run(a) -> int:
         "device": device, "torch_threads": torch.get_num_threads(), "setup_s": setup_s,
         "mean_seconds_per_frame": float(np.mean(secs)), "mean_iterations": float(np.mean(its)),
         "frames": records})
-    for p in (part_npy, part_json):
+    for p in (part_npy, part_json, part_trace):
         if p.exists():
             p.unlink()
     print(f"bound: wrote {out} ({len(idx)} x {n}) and {sidecar}; {np.mean(secs):.2f} s/frame, "

@@ -92,7 +92,7 @@ class Estimator:
     def __init__(self, calib_dir, n_modes: int, detector: DetectorModel,
                  prior_var: np.ndarray | None = None, dtype=torch.float32, device="cpu",
                  max_iter: int = 50, gtol: float = 0.05, ftol: float = 1e-6, memory: int = 10,
-                 pixels: str = "all", map_prior=None):
+                 pixels: str = "all", map_prior=None, keep_trace: bool = False):
         self.optics = PyramidOptics(calib_dir, n_modes=n_modes, dtype=dtype, device=device)
         self.det = detector
         self.n = n_modes
@@ -102,6 +102,9 @@ class Estimator:
         # map_prior (phase_prior.MapPrior): the maps' Gaussian on the pupil grid; the unknowns are
         # the n coefficients and the latent v of the rest, x = [z (n), v (2 M^2)] per frame.
         self.map_prior = map_prior
+        # keep_trace: after estimate(), self.trace[b] lists (iteration, loss, c) of frame b's
+        # accepted iterates (the convergence study)
+        self.keep_trace, self.trace = keep_trace, None
         if map_prior is not None and (prior_var is not None or map_prior.n != n_modes):
             raise ValueError("map_prior replaces prior_var and must have n_modes modes")
         self.dim = n_modes + (map_prior.dim if map_prior is not None else 0)
@@ -256,6 +259,8 @@ class Estimator:
         n = self.dim
         res = [FrameResult() for _ in range(B)]
         z = torch.zeros(B, n, dtype=torch.float64, device=self.device)
+        if self.keep_trace:
+            self.trace = [[(0, float("nan"), c0[b].cpu().numpy())] for b in range(B)]
         f, g = self._loss_grad(z, ctx)
         for b in range(B):
             res[b].loss_start = float(f[b])
@@ -326,6 +331,9 @@ class Estimator:
                 s_, y_ = zn - z[b], gn_ - g[b]
                 decrease = float(f[b] - fn)
                 z[b], f[b], g[b] = zn, fn, gn_
+                if self.keep_trace:
+                    cb = self._c_of_z(zn[None], self._take(ctx, [b]))[0]
+                    self.trace[b].append((res[b].iterations, float(fn), cb.cpu().numpy()))
                 if float(s_ @ y_) > 1e-12 * float(y_ @ y_):
                     S, Y = hist[b]
                     S.append(s_)
@@ -342,7 +350,6 @@ class Estimator:
                 else:
                     next_active.append(b)
             active = next_active
-        self.last_z, self.last_ctx = z, ctx  # for diagnostics
         c = self._c_of_z(z, ctx).detach()
         dt = (time.perf_counter() - t_start) / B
         for b in range(B):

@@ -134,12 +134,21 @@ def test_cli_field_model(noisy, tmp_path):
     r = subprocess.run(cmd + ["--prior-rms", "truth", "--map"], capture_output=True, text=True,
                        cwd=ROOT)
     assert r.returncode == 2 and "--model field" in r.stderr and not out.exists()
-    r = subprocess.run(cmd + ["--model", "field", "--map", "--prior-rms", "truth"],
+    r = subprocess.run(cmd + ["--model", "field", "--map", "--prior-rms", "truth", "--trace", "7"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "must divide" in r.stderr and not out.exists()
+    r = subprocess.run(cmd + ["--model", "field", "--map", "--prior-rms", "truth", "--trace", "10"],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr
     a = np.load(out)
     side = json.loads(out.with_suffix(".json").read_text())
     assert a.shape == (2, noisy.coeffs.shape[1]) and np.isfinite(a).all()
     assert side["config"]["model"] == "field" and side["config"]["prior_rms"] == "truth"
+    tr = np.load(out.with_name("f.trace.npy"))     # iterates at 0, 10, ..., 50
+    n = a.shape[1]
+    assert tr.shape == (2, 6, min(n, 400))
+    np.testing.assert_allclose(tr[:, 0], noisy.linear_slopes[:2, :tr.shape[2]], rtol=1e-6)
+    np.testing.assert_allclose(tr[:, -1], a[:, :tr.shape[2]], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(tr[:, 1], tr[:, 0])
     rms = noisy.rms_nm
     assert [f["prior_rms_nm"] for f in side["frames"]] == pytest.approx(rms[:2].tolist(), rel=1e-6)
