@@ -1,12 +1,14 @@
 """The bound against the reconstructors: residual vs RMS of the ML/MAP estimate next to the C
 library's paths on the same frames, and the share of the linear-to-bound gap a network closes.
 
-    python -m pwfs_bound.compare --data DIR --bound FILE.npy --cli build/bin/pwfs-reconstruct --out DIR
-                            [--paths slopes,slopes_gc,hybrid] [--label NAME] [--bin-nm 25]
+    python -m pwfs_bound.compare --data DIR --bound FILE.npy[,FILE2.npy] --cli build/bin/pwfs-reconstruct
+                            --out DIR [--paths slopes,slopes_gc,hybrid] [--label NAME] [--bin-nm 25]
+                            [--modes K]
 
 Reads the dataset (coeffs.npy, rms_nm.npy, frames.npy), the estimates `python -m pwfs_bound` wrote for its
 first N frames (FILE.npy and FILE.json: the iterations and stopping reasons) and runs each path of the
-built library on the same N frames. Writes DIR/compare.json (per RMS bin: n, the mean residual RSS
+built library on the same N frames. Every residual is the RSS over the same first K modes: all the
+modes that the bound and every path estimate (or --modes K). Writes DIR/compare.json (per RMS bin: n, the mean residual RSS
 over the bound's modes of each path and of the bound, the gap share; the iterations per bin; the
 stopping reasons), DIR/compare.md and DIR/compare.png. The gap share of a path p in a bin is
 (slopes - p) / (slopes - bound): 0 = no better than the slopes reconstructor, 1 = at the bound; it is
@@ -36,24 +38,55 @@ def run_path(cli, frames, path, tmp):
         raise SystemExit(f"pwfs_bound.compare: {e}") from None
 
 
-def rss(est, truth):
-    n = est.shape[1]
-    return np.sqrt(((est[:, :n] - truth[:, :n]) ** 2).sum(1))
+def rss(est, truth, m):
+    return np.sqrt(((est[:, :m] - truth[:, :m]) ** 2).sum(1))
 
 
-def compare(data, bound_npy, cli, paths, bin_nm):
-    est = np.load(bound_npy).astype(np.float64)
-    meta_path = os.path.splitext(bound_npy)[0] + ".json"
-    meta = json.load(open(meta_path)) if os.path.exists(meta_path) else {"frames": []}
-    per = {f["index"]: f for f in meta.get("frames", [])}
-    n, m = est.shape
-    idx = np.array([f["index"] for f in meta["frames"]]) if per else np.arange(n)
-    truth = np.load(os.path.join(data, "coeffs.npy"), mmap_mode="r")[idx][:, :m].astype(np.float64)
+def load_bound(bound_npys):
+    """One or more FILE.npy of python -m pwfs_bound (with their FILE.json) on the same dataset,
+    rows concatenated: (estimates [N, m], sidecar with the frames' records, kind)."""
+    ests, frames, kinds, secs = [], [], [], []
+    for b in bound_npys:
+        est = np.load(b).astype(np.float64)
+        mp = os.path.splitext(b)[0] + ".json"
+        meta = json.load(open(mp)) if os.path.exists(mp) else {}
+        fr = meta.get("frames") or [{"index": i} for i in range(len(est))]
+        if len(fr) != len(est):
+            raise SystemExit(f"pwfs_bound.compare: {b}: {len(est)} rows, {len(fr)} frame records")
+        ests.append(est)
+        frames += fr
+        kinds.append(meta.get("kind"))
+        if meta.get("mean_seconds_per_frame") is not None:
+            secs.append((meta["mean_seconds_per_frame"], len(est)))
+    if len({e.shape[1] for e in ests}) != 1:
+        raise SystemExit("pwfs_bound.compare: the bound files estimate different numbers of modes")
+    idx = [f["index"] for f in frames]
+    if len(set(idx)) != len(idx):
+        raise SystemExit("pwfs_bound.compare: a frame appears in more than one bound file")
+    mean_s = sum(s * k for s, k in secs) / sum(k for _, k in secs) if secs else None
+    return np.concatenate(ests), {"frames": frames, "mean_seconds_per_frame": mean_s}, kinds[0]
+
+
+def compare(data, bound_npys, cli, paths, bin_nm, n_modes=None):
+    est, meta, kind = load_bound(bound_npys)
+    per = {f["index"]: f for f in meta["frames"]}
+    idx = np.array([f["index"] for f in meta["frames"]])
+    n = len(idx)
+    has_iters = all("iterations" in f for f in meta["frames"])
+    truth = np.load(os.path.join(data, "coeffs.npy"), mmap_mode="r")[idx].astype(np.float64)
     rms = np.load(os.path.join(data, "rms_nm.npy"))[idx].astype(np.float64)
     frames = np.ascontiguousarray(np.load(os.path.join(data, "frames.npy"), mmap_mode="r")[idx])
     with tempfile.TemporaryDirectory() as tmp:
-        res = {p: rss(run_path(cli, frames, p, tmp)[:, :m], truth) for p in paths}
-    res["bound"] = rss(est, truth)
+        out = {p: run_path(cli, frames, p, tmp) for p in paths}
+    # residuals over the modes every estimate has (or fewer, --modes)
+    m = min([est.shape[1], truth.shape[1]] + [o.shape[1] for o in out.values()])
+    if n_modes:
+        if n_modes > m:
+            raise SystemExit(f"pwfs_bound.compare: --modes {n_modes}: only {m} modes are common")
+        m = n_modes
+    res = {p: rss(o, truth, m) for p, o in out.items()}
+    res["bound"] = rss(est, truth, m)
+    iters = np.array([per[i]["iterations"] for i in idx]) if has_iters else None
     iters = np.array([per[i]["iterations"] for i in idx]) if per else None
     bins = []
     for lo in np.arange(0.0, max(rms.max(), bin_nm), bin_nm):
@@ -73,9 +106,9 @@ def compare(data, bound_npy, cli, paths, bin_nm):
             b["iterations_median"] = float(np.median(iters[sel]))
         bins.append(b)
     allb = {f"{k}_nm": float(v.mean()) for k, v in res.items()}
-    reasons = Counter(per[i]["reason"] for i in idx) if per else {}
-    return {"data": os.path.abspath(data), "bound": os.path.abspath(bound_npy), "n_frames": int(n),
-            "n_modes": int(m), "kind": meta.get("kind"), "all": allb, "bins": bins,
+    reasons = Counter(per[i]["reason"] for i in idx) if has_iters else {}
+    return {"data": os.path.abspath(data), "bound": [os.path.abspath(b) for b in bound_npys],
+            "n_frames": int(n), "n_modes": int(m), "kind": kind, "all": allb, "bins": bins,
             "stop_reasons": dict(reasons), "mean_seconds_per_frame": meta.get("mean_seconds_per_frame"),
             "bound_worse_than_slopes_frames": int((res["bound"] > res["slopes"]).sum())}, res, rms
 
@@ -128,7 +161,10 @@ def plot(path, res, rms, paths, label):
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m pwfs_bound.compare", description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True)
-    ap.add_argument("--bound", required=True, help="FILE.npy written by python -m pwfs_bound")
+    ap.add_argument("--bound", required=True, help="FILE.npy written by python -m pwfs_bound "
+                    "(several, comma-separated, on the same dataset: their frames together)")
+    ap.add_argument("--modes", type=int, help="residual over the first K modes (default: all the "
+                    "modes every path and the bound estimate)")
     ap.add_argument("--cli", required=True, help="pwfs-reconstruct built from the model to compare")
     ap.add_argument("--out", required=True)
     ap.add_argument("--paths", default="slopes,slopes_gc,hybrid")
@@ -138,10 +174,11 @@ def main(argv=None):
     paths = [p for p in a.paths.split(",") if p]
     if "slopes" not in paths:
         raise SystemExit("pwfs_bound.compare: --paths must include slopes (the gap is measured from it)")
-    for f in (a.bound, os.path.join(a.data, "coeffs.npy"), a.cli):
+    bounds = [b for b in a.bound.split(",") if b]
+    for f in bounds + [os.path.join(a.data, "coeffs.npy"), a.cli]:
         if not os.path.exists(f):
             raise SystemExit(f"pwfs_bound.compare: {f}: no such file")
-    c, res, rms = compare(a.data, a.bound, a.cli, paths, a.bin_nm)
+    c, res, rms = compare(a.data, bounds, a.cli, paths, a.bin_nm, a.modes)
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "compare.json.tmp"), "w") as f:
         json.dump(dict(c, label=a.label, paths=paths), f, indent=1)

@@ -55,3 +55,37 @@ def test_bins_and_gap_share(tmp_path):
         assert abs(b["gap_share_slopes_gc"] - 1 / 3) < 1e-5 and abs(b["gap_share_hybrid"] - 2 / 3) < 1e-5
     assert c["stop_reasons"] == {"gtol": n} and c["bound_worse_than_slopes_frames"] == 0
     assert os.path.getsize(out / "compare.png") > 0 and "| all | 40 |" in (out / "compare.md").read_text()
+
+
+def test_common_modes_and_several_bound_files(tmp_path):
+    """A bound over more modes than the paths give is compared over the common ones, and two bound
+    files on the same dataset count as one."""
+    n = 40
+    rng = np.random.default_rng(2)
+    rms = np.linspace(1, 99, n).astype(np.float32)
+    coeffs = rng.normal(size=(n, 30)).astype(np.float32)
+    np.save(tmp_path / "coeffs.npy", coeffs)
+    np.save(tmp_path / "rms_nm.npy", rms)
+    np.save(tmp_path / "frames.npy", np.ones((n, 4, 4), np.uint16))
+    bound = coeffs[:, :M + 8] + 1.0
+    bound[:, M:] += 50.0                              # errors beyond the common modes: ignored
+    order = np.arange(n)  # the stand-in CLI answers in the dataset's order
+    for name, rows in (("lo", order[:20]), ("hi", order[20:])):
+        np.save(tmp_path / f"{name}.npy", bound[rows])
+        (tmp_path / f"{name}.json").write_text(json.dumps({"kind": "test", "frames": [
+            {"index": int(i), "iterations": 3, "reason": "gtol"} for i in rows]}))
+    cli = fake_cli(tmp_path)
+    out = tmp_path / "out"
+    assert compare.main(["--data", str(tmp_path), "--bound",
+                         f"{tmp_path / 'lo.npy'},{tmp_path / 'hi.npy'}", "--cli", str(cli),
+                         "--out", str(out)]) == 0
+    c = json.loads((out / "compare.json").read_text())
+    assert c["n_frames"] == n and c["n_modes"] == M
+    assert [b["n"] for b in c["bins"]] == [10, 10, 10, 10]
+    for b in c["bins"]:
+        assert abs(b["bound_nm"] - np.sqrt(M)) < 1e-4
+    assert compare.main(["--data", str(tmp_path), "--bound",
+                         f"{tmp_path / 'lo.npy'},{tmp_path / 'hi.npy'}", "--cli", str(cli),
+                         "--out", str(out), "--modes", "4"]) == 0
+    c = json.loads((out / "compare.json").read_text())
+    assert c["n_modes"] == 4 and abs(c["all"]["slopes_nm"] - 8.0) < 1e-4
