@@ -49,6 +49,10 @@ def parse(argv):
                     "the map's true RMS (truth, the dataset's rms_nm.npy: an oracle, field only)")
     ap.add_argument("--prior-data", help="dataset whose coeffs.npy gives the prior variances "
                                          "(default: --data)")
+    ap.add_argument("--likelihood", choices=["gaussian", "emccd"], default="gaussian",
+                    help="every pixel by the Gaussian approximation, or (emccd) the pixels observed "
+                    "at <= 100 ADU by the exact Poisson-gamma-read-noise distribution "
+                    "(pwfs_bound/estimate.py)")
     ap.add_argument("--pixels", choices=["all", "valid"], default="all",
                     help="likelihood over all detector pixels or the slopes' valid pixels")
     ap.add_argument("--start", help="FILE.npy [N_frames, >= modes] float32 nm, one row per dataset "
@@ -213,6 +217,8 @@ def check_inputs(a):
         config["prior_rms"] = a.prior_rms
     if a.trace:
         config["trace_every"] = a.trace
+    if a.likelihood != "gaussian":
+        config["likelihood"] = a.likelihood
     if a.model != "kl":
         config["model"] = a.model
         config["prior"] = "maps' PSD (fvalue %g, screen %d x pupil)" % (pd["fvalue"],
@@ -235,7 +241,7 @@ def _atomic_save_json(path: Path, obj):
 def run(a) -> int:
     config, pd, device, out = check_inputs(a)
     import torch
-    from .estimate import (LIKELIHOOD, DetectorModel, Estimator, mixture_rms_nm,
+    from .estimate import (LIKELIHOOD, LIKELIHOOD_EMCCD, DetectorModel, Estimator, mixture_rms_nm,
                            prior_scale_from_start, prior_variances)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
@@ -274,6 +280,7 @@ def run(a) -> int:
     frames = np.load(data / "frames.npy", mmap_mode="r")
     lin = np.load(config["start"], mmap_mode="r")
     det = DetectorModel.from_params(pd, config["magnitude"])
+    det.likelihood = config.get("likelihood", "gaussian")
     field = config.get("model") == "field"
     prior = prior_variances(config["prior"]) if config["prior"] and not field else None
     t0 = time.perf_counter()
@@ -343,7 +350,7 @@ def run(a) -> int:
     if trace is not None:
         _atomic_save_npy(trace_out, trace)
     _atomic_save_json(sidecar, {
-        "kind": "pwfs-bound-estimate", "config": config, "likelihood": LIKELIHOOD,
+        "kind": "pwfs-bound-estimate", "config": config, "likelihood": LIKELIHOOD if det.likelihood == "gaussian" else LIKELIHOOD_EMCCD,
         "optimiser": "batched L-BFGS (memory 10) in whitened coordinates, Armijo backtracking; "
                      "stop at ||grad_z|| < gtol, NLL decrease < 1e-6, failed line search or max_iter",
         "device": device, "torch_threads": torch.get_num_threads(), "setup_s": setup_s,

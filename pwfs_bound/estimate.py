@@ -47,6 +47,10 @@ from .optics import PyramidOptics, photons
 LIKELIHOOD = ("Gaussian approximation with the exact per-pixel mean and variance of the EMCCD chain: "
               "var = 2 lam g^2 + (read_noise_e/e_per_adu)^2 + 1/12, lam = N_ph I + dark_e, "
               "g = em_gain/e_per_adu; clipping ignored; log var term included")
+LIKELIHOOD_EMCCD = ("pixels observed at <= 100 ADU: the exact distribution of detector.c's chain, "
+                    "-log sum_n Poisson(n; lam) P(y | n), P(y | n) of Gamma(n, g) + Normal(0, "
+                    "read_noise_e/e_per_adu) rounded and clipped at 0, n <= 40; brighter pixels: "
+                    + LIKELIHOOD)
 
 
 @dataclass
@@ -55,11 +59,47 @@ class DetectorModel:
     gain_adu: float     # ADU per input electron: em_gain / e_per_adu
     dark_e: float
     var0: float         # read-noise and rounding variance, ADU^2
+    read_adu: float = 1.0   # read noise, ADU
+    # "gaussian": every pixel by the Gaussian approximation; "emccd": pixels observed at or below
+    # dim_adu by the exact distribution of the chain (emccd_table), the others by the Gaussian
+    likelihood: str = "gaussian"
+    dim_adu: int = 100
+    n_max: int = 40
+    _table: torch.Tensor | None = field(default=None, repr=False)
 
     @classmethod
     def from_params(cls, p: dict, magnitude: float) -> "DetectorModel":
         return cls(photons(p, magnitude), p["em_gain"] / p["e_per_adu"], p["dark_e"],
-                   (p["read_noise_e"] / p["e_per_adu"]) ** 2 + 1.0 / 12.0)
+                   (p["read_noise_e"] / p["e_per_adu"]) ** 2 + 1.0 / 12.0,
+                   p["read_noise_e"] / p["e_per_adu"])
+
+    def emccd_table(self) -> torch.Tensor:
+        """log P(y | n) [n_max + 1, dim_adu + 1] float64: the probability that n input electrons
+        give y ADU, y = max(floor(x + 1/2), 0), x = Gamma(n, gain_adu) + Normal(0, read_adu)
+        (sim_ref/src/detector.c; Gamma(0) = 0). Exact up to the read-noise integral, a trapezoid
+        rule over +-8 sigma (4001 points) of the Gamma CDF differences over each ADU bin."""
+        if self._table is None:
+            z = torch.linspace(-8.0, 8.0, 4001, dtype=torch.float64)
+            wz = torch.exp(-0.5 * z * z)
+            wz[0] *= 0.5
+            wz[-1] *= 0.5
+            wz = wz / wz.sum()
+            y = torch.arange(self.dim_adu + 1, dtype=torch.float64)
+            hi = (y + 0.5)[:, None] - self.read_adu * z[None, :]          # [Y, Z] bin edges in x
+            lo = (y - 0.5)[:, None] - self.read_adu * z[None, :]
+            rows = []
+            for n in range(self.n_max + 1):
+                if n == 0:
+                    F = lambda x: (x >= 0).double()                   # a point mass at 0
+                else:
+                    F = lambda x, n=n: torch.special.gammainc(
+                        torch.tensor(float(n), dtype=torch.float64),
+                        torch.clamp(x, min=0.0) / self.gain_adu)
+                cdf_hi, cdf_lo = F(hi), F(lo)
+                cdf_lo[0] = 0.0                                    # y = 0 takes everything below
+                rows.append(((cdf_hi - cdf_lo) * wz[None, :]).sum(dim=1))
+            self._table = torch.log(torch.clamp(torch.stack(rows), min=1e-300))
+        return self._table
 
     def mean_var(self, frame: torch.Tensor):
         lam = self.n_photons * frame + self.dark_e
@@ -69,10 +109,25 @@ class DetectorModel:
         """[B] negative log-likelihood (constants dropped) of observed ADU y [B, H, W], over the
         pixels of mask [H * W] (bool) when given, else over all."""
         mu, var = self.mean_var(frame.double())
-        t = (((y - mu) ** 2) / var + torch.log(var)).flatten(1)
+        t = 0.5 * (((y - mu) ** 2) / var + torch.log(var)).flatten(1)
+        if self.likelihood == "emccd":
+            # -log sum_n Poisson(n; lam) P(y | n) where y <= dim_adu (a pixel's form is fixed by
+            # its observation, so the objective stays one likelihood per frame)
+            tab = self.emccd_table().to(y.device)
+            yf = y.flatten(1)
+            dim = yf <= self.dim_adu
+            lam = (self.n_photons * frame.double() + self.dark_e).flatten(1)
+            n = torch.arange(self.n_max + 1, dtype=torch.float64, device=y.device)
+            yi = torch.clamp(yf, max=self.dim_adu).long()
+            logp = tab.T[yi]                                            # [B, pixels, n]
+            lp = (n * torch.log(lam)[..., None] - lam[..., None] - torch.lgamma(n + 1) + logp)
+            exact = -torch.logsumexp(lp, dim=-1)
+            t = torch.where(dim, exact, t)
+        elif self.likelihood != "gaussian":
+            raise ValueError(f"likelihood {self.likelihood!r}: gaussian or emccd")
         if mask is not None:
             t = t[:, mask]
-        return 0.5 * t.sum(dim=1)
+        return t.sum(dim=1)
 
 
 @dataclass
