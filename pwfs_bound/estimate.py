@@ -76,8 +76,9 @@ class DetectorModel:
     def emccd_table(self) -> torch.Tensor:
         """log P(y | n) [n_max + 1, dim_adu + 1] float64: the probability that n input electrons
         give y ADU, y = max(floor(x + 1/2), 0), x = Gamma(n, gain_adu) + Normal(0, read_adu)
-        (sim_ref/src/detector.c; Gamma(0) = 0). Exact up to the read-noise integral, a trapezoid
-        rule over +-8 sigma (4001 points) of the Gamma CDF differences over each ADU bin."""
+        (sim_ref/src/detector.c; Gamma(0) = 0). n = 0 in closed form; n >= 1 exact up to the
+        read-noise integral, a trapezoid rule over +-8 sigma (4001 points) of the Gamma CDF
+        differences over each ADU bin (a continuous integrand)."""
         if self._table is None:
             z = torch.linspace(-8.0, 8.0, 4001, dtype=torch.float64)
             wz = torch.exp(-0.5 * z * z)
@@ -87,14 +88,15 @@ class DetectorModel:
             y = torch.arange(self.dim_adu + 1, dtype=torch.float64)
             hi = (y + 0.5)[:, None] - self.read_adu * z[None, :]          # [Y, Z] bin edges in x
             lo = (y - 0.5)[:, None] - self.read_adu * z[None, :]
-            rows = []
-            for n in range(self.n_max + 1):
-                if n == 0:
-                    F = lambda x: (x >= 0).double()                   # a point mass at 0
-                else:
-                    F = lambda x, n=n: torch.special.gammainc(
-                        torch.tensor(float(n), dtype=torch.float64),
-                        torch.clamp(x, min=0.0) / self.gain_adu)
+            # n = 0: the read noise alone, Phi((y + 1/2) / s) - Phi((y - 1/2) / s), in closed form
+            Phi = lambda x: 0.5 * torch.erfc(-x / (self.read_adu * math.sqrt(2.0)))
+            p0 = Phi(y + 0.5) - Phi(y - 0.5)
+            p0[0] = Phi(torch.tensor(0.5, dtype=torch.float64))    # y = 0 takes everything below
+            rows = [p0]
+            for n in range(1, self.n_max + 1):
+                F = lambda x, n=n: torch.special.gammainc(
+                    torch.tensor(float(n), dtype=torch.float64),
+                    torch.clamp(x, min=0.0) / self.gain_adu)
                 cdf_hi, cdf_lo = F(hi), F(lo)
                 cdf_lo[0] = 0.0                                    # y = 0 takes everything below
                 rows.append(((cdf_hi - cdf_lo) * wz[None, :]).sum(dim=1))
