@@ -45,11 +45,15 @@ def rss(est, truth, m):
 def load_bound(bound_npys):
     """One or more FILE.npy of python -m pwfs_bound (with their FILE.json) on the same dataset,
     rows concatenated: (estimates [N, m], sidecar with the frames' records, kind)."""
-    ests, frames, kinds, secs = [], [], [], []
+    ests, frames, kinds, secs, traces, every = [], [], [], [], [], set()
     for b in bound_npys:
         est = np.load(b).astype(np.float64)
         mp = os.path.splitext(b)[0] + ".json"
         meta = json.load(open(mp)) if os.path.exists(mp) else {}
+        tp = os.path.splitext(b)[0] + ".trace.npy"
+        if os.path.exists(tp):
+            traces.append(np.load(tp).astype(np.float64))
+            every.add(meta.get("config", {}).get("trace_every"))
         fr = meta.get("frames") or [{"index": i} for i in range(len(est))]
         if len(fr) != len(est):
             raise SystemExit(f"pwfs_bound.compare: {b}: {len(est)} rows, {len(fr)} frame records")
@@ -64,7 +68,12 @@ def load_bound(bound_npys):
     if len(set(idx)) != len(idx):
         raise SystemExit("pwfs_bound.compare: a frame appears in more than one bound file")
     mean_s = sum(s * k for s, k in secs) / sum(k for _, k in secs) if secs else None
-    return np.concatenate(ests), {"frames": frames, "mean_seconds_per_frame": mean_s}, kinds[0]
+    trace = None
+    if traces and len(traces) == len(ests) and len(every) == 1 and None not in every and len(
+            {t.shape[1:] for t in traces}) == 1:
+        trace = (np.concatenate(traces), every.pop())   # every file traced alike, or none used
+    return np.concatenate(ests), {"frames": frames, "mean_seconds_per_frame": mean_s,
+                                  "trace": trace}, kinds[0]
 
 
 def compare(data, bound_npys, cli, paths, bin_nm, n_modes=None):
@@ -87,6 +96,11 @@ def compare(data, bound_npys, cli, paths, bin_nm, n_modes=None):
     res = {p: rss(o, truth, m) for p, o in out.items()}
     res["bound"] = rss(est, truth, m)
     iters = np.array([per[i]["iterations"] for i in idx]) if has_iters else None
+    trace_rss = None
+    if meta["trace"] is not None:    # the residual along the optimisation, over <= m modes
+        tr, every = meta["trace"]
+        mt = min(m, tr.shape[2])
+        trace_rss = np.sqrt(((tr[:, :, :mt] - truth[:, None, :mt]) ** 2).sum(axis=2))  # [n, K]
     iters = np.array([per[i]["iterations"] for i in idx]) if per else None
     bins = []
     for lo in np.arange(0.0, max(rms.max(), bin_nm), bin_nm):
@@ -104,11 +118,18 @@ def compare(data, bound_npys, cli, paths, bin_nm, n_modes=None):
                                        if d.mean() > se else None)
         if iters is not None:
             b["iterations_median"] = float(np.median(iters[sel]))
+        if trace_rss is not None:
+            b["trace_nm"] = [float(x) for x in trace_rss[sel].mean(axis=0)]
         bins.append(b)
     allb = {f"{k}_nm": float(v.mean()) for k, v in res.items()}
     reasons = Counter(per[i]["reason"] for i in idx) if has_iters else {}
+    trace_info = None
+    if trace_rss is not None:
+        trace_info = {"every": int(every), "n_modes": int(mt),
+                      "iterations": [int(every * k) for k in range(trace_rss.shape[1])]}
     return {"data": os.path.abspath(data), "bound": [os.path.abspath(b) for b in bound_npys],
             "n_frames": int(n), "n_modes": int(m), "kind": kind, "all": allb, "bins": bins,
+            "trace": trace_info,
             "stop_reasons": dict(reasons), "mean_seconds_per_frame": meta.get("mean_seconds_per_frame"),
             "bound_worse_than_slopes_frames": int((res["bound"] > res["slopes"]).sum())}, res, rms
 
@@ -128,6 +149,13 @@ def write_md(path, c, paths, label):
                 cells.append("-" if g is None else f"{g:.2f}")
         cells.append(f"{b['iterations_median']:.0f}" if "iterations_median" in b else "-")
         L.append("| " + " | ".join(cells) + " |")
+    if c.get("trace"):
+        t = c["trace"]
+        L += ["", f"The bound's mean residual (first {t['n_modes']} modes, nm) along the optimisation, "
+              f"at iterations {', '.join(map(str, t['iterations']))}:", ""]
+        for b in c["bins"]:
+            L.append(f"- {b['lo_nm']:.0f}-{b['hi_nm']:.0f}: "
+                     + ", ".join(f"{x:.1f}" for x in b["trace_nm"]))
     L += ["", f"Stopping reasons: {c['stop_reasons']}; frames where the bound is worse than the slopes "
           f"reconstructor: {c['bound_worse_than_slopes_frames']} of {c['n_frames']}; "
           f"{c['mean_seconds_per_frame']} s per frame."]

@@ -72,8 +72,12 @@ def test_common_modes_and_several_bound_files(tmp_path):
     order = np.arange(n)  # the stand-in CLI answers in the dataset's order
     for name, rows in (("lo", order[:20]), ("hi", order[20:])):
         np.save(tmp_path / f"{name}.npy", bound[rows])
-        (tmp_path / f"{name}.json").write_text(json.dumps({"kind": "test", "frames": [
+        (tmp_path / f"{name}.json").write_text(json.dumps({"kind": "test", "config": {
+            "trace_every": 5}, "frames": [
             {"index": int(i), "iterations": 3, "reason": "gtol"} for i in rows]}))
+        # iterates at 0, 5, 10: errors 3, 1, 2 per mode
+        tr = coeffs[rows, None, :M] + np.array([3.0, 1.0, 2.0])[None, :, None]
+        np.save(tmp_path / f"{name}.trace.npy", tr.astype(np.float32))
     cli = fake_cli(tmp_path)
     out = tmp_path / "out"
     assert compare.main(["--data", str(tmp_path), "--bound",
@@ -84,6 +88,8 @@ def test_common_modes_and_several_bound_files(tmp_path):
     assert [b["n"] for b in c["bins"]] == [10, 10, 10, 10]
     for b in c["bins"]:
         assert abs(b["bound_nm"] - np.sqrt(M)) < 1e-4
+        assert np.allclose(b["trace_nm"], np.array([3, 1, 2]) * np.sqrt(M), atol=1e-4)
+    assert c["trace"] == {"every": 5, "n_modes": M, "iterations": [0, 5, 10]}
     assert compare.main(["--data", str(tmp_path), "--bound",
                          f"{tmp_path / 'lo.npy'},{tmp_path / 'hi.npy'}", "--cli", str(cli),
                          "--out", str(out), "--modes", "4"]) == 0
