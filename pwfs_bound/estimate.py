@@ -9,13 +9,21 @@ ignored):
     NLL(c) = 1/2 sum_pixels [ (y - mu(c))^2 / var(c) + log var(c) ]
 over every detector pixel (or, with pixels="valid", over the slopes' valid pixels of the four pupil
 images only: the dim pixels between them hold < 1 e- where the Gaussian form is poor), the
-variance depending on the model (not on the data). With `prior`,
+variance depending on the model (not on the data). With likelihood="emccd" (the CLI's
+`--likelihood emccd`) every pixel observed at <= 100 ADU takes the exact law of the chain instead,
+-log sum_{n <= 40} Poisson(n; lam) P(y | n) (DetectorModel.emccd_table): the Gaussian charges a lone
+photon in a dark pixel ~90 nats where its true surprise is ~9, and a model with freedom enough
+(the field model) scatters light into the dark pixels to explain such photons. With `prior`,
 1/2 sum_i c_i^2 / sigma_i^2 is added (MAP; sigma_i^2 = mean of c_i^2 over a dataset's coeffs.npy).
 Optionally each frame's sigma_i^2 is scaled by a factor of its own (`prior_scale`, the CLI's
 `--prior-rms start`): the training maps are one PSD shape times an RMS drawn uniformly in 0-200 nm,
 so given the RMS the coefficients have variances sigma_i^2 RMS^2 / E[RMS^2]; a 10 nm frame under the
 whole mixture's prior is nearly unregularised. The factor is an estimate from the frame itself
 (empirical Bayes): RSS(start)^2 / sum_i sigma_i^2, floored.
+With `map_prior` (pwfs_bound/phase_prior.py, the CLI's `--model field`) the prior is instead the
+maps' own Gaussian on the pupil grid at a scale r per frame, and the unknowns are the coefficients
+and a latent for the rest of the map (the DM fitting error included); its part of the gradient is
+preconditioned by a diagonal in Fourier space (_latent_fisher).
 
 Optimiser. A batched L-BFGS (memory 10) written here rather than torch.optim.LBFGS, so that every
 frame has its own curvature history, line search, stopping test and iteration count while the
