@@ -31,14 +31,18 @@ np.save(a["--status-out"], np.zeros(len(truth), np.int32))
     return p
 
 
+def fake_dataset(tmp, n, seed):
+    """coeffs.npy (random), rms_nm.npy (1-99 nm, four 25 nm bins of n/4) and dummy frames."""
+    coeffs = np.random.default_rng(seed).normal(size=(n, 30)).astype(np.float32)
+    np.save(tmp / "coeffs.npy", coeffs)
+    np.save(tmp / "rms_nm.npy", np.linspace(1, 99, n).astype(np.float32))
+    np.save(tmp / "frames.npy", np.ones((n, 4, 4), np.uint16))
+    return coeffs
+
+
 def test_bins_and_gap_share(tmp_path):
     n = 40
-    rng = np.random.default_rng(1)
-    rms = np.linspace(1, 99, n).astype(np.float32)
-    coeffs = rng.normal(size=(n, 30)).astype(np.float32)
-    np.save(tmp_path / "coeffs.npy", coeffs)
-    np.save(tmp_path / "rms_nm.npy", rms)
-    np.save(tmp_path / "frames.npy", np.ones((n, 4, 4), np.uint16))
+    coeffs = fake_dataset(tmp_path, n, 1)
     bound = coeffs[:, :M] + 1.0                      # the bound: error 1 per mode
     np.save(tmp_path / "b.npy", bound)
     (tmp_path / "b.json").write_text(json.dumps({"kind": "test", "frames": [
@@ -61,12 +65,7 @@ def test_common_modes_and_several_bound_files(tmp_path):
     """A bound over more modes than the paths give is compared over the common ones, and two bound
     files on the same dataset count as one."""
     n = 40
-    rng = np.random.default_rng(2)
-    rms = np.linspace(1, 99, n).astype(np.float32)
-    coeffs = rng.normal(size=(n, 30)).astype(np.float32)
-    np.save(tmp_path / "coeffs.npy", coeffs)
-    np.save(tmp_path / "rms_nm.npy", rms)
-    np.save(tmp_path / "frames.npy", np.ones((n, 4, 4), np.uint16))
+    coeffs = fake_dataset(tmp_path, n, 2)
     bound = coeffs[:, :M + 8] + 1.0
     bound[:, M:] += 50.0                              # errors beyond the common modes: ignored
     order = np.arange(n)  # the stand-in CLI answers in the dataset's order
