@@ -4,10 +4,11 @@
 #   make bench-smoke     a few hundred calls into $(BUILD)/bench-smoke (tests/python/test_bench.py)
 # The kernels come from their own prefixed generations in $(BENCH_GEN) (fp32, fp16, bf16 storage):
 # bp_<storage> = the paper-size model + the calibration (CNN, slopes and full-frame paths),
-# bq_<storage> = the random quadrant model (CNN only), bs_<storage> = the shipped (default) model on its
-# calibration; bp_bf16c and bs_bf16c = the paper and shipped builds again with `--conv-precision bf16
-# --storage bf16` (every conv after the first in bf16, docs/arithmetic.md section 4b: the fast
-# configuration), all linked into one driver.
+# bq_<storage> = the random quadrant model (CNN only), bs_lib = the shipped (default) model on its
+# calibration as the library builds it (STORAGE, CONV_PRECISION: bf16 convs and weights by default),
+# bs_fp32 = the same in fp32 (the reference variant); bp_bf16c = the paper build again with
+# `--conv-precision bf16 --storage bf16` (every conv after the first in bf16, docs/arithmetic.md
+# section 4b), all linked into one driver.
 BENCH_OUT ?= $(BUILD)/bench
 BENCH_GEN := $(BUILD)/bench/gen
 BENCH_OBJ := $(BUILD)/bench/obj
@@ -34,10 +35,12 @@ BENCH_CALIB := $(if $(wildcard $(BUILD)/calib/default/metadata.json),$(BUILD)/ca
 BENCH_FRAMES_FROM ?= $(BUILD)/demo/test_m8_p2.0/frames.npy
 # The shipped reconstructor (`kernels["shipped"]`): the default model (DEFAULT_MODEL: the released one
 # once $(RELEASED_MODEL) holds it, else codegen's seeded random paper CNN) on its calibration
-# (DEFAULT_CALIB) in the library's storage, built as bs_<storage>; its hybrid path when it has one, else cnn.
+# (DEFAULT_CALIB) in the library's storage and conv precision, built as bs_lib; its hybrid path when it
+# has one, else cnn. `kernels["shipped_fp32"]`: the same model built in fp32 (bs_fp32).
 BENCH_SHIPPED_MODEL ?= $(DEFAULT_MODEL)
 BENCH_SHIPPED_CALIB ?= $(DEFAULT_CALIB)
 BENCH_SHIPPED_STORAGE ?= $(STORAGE)
+BENCH_SHIPPED_CONV ?= $(CONV_PRECISION)
 BENCH_SHIPPED_CALLS ?= 100000
 BENCH_SHIPPED_MAX_S ?= 0
 # The smoke run (`make test`, through tests/python/test_bench.py) always measures codegen's seeded
@@ -54,7 +57,8 @@ BENCH_CALIB := $(BUILD)/calib/random_paper
 BENCH_FRAMES_FROM := none
 BENCH_SHIPPED_MODEL := $(BUILD)/models/random_hybrid_quadrant
 BENCH_SHIPPED_CALIB := $(BUILD)/calib/random_paper
-BENCH_SHIPPED_STORAGE := fp32
+BENCH_SHIPPED_STORAGE := bf16
+BENCH_SHIPPED_CONV := bf16
 endif
 BENCH_SRC := pwfs_bench/pwfs_bench.c pwfs_bench/bench_util.c pwfs_bench/bench_util.h pwfs_bench/bench_floor.h
 
@@ -83,11 +87,11 @@ BENCH_IDS += $(3)
 endef
 $(foreach s,$(BENCH_STORAGES),$(eval $(call BENCH_MODEL_BUILD,paper_$(s),$(s),bp_$(s),$(BENCH_PAPER_MODEL),$(BENCH_CALIB))))
 $(foreach s,$(BENCH_STORAGES),$(eval $(call BENCH_MODEL_BUILD,quad_$(s),$(s),bq_$(s),$(BENCH_QUAD_MODEL),)))
-$(eval $(call BENCH_MODEL_BUILD,shipped,$(BENCH_SHIPPED_STORAGE),bs_$(BENCH_SHIPPED_STORAGE),$(BENCH_SHIPPED_MODEL),$(BENCH_SHIPPED_CALIB)))
-# The bf16-conv builds (kernels["cnn_paper_bf16c_*"], kernels["shipped_bf16"]): the same models and
-# calibrations; in the smoke tree the same random models, so it has the same ids.
+$(eval $(call BENCH_MODEL_BUILD,shipped,$(BENCH_SHIPPED_STORAGE),bs_lib,$(BENCH_SHIPPED_MODEL),$(BENCH_SHIPPED_CALIB),$(filter bf16,$(BENCH_SHIPPED_CONV))))
+$(eval $(call BENCH_MODEL_BUILD,shipped_fp32,fp32,bs_fp32,$(BENCH_SHIPPED_MODEL),$(BENCH_SHIPPED_CALIB)))
+# The paper model's bf16-conv build (kernels["cnn_paper_bf16c_*"]): the same model and calibration;
+# in the smoke tree the same random model, so it has the same id.
 $(eval $(call BENCH_MODEL_BUILD,paper_bf16c,bf16,bp_bf16c,$(BENCH_PAPER_MODEL),$(BENCH_CALIB),bf16))
-$(eval $(call BENCH_MODEL_BUILD,shipped_bf16c,bf16,bs_bf16c,$(BENCH_SHIPPED_MODEL),$(BENCH_SHIPPED_CALIB),bf16))
 
 # The smoke run's stand-in for a released hybrid model: a seeded random quadrant CNN with a 4-table
 # gain-scheduled linear base and a residual output (pwfs_codegen/random_model.py).
@@ -124,7 +128,7 @@ bench-build: $(BENCH_BIN) $(BENCH_OPENBLAS_BIN)
 BENCH_ARGS = --bin $(BENCH_BIN) --openblas-bin $(BENCH_OPENBLAS_BIN) --paper-model $(BENCH_PAPER_MODEL) \
   --quad-model $(BENCH_QUAD_MODEL) --calib $(BENCH_CALIB) --frames-from $(BENCH_FRAMES_FROM) \
   --lock $(BENCH_LOCK) --fifo $(BENCH_FIFO) --shipped-model $(BENCH_SHIPPED_MODEL) \
-  --shipped-calib $(BENCH_SHIPPED_CALIB) --shipped-id bs_$(BENCH_SHIPPED_STORAGE) --shipped-bf16-id bs_bf16c \
+  --shipped-calib $(BENCH_SHIPPED_CALIB) --shipped-id bs_lib --shipped-fp32-id bs_fp32 \
   --paper-bf16c-id bp_bf16c
 bench: bench-build | $(VENV_STAMP)
 	$(PY) pwfs_bench/bench.py --out $(BENCH_OUT) $(BENCH_ARGS) --calls $(BENCH_CALLS) --calls-1t $(BENCH_CALLS_1T) \

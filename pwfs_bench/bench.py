@@ -73,7 +73,7 @@ class Bench(FloorRuns, KernelRuns, PeerRuns):
         h, w = paper0["frame_h"], paper0["frame_w"]
         ring, ring_info = make_ring(h, w, a.ring, a.frames_from, a.calib, seed=5)
         for m in models.values():
-            if m["id"] not in (a.shipped_id, a.shipped_bf16_id) and (m["frame_h"], m["frame_w"]) != (h, w):
+            if m["id"] not in (a.shipped_id, a.shipped_fp32_id) and (m["frame_h"], m["frame_w"]) != (h, w):
                 raise SystemExit(f"bench: model {m['id']} has a {m['frame_h']}x{m['frame_w']} frame, "
                                  f"the paper model {h}x{w}; one ring serves all")
         self.ring_path = os.path.join(self.raw, "ring.npy")
@@ -210,9 +210,10 @@ def main(argv=None):
     ap.add_argument("--fifo", type=int, default=0)
     ap.add_argument("--shipped-model", required=True, help="the default model's directory (manifest.json)")
     ap.add_argument("--shipped-calib", required=True, help="its calibration")
-    ap.add_argument("--shipped-id", default="bs_fp32", help="its build linked into --bin")
-    ap.add_argument("--shipped-bf16-id", default="bs_bf16c",
-                    help="its --conv-precision bf16 --storage bf16 build (kernels[\"shipped_bf16\"])")
+    ap.add_argument("--shipped-id", default="bs_lib",
+                    help="its build as the library makes it, linked into --bin (kernels[\"shipped\"])")
+    ap.add_argument("--shipped-fp32-id", default="bs_fp32",
+                    help="its --conv-precision fp32 --storage fp32 build (kernels[\"shipped_fp32\"])")
     ap.add_argument("--paper-bf16c-id", default="bp_bf16c",
                     help="the paper model's --conv-precision bf16 --storage bf16 build (cnn_paper_bf16c_*)")
     ap.add_argument("--shipped-calls", type=int, default=100000, help="measured calls of the shipped entry")

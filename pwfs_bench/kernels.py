@@ -143,18 +143,19 @@ class KernelRuns:
         return floor
 
     def run_shipped(self, models):
-        """kernels["shipped"] and kernels["shipped_bf16"]: the default model as an RTC calls it, raw uint16
-        frame -> modes on 2 threads, its hybrid path when it has one (else cnn), as built in the library's
-        storage (bs_<storage>) and with --conv-precision bf16 --storage bf16 (bs_bf16c); floor = its convs
-        at their peaks plus its weight bytes (the slopes rows the hybrid reads included) at the read
-        bandwidth, the ops running one after the other. Then the ONNX Runtime peer of the same frame ->
-        modes work (one peer: the same model), against which both get their C / ORT ratio."""
+        """kernels["shipped"] and kernels["shipped_fp32"]: the default model as an RTC calls it, raw uint16
+        frame -> modes on 2 threads, its hybrid path when it has one (else cnn), as the library builds it
+        (bs_lib: its STORAGE and CONV_PRECISION, bf16 convs and weights by default) and in fp32 (bs_fp32,
+        the reference variant); a build's conv precision is read from its bf16-conv FLOPs. floor = its
+        convs at their peaks plus its weight bytes (the slopes rows the hybrid reads included) at the
+        read bandwidth, the ops running one after the other. Then the ONNX Runtime peer of the same
+        frame -> modes work (one peer: the same model), against which both get their C / ORT ratio."""
         a = self.a
         man = read_manifest(a.shipped_model)
         residual = man.get("linear_base") is not None and man.get("cnn_output") == "residual"
         self.shipped_entries = []
         ring_path = None
-        for name, mid, conv_precision in (("shipped", a.shipped_id, "fp32"), ("shipped_bf16", a.shipped_bf16_id, "bf16")):
+        for name, mid in (("shipped", a.shipped_id), ("shipped_fp32", a.shipped_fp32_id)):
             if mid not in models:
                 self.notes.append(f"{name}: {mid} not linked into {a.bin}")
                 continue
@@ -175,6 +176,7 @@ class KernelRuns:
                                       f"calibration {os.path.relpath(a.shipped_calib, ROOT)})")
                 self.shipped_ring = ring_path
             cost = dict(paths[path])
+            conv_precision = "bf16" if cost.get("flops_conv_bf16", 0) > 0 else "fp32"
             e = self.run_kernel("shipped", mid, path, paths[path]["storage"], 2, cost, name=name,
                                 calls=a.shipped_calls, max_seconds=a.shipped_max_seconds, ring_path=ring_path,
                                 conv_precision=conv_precision)
@@ -195,21 +197,21 @@ class KernelRuns:
                 f"{e['floor_convs_bf16_compute_us']:.1f} (bf16) + weights {e['floor_weights_bandwidth_us']:.1f} us "
                 f"(x{e['p50_over_floor']:.2f}); p99.9 unpreempted {e['p999_unpreempted_us']} us, preempted "
                 f"{e['preempted_fraction']}")
-        if "shipped" in self.kernels and "shipped_bf16" in self.checks and os.path.isfile(self.checks["shipped_bf16"]) \
-                and os.path.isfile(self.checks["shipped"]):
-            # the bf16 convs' effect on the modes, on the ring's first frames (docs/arithmetic.md 4b)
-            got, ref = np.load(self.checks["shipped_bf16"]), np.load(self.checks["shipped"])
+        if "shipped_fp32" in self.kernels and "shipped" in self.checks and os.path.isfile(self.checks["shipped"]) \
+                and os.path.isfile(self.checks.get("shipped_fp32", "")):
+            # the reduced precision's effect on the modes, on the ring's first frames (docs/arithmetic.md 4b)
+            got, ref = np.load(self.checks["shipped"]), np.load(self.checks["shipped_fp32"])
             k = min(len(got), len(ref))
-            self.kernels["shipped_bf16"]["max_abs_diff_vs_shipped_nm"] = float(
+            self.kernels["shipped"]["max_abs_diff_vs_fp32_nm"] = float(
                 np.max(np.abs(got[:k].astype(np.float64) - ref[:k])))
         if ring_path is None:
             return
         try:
             self.engine("onnxruntime", "shipped", a.shipped_model, name="onnxruntime_shipped", ring_path=ring_path,
-                        c_check="shipped" if "shipped" in self.checks else "shipped_bf16",
+                        c_check="shipped_fp32" if "shipped_fp32" in self.checks else "shipped",
                         extra=["--shipped-calib", a.shipped_calib])
             p = self.peers["onnxruntime_shipped"]
-            for name in ("shipped", "shipped_bf16"):
+            for name in ("shipped", "shipped_fp32"):
                 e = self.kernels.get(name)
                 if e is None:
                     continue
@@ -217,8 +219,8 @@ class KernelRuns:
                 log(f"{name}: C / ONNX Runtime (p50) = {e['c_over_onnxruntime_p50']:.3f}")
             if "shipped" in self.kernels:
                 p["c_over_ort_p50"] = self.kernels["shipped"]["c_over_onnxruntime_p50"]
-            if "shipped_bf16" in self.kernels:
-                p["c_bf16_over_ort_p50"] = self.kernels["shipped_bf16"]["c_over_onnxruntime_p50"]
+            if "shipped_fp32" in self.kernels:
+                p["c_fp32_over_ort_p50"] = self.kernels["shipped_fp32"]["c_over_onnxruntime_p50"]
         except (RuntimeError, subprocess.SubprocessError) as ex:
             self.notes.append(f"onnxruntime on the shipped model failed: {ex}")
             log(f"onnxruntime on the shipped model failed: {ex}")

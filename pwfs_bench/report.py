@@ -130,15 +130,16 @@ def render_md(doc, pngs):
                  f"{k.get('flops_conv_bf16', 0) / 1e6:,.1f} | {k['flops_dense'] / 1e6:,.1f} | "
                  f"{k['bandwidth_floor_us']:,.1f} | {k['p50_over_bandwidth_floor']:.2f} | {k['compute_floor_us']:,.1f} | "
                  f"{k['p50_over_compute_floor']:.2f} |")
-    shs = [(n, doc["kernels"][n]) for n in ("shipped", "shipped_bf16") if n in doc["kernels"]]
+    shs = [(n, doc["kernels"][n]) for n in ("shipped", "shipped_fp32") if n in doc["kernels"]]
     if shs:
         sh = shs[0][1]
         ort = doc["peers"].get("onnxruntime_shipped")
         L += ["", "## The shipped reconstructor (the default model as an RTC calls it)", "",
               f"`{sh['model_dir']}` ({sh['model']}, {sh['input_layout']} input, cnn_output {sh['cnn_output']}) on "
               f"`{sh['calib']}`, path **{sh['path']}**, 2 threads: raw uint16 frame in, modes out; `shipped` as the "
-              "library builds it, `shipped_bf16` generated with `--conv-precision bf16 --storage bf16` (every conv "
-              "after the first in bf16, docs/arithmetic.md section 4b). Floor = the fp32 convs' FLOPs at the FMA "
+              "library builds it (`STORAGE`, `CONV_PRECISION`: by default every conv after the first and the "
+              "weights in bf16, docs/arithmetic.md section 4b), `shipped_fp32` generated in fp32 (the reference "
+              "variant). Floor = the fp32 convs' FLOPs at the FMA "
               "peak + the bf16 convs' at the VDPBF16PS peak (the FMA peak without AVX512_BF16) + the weight bytes "
               "(the slopes reconstructor rows the hybrid reads included) at the read bandwidth, the ops running "
               "one after the other.", "",
@@ -152,10 +153,10 @@ def render_md(doc, pngs):
                      f"({e['floor_convs_fp32_compute_us']:,.1f} + {e['floor_convs_bf16_compute_us']:,.1f} + "
                      f"{e['floor_weights_bandwidth_us']:,.1f}) | {e['p50_over_floor']:.2f} | "
                      f"{_fmt(ort['p50_us']) if ort else '-'} | {_fmt(e.get('c_over_onnxruntime_p50'), 3)} |")
-        b = doc["kernels"].get("shipped_bf16")
-        if b and "max_abs_diff_vs_shipped_nm" in b:
-            L += ["", f"shipped_bf16's modes against shipped's on the first ring frames: max |diff| "
-                  f"{b['max_abs_diff_vs_shipped_nm']:.3g} nm."]
+        b = doc["kernels"].get("shipped")
+        if b and "max_abs_diff_vs_fp32_nm" in b:
+            L += ["", f"shipped's modes against shipped_fp32's on the first ring frames: max |diff| "
+                  f"{b['max_abs_diff_vs_fp32_nm']:.3g} nm."]
         if ort:
             ov = ort.get("session_run_overhead") or {}
             L += ["", f"ONNX Runtime peer (fp32, the same model for both entries): {ort.get('onnx', '')}; timed "

@@ -57,7 +57,7 @@ def targets(kernels, peers, fifo):
             add(f"paper CNN {label}: median <= 600 us on 2 cores", k["p50_us"] <= 600.0,
                 f"median {k['p50_us']:.1f} us (floor {k['floor_us']:.1f} us, {k['floor_kind']})")
     ort_s = P.get("onnxruntime_shipped")
-    for key, label in (("shipped", "shipped"), ("shipped_bf16", "shipped, bf16 convs + bf16 storage")):
+    for key, label in (("shipped", "shipped"), ("shipped_fp32", "shipped, fp32 build")):
         e = K.get(key)
         if e:
             shipped_targets(add, e, ort_s, label)

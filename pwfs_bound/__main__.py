@@ -350,7 +350,8 @@ def run(a) -> int:
     if trace is not None:
         _atomic_save_npy(trace_out, trace)
     _atomic_save_json(sidecar, {
-        "kind": "pwfs-bound-estimate", "config": config, "likelihood": LIKELIHOOD if det.likelihood == "gaussian" else LIKELIHOOD_EMCCD,
+        "kind": "pwfs-bound-estimate", "config": config,
+        "likelihood": LIKELIHOOD if det.likelihood == "gaussian" else LIKELIHOOD_EMCCD,
         "optimiser": "batched L-BFGS (memory 10) in whitened coordinates, Armijo backtracking; "
                      "stop at ||grad_z|| < gtol, NLL decrease < 1e-6, failed line search or max_iter",
         "device": device, "torch_threads": torch.get_num_threads(), "setup_s": setup_s,

@@ -6,10 +6,14 @@
 # calibration (sim_ref may point it at its default calibration the same way).
 GEN_DIR := $(BUILD)/generated
 GEN_PREFIX ?= pwfsnet
-STORAGE ?= fp32
+# The library's default is the fast build: linear weights in bf16 (STORAGE) and every conv after
+# the first in bf16 (CONV_PRECISION, docs/arithmetic.md section 4b): 1.6-1.8 x faster than fp32 on
+# an AVX512_BF16 CPU, 1.2 x with AVX2 alone, and the released model's card moves by <= 0.007 nm
+# (docs/results.md). STORAGE=fp32 CONV_PRECISION=fp32 is the fp32 reference build (the generator's
+# own defaults, python -m pwfs_codegen generate).
+STORAGE ?= bf16
 SATURATION_ADU ?= 65535
-# bf16: the convs after the first read bf16 tensors with bf16 weights (docs/arithmetic.md section 4b)
-CONV_PRECISION ?= fp32
+CONV_PRECISION ?= bf16
 CODEGEN_SRC := $(wildcard pwfs_codegen/*.py pwfs_codegen/templates/*.j2)
 DEFAULT_MODEL ?= $(BUILD)/models/random_paper_cnn
 DEFAULT_CALIB ?= $(BUILD)/calib/random_paper

@@ -26,7 +26,9 @@ datasets is searched for them):
   ridge       pwfs_trainer/ridge.py, fitted on the run's training set (its validation set picks lambda);
   cnn:LABEL   each --compare run in PyTorch (other magnitudes, f-values, the sample-weight ablation).
 "cnn" in the report is cnn_c when the C library ran, else cnn_torch. The two must agree to < 0.01 nm on
-every frame; the report says loudly when they do not, and the exit status is then 1.
+every frame (a reduced-precision build, the library's default, is held to PyTorch with its own
+roundings, within 0.01 nm + 2^-11 of the frame's RSS); the report says loudly when they do not, and
+the exit status is then 1.
 Output: OUT/report.md, OUT/metrics.json, OUT/*.png, written beside OUT and renamed into place.
 Bad input (missing model, run or dataset; a dataset or C build of another calibration or model):
 one line on stderr, exit status 2, OUT untouched.
@@ -35,7 +37,7 @@ import argparse
 import os
 import sys
 
-from .records import TOLERANCE_NM, InputError, log
+from .records import InputError, log, tolerance_text
 from .report import fmt_f, fmt_g, fmt_ms
 from .run import run
 
@@ -84,7 +86,7 @@ def main(argv=None):
     print(f"evaluate: report in {os.path.join(args.out, 'report.md')}")
     if M.c_vs_torch_ok is False:
         print(f"evaluate: C LIBRARY AND PYTORCH DISAGREE by {fmt_g(M.c_vs_torch_max_nm)} nm "
-              f"(tolerance {TOLERANCE_NM} nm)", file=sys.stderr)
+              f"(tolerance {tolerance_text(M.c_vs_torch_tolerance_rel)})", file=sys.stderr)
         return 1
     return 0
 

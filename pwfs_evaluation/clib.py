@@ -41,6 +41,7 @@ def c_build_info(cli, header=None):
         raise InputError(f"{cli}: cannot tell which model it was built from (`--info` gave no model "
                          f"identity: built before it had one?); rebuild with make, or pass --no-c")
     info["storage"] = (re.search(r"storage=(\S+)", info.get("options") or "") or [None, None])[1]
+    info["conv_precision"] = (re.search(r"conv=(\S+)", info.get("options") or "") or [None, "fp32"])[1]
     if header:
         h = header_identity(header)
         for k in ("model_sha256", "calib_sha256", "build_hash"):

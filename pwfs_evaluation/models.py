@@ -24,6 +24,7 @@ class CNN:
         self.train_cond = train_cond or {}               # magnitude, fvalue of its training set
         self.config = config or {}
         self.run_dir, self.log = run_dir, log or {}
+        self.precision = None     # (storage, conv_precision) of a C build it stands for (load_manifest_cnn)
 
     @property
     def sample_weights(self):
@@ -33,6 +34,11 @@ class CNN:
         if self.base is not None:
             from pwfs_trainer.gains import SlopesLinear
             self.lin = SlopesLinear(calib_dir, self.n_modes)
+            if self.precision is not None:      # the slopes rows as the library stores them
+                import torch
+                from pwfs_codegen.golden import round_storage
+                r = round_storage(self.lin.R.cpu().numpy().astype(np.float32), self.precision[0])
+                self.lin.R = torch.from_numpy(r.astype(np.float64)).to(self.lin.R.device)
 
     def predict(self, frames, device, batch=64):
         import torch
@@ -124,13 +130,29 @@ def gain_baselines(main, ck, manifest, arrays, calib, n_modes, train_override=No
     return gains.fit_gains(chat, truth, 1), sched or gains.fit_gains(chat, truth, bins), note
 
 
-def load_manifest_cnn(model_dir, label=None):
+def _bf16(x):
+    """x rounded to bf16 (to nearest even), subnormal results to signed zero: a BF16X2 tensor's values
+    (docs/arithmetic.md section 4b)."""
+    import torch
+    y = x.to(torch.bfloat16).to(x.dtype)
+    return torch.where(y.abs() < 2.0 ** -126, y * 0.0, y)
+
+
+def load_manifest_cnn(model_dir, label=None, precision=None):
     """A torch module built layer by layer from an exported model (BatchNorm already folded), for a
-    model without its training run (e.g. codegen's random model)."""
+    model without its training run (e.g. codegen's random model). precision: None (float32, the
+    weights as stored) or (storage, conv_precision) of a C library build, whose rounding the module then
+    applies (docs/arithmetic.md sections 2 and 4b): linear weights and the base's slopes rows in
+    `storage`, and with bf16 convs every conv after the first with bf16 weights on its input rounded to
+    bf16. The C library is checked against that to float32 rounding, not to the precision's."""
     import torch
     from pwfs_trainer import data
+    from pwfs_codegen.golden import round_storage
     manifest, arrays = load_exported(model_dir)
     inp = manifest["input"]
+    storage, conv_precision = precision or ("fp32", "fp32")
+    convs = [i for i, L in enumerate(manifest["layers"]) if L["type"] == "conv2d"]
+    bf16_convs = set(convs[1:]) if conv_precision == "bf16" else set()      # the first conv stays fp32
 
     class Net(torch.nn.Module):
         def __init__(self):
@@ -139,13 +161,17 @@ def load_manifest_cnn(model_dir, label=None):
             for i, L in enumerate(manifest["layers"]):
                 t = L["type"]
                 if t in ("conv2d", "linear"):
-                    w = torch.nn.Parameter(torch.from_numpy(arrays[L["weight"]].copy()), requires_grad=False)
+                    wa = np.array(arrays[L["weight"]], np.float32)
+                    bf16_in = i in bf16_convs
+                    if t == "linear" or bf16_in:
+                        wa = round_storage(wa, storage if t == "linear" else "bf16")
+                    w = torch.nn.Parameter(torch.from_numpy(wa), requires_grad=False)
                     b = (torch.nn.Parameter(torch.from_numpy(arrays[L["bias"]].copy()), requires_grad=False)
                          if L.get("bias") else None)
                     self.register_parameter(f"w{i}", w)
                     if b is not None:
                         self.register_parameter(f"b{i}", b)
-                    self.steps.append((t, w, b, L.get("padding", 0)))
+                    self.steps.append((t, w, b, (L.get("padding", 0), bf16_in)))
                 elif t == "relu":
                     self.steps.append((t, None, None, None))
                 elif t == "pupil_gather":
@@ -159,7 +185,7 @@ def load_manifest_cnn(model_dir, label=None):
             F = torch.nn.functional
             for t, w, b, p in self.steps:
                 if t == "conv2d":
-                    x = F.conv2d(x, w, b, padding=p)
+                    x = F.conv2d(_bf16(x) if p[1] else x, w, b, padding=p[0])
                 elif t == "relu":
                     x = torch.relu(x)
                 elif t == "pupil_gather":
@@ -175,11 +201,15 @@ def load_manifest_cnn(model_dir, label=None):
                           flux_channel=inp.get("flux_channel"))
     n_params = int(sum(a.size for k, a in arrays.items() if k not in (manifest["preprocess"]["reference_frame"],)
                        and not any(L.get("indices") == k for L in manifest["layers"])))
-    return CNN(label or manifest.get("name", os.path.basename(model_dir)), net, pre, manifest["n_modes"],
-               n_params, model_hash(model_dir),
-               {"magnitude": None, "fvalue": None, "dir": None, "metadata_sha256":
-                (manifest.get("provenance") or {}).get("dataset_metadata_sha256")},
-               (manifest.get("provenance") or {}).get("train_config") or {}, base=base)
+    cnn = CNN(label or manifest.get("name", os.path.basename(model_dir)), net, pre, manifest["n_modes"],
+              n_params, model_hash(model_dir),
+              {"magnitude": None, "fvalue": None, "dir": None, "metadata_sha256":
+               (manifest.get("provenance") or {}).get("dataset_metadata_sha256")},
+              (manifest.get("provenance") or {}).get("train_config") or {}, base=base)
+    if precision is not None:
+        cnn.precision = (storage, conv_precision)
+        cnn.ident = f"{cnn.ident}:{storage}:{conv_precision}"
+    return cnn
 
 
 def frame_reconstructor_numpy(calib_dir, frames, n_modes, chunk=256):

@@ -17,6 +17,17 @@ PAPER = {"headline": {"magnitude": 8, "linear_nm": (71.0, 9.0), "cnn_nm": (44.0,
 WINDOW = 21
 HEADLINE_WINDOW = (145.0, 150.0 + 5.0)
 TOLERANCE_NM = 0.01           # C library vs PyTorch, every frame (nm RSS)
+# ... plus this fraction of the frame's RSS for a reduced-precision build (bf16 convs or weights),
+# checked against PyTorch with the same roundings: where the two float32 sums before a bf16 rounding
+# differ in their last bit, the rounded value can differ by a bf16 unit (2^-8), and a few such
+# values per frame move its modes by ~1e-4 of their size (measured: 0.05 nm on 227 nm synthetic
+# frames; 0.003 nm on real m8 frames).
+TOLERANCE_REDUCED_REL = 2.0 ** -11
+
+
+def tolerance_text(rel):
+    """The C-vs-PyTorch tolerance in words, for the report and the log."""
+    return f"{TOLERANCE_NM} nm" + (f" + {rel:.3g} x the frame's RSS (reduced precision)" if rel else "")
 FEW_FRAMES = 30               # fewer frames than this in the 150 nm window: said plainly
 
 LABELS = {"cnn": "CNN", "cnn_torch": "CNN (PyTorch)", "cnn_c": "CNN (C library)",
@@ -130,6 +141,7 @@ class Summary:
     c_vs_torch_max_curve_nm: Optional[float]
     c_vs_torch_ok: Optional[bool]
     c_vs_torch_tolerance_nm: float
+    c_vs_torch_tolerance_rel: float
     slopes_c_vs_simulator: dict
     sched_c_vs_torch_max_rss_nm: Optional[float]
     frame_c_vs_numpy_max_coeff_nm: Optional[float]

@@ -2,7 +2,7 @@
 import numpy as np
 
 from .groups import model_list
-from .records import FEW_FRAMES, LABELS, PAPER, TOLERANCE_NM, WINDOW, mag_key
+from .records import FEW_FRAMES, LABELS, PAPER, WINDOW, mag_key, tolerance_text
 
 
 def fmt_f(v, nd=1):
@@ -35,12 +35,12 @@ def write_report(path, E, M, figs):
     elif M.c_vs_torch_ok:
         w(f"> C library vs PyTorch: **agree**, max |RSS_C - RSS_torch| = {fmt_g(M.c_vs_torch_max_nm)} nm over "
           f"every frame (max |coefficient difference| {fmt_g(M.c_vs_torch_max_coeff_nm)} nm, max curve "
-          f"difference {fmt_g(M.c_vs_torch_max_curve_nm)} nm) < {TOLERANCE_NM} nm.\n")
+          f"difference {fmt_g(M.c_vs_torch_max_curve_nm)} nm), within {tolerance_text(M.c_vs_torch_tolerance_rel)}.\n")
     else:
         w(f"> # !!! C LIBRARY AND PYTORCH DISAGREE !!!\n> max |RSS_C - RSS_torch| = "
           f"{fmt_g(M.c_vs_torch_max_nm)} nm, max curve difference {fmt_g(M.c_vs_torch_max_curve_nm)} nm, "
           f"max |coefficient difference| {fmt_g(M.c_vs_torch_max_coeff_nm)} nm: the tolerance is "
-          f"{TOLERANCE_NM} nm. The C numbers below are not the model's.\n")
+          f"{tolerance_text(M.c_vs_torch_tolerance_rel)}. The C numbers below are not the model's.\n")
 
     w(f"## Headline: residual at 150 nm RMS, magnitude {h['magnitude']}\n")
     w(f"Test set `{h['test']}` (f-value {h['fvalue']}), frames with {lo_hi[0]:g} <= x <= {lo_hi[1]:g} nm: "
@@ -133,15 +133,23 @@ def write_report(path, E, M, figs):
 
     w("## Checks\n")
     if M.c_vs_torch_ok is not None:
-        src = "the checkpoint" if E.cnn_source == "checkpoint" else "a network built from the model's tensors"
-        w(f"- CNN, C library vs PyTorch (float32, {src}): max over frames |RSS_C - RSS_torch| = "
+        cl = M.c_library or {}
+        prec = (cl.get("storage") or "fp32", cl.get("conv_precision") or "fp32")
+        if prec != ("fp32", "fp32"):
+            src = (f"at the library's precision, storage {prec[0]} and convs {prec[1]}: a network built from the "
+                   f"model's tensors with the library's roundings, docs/arithmetic.md sections 2 and 4b")
+        else:
+            src = "float32, " + ("the checkpoint" if E.cnn_source == "checkpoint"
+                                 else "a network built from the model's tensors")
+        w(f"- CNN, C library vs PyTorch ({src}): max over frames |RSS_C - RSS_torch| = "
           f"{fmt_g(M.c_vs_torch_max_nm)} nm, max |coefficient difference| = {fmt_g(M.c_vs_torch_max_coeff_nm)} nm, "
           f"max difference of the moving averages and sigmas = {fmt_g(M.c_vs_torch_max_curve_nm)} nm "
-          f"(tolerance {TOLERANCE_NM} nm): **{'PASS' if M.c_vs_torch_ok else 'FAIL'}**.")
+          f"(tolerance {tolerance_text(M.c_vs_torch_tolerance_rel)}): **{'PASS' if M.c_vs_torch_ok else 'FAIL'}**.")
         sc = M.slopes_c_vs_simulator
         w(f"- Slopes reconstructor, C library vs the simulator's linear_slopes.npy: max |coefficient "
           f"difference| = {fmt_g(sc['max_coeff_nm'])} nm, max |RSS difference| = {fmt_g(sc['max_rss_nm'])} nm "
-          f"(the runtime's float arithmetic differs from the simulator's in the last bits, docs/arithmetic.md).")
+          f"(the runtime's float arithmetic differs from the simulator's in the last bits, docs/arithmetic.md"
+          + (f"; its rows are stored in {prec[0]}" if prec[0] != "fp32" else "") + ").")
         if M.sched_c_vs_torch_max_rss_nm is not None:
             w(f"- Scheduled-gain base, C library (`--path slopes_gc`) vs torch: max |RSS difference| = "
               f"{fmt_g(M.sched_c_vs_torch_max_rss_nm)} nm" + (" (the CNN above is `--path hybrid`, base + network)."

@@ -134,6 +134,12 @@ def evaluate(args):
         cinfo = clib.c_build_info(args.cli, args.c_header)
         clib.check_build(cinfo, args.cli, args.model, mhash, args.calib)
 
+    # The C library is held to the model at its own precision: a reduced-precision build (the library's
+    # default: bf16 convs and weights) against PyTorch with the same roundings, to float32 rounding.
+    ref_cnn = main_cnn
+    if cinfo is not None and (cinfo["storage"] or "fp32", cinfo["conv_precision"]) != ("fp32", "fp32"):
+        ref_cnn = models.load_manifest_cnn(args.model, "CNN", precision=(cinfo["storage"], cinfo["conv_precision"]))
+        ref_cnn.attach_base(args.calib)
     tests = testsets.open_tests(args.test, calib, n_modes, args.max_frames)
     rg, ridge_note = (None, None) if args.no_ridge else _ridge(args, main_cnn, calib, n_modes)
 
@@ -162,8 +168,8 @@ def evaluate(args):
             est["linear"] = np.asarray(t.ds.linear_slopes[:t.n, :n_modes], np.float64)
         else:
             t.notes.append("no linear_slopes.npy: no simulator slopes baseline")
-        est["cnn_torch"] = cache.get({**key, "cnn": main_cnn.ident, "v": 1},
-                                     lambda: masked(lambda f: main_cnn.predict(f, device)))
+        est["cnn_torch"] = cache.get({**key, "cnn": ref_cnn.ident, "v": 1},
+                                     lambda: masked(lambda f: ref_cnn.predict(f, device)))
         for c in compares:
             est["cnn:" + c.label] = cache.get({**key, "cnn": c.ident, "v": 1},
                                               lambda c=c: masked(lambda f: c.predict(f, device)))

@@ -7,7 +7,8 @@ import numpy as np
 from .groups import ablation_groups, fvalue_groups, headline_test, tests_by_magnitude
 from .metrics import crossover, error_by_mode, moving_average, strehl_gain, window_stats
 from .models import run_train_condition
-from .records import FEW_FRAMES, HEADLINE_WINDOW, PAPER, TOLERANCE_NM, WINDOW, Summary, mag_key, num
+from .records import (FEW_FRAMES, HEADLINE_WINDOW, PAPER, TOLERANCE_NM, TOLERANCE_REDUCED_REL, WINDOW, Summary,
+                      mag_key, num)
 
 
 def _stats(x, y, lo, hi):
@@ -74,15 +75,23 @@ def summarize(E):
     c_rss = c_coef = c_curve = None
     s_coef = s_rss = None
     g_rss = None
+    rel = 0.0
+    c_excess = 0.0            # the largest difference beyond the relative part of the tolerance
     if E.cinfo is not None:
+        if (E.cinfo.get("storage") or "fp32", E.cinfo.get("conv_precision") or "fp32") != ("fp32", "fp32"):
+            rel = TOLERANCE_REDUCED_REL
         c_rss = c_coef = c_curve = 0.0
         s_coef = s_rss = 0.0
         for t in tests:
-            c_rss = max(c_rss, float(np.max(np.abs(t.res["cnn_c"] - t.res["cnn_torch"]), initial=0)))
+            d = np.abs(t.res["cnn_c"] - t.res["cnn_torch"])
+            c_rss = max(c_rss, float(np.max(d, initial=0)))
+            c_excess = max(c_excess, float(np.max(d - rel * np.abs(t.res["cnn_torch"]), initial=0)))
             c_coef = max(c_coef, float(np.max(np.abs(t.est["cnn_c"] - t.est["cnn_torch"]), initial=0)))
             if t.n >= WINDOW:
                 a, b = _curve_stats(t.x, t.res["cnn_c"]), _curve_stats(t.x, t.res["cnn_torch"])
                 c_curve = max(c_curve, float(np.max(np.abs(a[1] - b[1]))), float(np.max(np.abs(a[2] - b[2]))))
+                c_excess = max(c_excess, float(np.max(np.abs(a[1] - b[1]) - rel * np.abs(b[1]))),
+                               float(np.max(np.abs(a[2] - b[2]) - rel * np.abs(b[2]))))
             if "sched_c" in t.res and "gain_sched" in t.res:
                 g_rss = max(g_rss or 0.0, float(np.max(np.abs(t.res["sched_c"] - t.res["gain_sched"]), initial=0)))
             if "linear" in t.est:
@@ -156,7 +165,7 @@ def summarize(E):
                                         "n_frames": tr.get("n_frames"), "role": f"train of {c.label}",
                                         "magnitude": c.train_cond.get("magnitude"),
                                         "fvalue": c.train_cond.get("fvalue")}
-    ok = None if c_rss is None else bool(c_rss < TOLERANCE_NM and (c_curve or 0) < TOLERANCE_NM)
+    ok = None if c_rss is None else bool(c_excess < TOLERANCE_NM)
     return Summary(
         headline=head,
         crossover_nm={k: num(v) for k, v in cross.items()},
@@ -169,6 +178,7 @@ def summarize(E):
         c_vs_torch_max_curve_nm=num(c_curve),
         c_vs_torch_ok=ok,
         c_vs_torch_tolerance_nm=TOLERANCE_NM,
+        c_vs_torch_tolerance_rel=rel,
         slopes_c_vs_simulator={"max_coeff_nm": num(s_coef), "max_rss_nm": num(s_rss)},
         sched_c_vs_torch_max_rss_nm=num(g_rss),
         frame_c_vs_numpy_max_coeff_nm=num(max((t.checks["frame_c_vs_numpy_max_coeff_nm"] for t in tests
@@ -177,7 +187,8 @@ def summarize(E):
         model=_model_record(E),
         cnn_output="C library" if E.cinfo is not None else "PyTorch",
         c_library=None if E.cinfo is None else {
-            k: E.cinfo.get(k) for k in ("model_name", "model_sha256", "calib_sha256", "build_hash", "storage")},
+            k: E.cinfo.get(k) for k in ("model_name", "model_sha256", "calib_sha256", "build_hash", "storage",
+                                        "conv_precision")},
         calibration={"dir": os.path.abspath(E.calib.dir), "id": E.calib.id, "sha256": E.calib.metadata_sha256},
         datasets=datasets,
         ridge=None if E.ridge is None else {**E.ridge.info, "lambda": E.ridge.lam},

@@ -46,11 +46,12 @@ def test_json_has_the_issue_5_schema(smoke):
             assert f"mvm_slopes_{dtype}_{threads}t" in smoke["kernels"]
     for threads in (1, 2):
         assert f"cnn_paper_bf16c_{threads}t" in smoke["kernels"]
-    assert {"shipped", "shipped_bf16"} <= set(smoke["kernels"])
+    assert {"shipped", "shipped_fp32"} <= set(smoke["kernels"])
 
 
 def test_bf16_conv_entries_and_floors(smoke):
-    """The bf16-conv builds (bp_bf16c, bs_bf16c: --conv-precision bf16 --storage bf16) count their bf16
+    """The bf16-conv builds (bp_bf16c, and bs_lib: the library's default --conv-precision bf16 --storage
+    bf16) count their bf16
     convs' FLOPs apart (flops_conv_bf16 > 0, only the first conv left in fp32: flops_conv > 0), the fp32
     builds have none; every compute floor is the fp32 FLOPs at the FMA peak plus the bf16 convs' at the
     VDPBF16PS peak, measured (floors.dpbf16) exactly where the CPU has AVX512_BF16, else the FMA peak."""
@@ -69,7 +70,7 @@ def test_bf16_conv_entries_and_floors(smoke):
     else:
         assert any("AVX512_BF16" in n for n in smoke["notes"])
     for name, k in K.items():
-        bf16 = name.startswith("cnn_paper_bf16c_") or name == "shipped_bf16"
+        bf16 = name.startswith("cnn_paper_bf16c_") or name == "shipped"
         assert k["conv_precision"] == ("bf16" if bf16 else "fp32"), name
         assert k["floor_us"] > 0 and k["compute_floor_us"] > 0, name
         if bf16:
@@ -115,10 +116,9 @@ def test_report_and_plots_exist(smoke):
     md = open(os.path.join(OUT, "latency.md")).read()
     assert "## Targets" in md and "## Kernels" in md
     for t in ("paper CNN fp32: median <= 600 us", "paper CNN bf16 convs + bf16 storage: median <= 600 us",
-              "shipped: median <= 150 us", "shipped, bf16 convs + bf16 storage: median <= 150 us",
-              "shipped, bf16 convs + bf16 storage: p99.9 unpreempted <= 250 us",
-              "shipped, bf16 convs + bf16 storage: >= 6 x faster than ONNX Runtime (median)",
-              "shipped, bf16 convs + bf16 storage: tails p99.9 <= 1.5 x median"):
+              "shipped: median <= 150 us", "shipped, fp32 build: median <= 150 us",
+              "shipped: p99.9 unpreempted <= 250 us", "shipped: >= 6 x faster than ONNX Runtime (median)",
+              "shipped: tails p99.9 <= 1.5 x median"):
         assert t in md, t
     for fam in ("cnn_paper", "cnn_quadrant", "mvm_slopes", "mvm_frame", "shipped"):
         p = os.path.join(OUT, f"hist_{fam}.png")
@@ -161,10 +161,10 @@ def test_unpreempted_tails_partition_the_calls(smoke):
     assert "## Tails with and without preemption" in open(os.path.join(OUT, "latency.md")).read()
 
 
-@pytest.mark.parametrize("name", ["shipped", "shipped_bf16"])
+@pytest.mark.parametrize("name", ["shipped", "shipped_fp32"])
 def test_shipped_entry(smoke, name):
-    """kernels["shipped"] and kernels["shipped_bf16"] (the same model, --conv-precision bf16 --storage
-    bf16): the smoke's default model is a residual model with a linear base, so the hybrid path ran,
+    """kernels["shipped"] (as the library builds it: --conv-precision bf16 --storage bf16) and
+    kernels["shipped_fp32"] (the same model in fp32): the smoke's default model is a residual model with a linear base, so the hybrid path ran,
     on 2 threads, the requested calls; its statistics, preemption counts and floor hold together (the
     floor is the convs' compute floor, fp32 and bf16 parts, plus the weights' bandwidth floor, the
     weights counting the slopes rows the hybrid reads)."""
@@ -193,10 +193,11 @@ def test_shipped_entry(smoke, name):
     assert sum(smoke["histograms"]["series"][name]["counts"]) == e["calls"]
     ort = smoke["peers"]["onnxruntime_shipped"]
     assert e["c_over_onnxruntime_p50"] == pytest.approx(e["p50_us"] / ort["p50_us"], rel=1e-3)
-    if name == "shipped_bf16":
-        # the same model: the bf16 convs move the modes by rounding only (random weights: a loose bound)
-        assert e["flops_conv_bf16"] > 0 and e["dtype"] == "bf16"
-        assert 0 <= e["max_abs_diff_vs_shipped_nm"] <= 0.05 * ort["max_abs_c_nm"]
+    if name == "shipped":
+        # the same model: the bf16 convs and weights move the modes by rounding only (random weights: a
+        # loose bound)
+        assert e["flops_conv_bf16"] > 0 and e["dtype"] == "bf16" and e["conv_precision"] == "bf16"
+        assert 0 <= e["max_abs_diff_vs_fp32_nm"] <= 0.05 * ort["max_abs_c_nm"]
         return
     # weights: the quadrant CNN's (4 x 16 x 25 + 2 x 16 x 16 x 25 + 16 x 25 conv weights, biases, the fc)
     # plus 400 rows of the 5616 slopes, plus one gain table and the three edges
@@ -208,7 +209,7 @@ def test_shipped_entry(smoke, name):
     assert e["flops"] == cnn["flops"] + 4 * 2808 + 2 * 400 * 5616 + 3 * 400 + 400
     peak = smoke["machine"]["fma_peak_gflops_per_core"]
     assert e["floor_convs_compute_us"] == pytest.approx(e["flops_conv"] / (2 * peak) * 1e-3, rel=1e-3)
-    assert sum(smoke["histograms"]["series"]["shipped"]["counts"]) == e["calls"]
+    assert sum(smoke["histograms"]["series"]["shipped_fp32"]["counts"]) == e["calls"]
 
 
 def test_shipped_onnxruntime_peer(smoke):
@@ -226,7 +227,7 @@ def test_shipped_onnxruntime_peer(smoke):
     assert 0 < p["session_run_overhead"]["p50_us"] < p["p50_us"]
     md = open(os.path.join(OUT, "latency.md")).read()
     assert "## The shipped reconstructor" in md
-    assert "| shipped | hybrid | fp32 |" in md and "| shipped_bf16 | hybrid | bf16 + bf16 convs |" in md
+    assert "| shipped | hybrid | bf16 + bf16 convs |" in md and "| shipped_fp32 | hybrid | fp32 |" in md
 
 
 @pytest.mark.parametrize("flux_bins", [1, 3])

@@ -19,7 +19,7 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 from pwfs_evaluation.__main__ import main as evaluate_main
 from pwfs_evaluation.metrics import rss_residual, strehl_gain, window_stats
 from pwfs_evaluation.models import frame_reconstructor_numpy
-from pwfs_evaluation.records import TOLERANCE_NM
+from pwfs_evaluation.records import TOLERANCE_NM, TOLERANCE_REDUCED_REL
 from pwfs_trainer import data, export, ridge, synth
 from pwfs_trainer.train import TrainConfig, train
 
@@ -370,7 +370,12 @@ def test_real_c_library_agrees_with_torch(tmp_path):
                   "--cli", CLI, "--no-ridge", "--no-cache"])
     assert rc == 0
     m = metrics(out)
-    assert m["c_vs_torch_ok"] is True and m["c_vs_torch_max_nm"] < TOLERANCE_NM
+    # fp32: every frame within TOLERANCE_NM; a reduced-precision build against PyTorch with its roundings,
+    # within TOLERANCE_NM + a fraction of each frame's RSS (these synthetic frames' modes are ~200 nm)
+    rel = m["c_vs_torch_tolerance_rel"]
+    reduced = (o["--storage"], o.get("--conv-precision", "fp32")) != ("fp32", "fp32")
+    assert rel == (TOLERANCE_REDUCED_REL if reduced else 0.0)
+    assert m["c_vs_torch_ok"] is True and m["c_vs_torch_max_nm"] < TOLERANCE_NM + rel * 500.0
     # The edge frames (no flux, saturated, no flux in the pupils) are left out, and said so.
     kept = m["tests"]["test_m8_p2.0"]["n"]
     assert n - 5 <= kept <= n - 3 and any("without a valid output" in s for s in m["tests"]["test_m8_p2.0"]["notes"])

@@ -101,7 +101,11 @@ def test_cnn_agrees_with_pytorch_float64(default_build):
     got = np.load(d / "cnn_t.npy").astype(np.float64)
     ref = torch_forward(default_build["model"], default_build["frames"])
     rel = np.abs(got - ref).max() / np.abs(ref).max()
-    assert rel < 1e-5, rel
+    o = default_build["opts"]
+    # fp32 arithmetic: float32 rounding; bf16 weights or convs (the library's default build): a few
+    # units of bf16's 2^-8 (the bits themselves are the golden model's, test above)
+    reduced = o["--storage"] != "fp32" or o.get("--conv-precision", "fp32") != "fp32"
+    assert rel < (2e-2 if reduced else 1e-5), rel
     assert rel > 0              # float32 vs float64: exactly equal would mean the test compares nothing
 
 
