@@ -58,6 +58,9 @@ class TrainConfig:
     # Warm start: an exported model directory whose weights initialise the network (same
     # architecture; a flux plane the exported model lacks starts with zero taps). "": seeded init.
     init_from: str = ""
+    # init_from is a wider network: start from its `channels` filters per hidden conv of largest
+    # importance (prune.py), written into the run directory as init_pruned/.
+    init_prune: bool = False
     # Optimisation (paper: AdamW, lr 8e-5, weight decay 1e-5, batch 256, MSE, early stopping).
     lr: float = 8e-5
     weight_decay: float = 1e-5    # decoupled, as AdamW in Keras and PyTorch: p -= lr * wd * p
@@ -159,6 +162,8 @@ def check_config(cfg):
         raise ValueError("--flux_input reads the flux of noisy frames: not with noiseless frames and no fresh noise")
     if not (cfg.gain_fit_mag == 0 or -5 <= cfg.gain_fit_mag <= 30):
         raise ValueError(f"--gain_fit_mag must be 0 (the training range) or within [-5, 30], not {cfg.gain_fit_mag}")
+    if cfg.init_prune and not cfg.init_from:
+        raise ValueError("--init_prune narrows the --init_from model: give --init_from=MODEL_DIR")
     if cfg.init_from and not os.path.isfile(os.path.join(cfg.init_from, "manifest.json")):
         raise ValueError(f"--init_from {cfg.init_from}: not an exported model directory (no manifest.json)")
     if cfg.frames not in ("auto", "noisy", "noiseless"):

@@ -33,6 +33,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pwfs_formats import FormatError
+
 from . import data, gains, noise
 from .config import PRESETS, RUN_CONTROL, TrainConfig, check_config, load_config  # noqa: F401
 from .model import ModelConfig, PWFSNet, count_parameters, describe, init_seeded
@@ -327,10 +329,17 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         if cfg.init_from:
             from . import export
             try:
-                h = export.init_from_exported(model, cfg.init_from)
-            except ValueError as e:
+                src = cfg.init_from
+                if cfg.init_prune:
+                    from .prune import prune_model
+                    src = os.path.join(out_dir, "init_pruned")
+                    prune_model(cfg.init_from, cfg.channels, src)
+                h = export.init_from_exported(model, src)
+            except (ValueError, FormatError) as e:
                 raise SystemExit(f"train: {e}") from None
-            provenance["init_from"] = {"dir": os.path.abspath(cfg.init_from), "model_sha256": h}
+            provenance["init_from"] = {"dir": os.path.abspath(cfg.init_from), "model_sha256": h,
+                                       **({"pruned_from_sha256": export.model_hash(cfg.init_from),
+                                           "channels": cfg.channels} if cfg.init_prune else {})}
         st = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val_mse": float("inf"),
               "best_val_rss_nm": float("inf"), "best_epoch": -1, "bad_epochs": 0, "curves": [],
               "epoch_loss_sum": 0.0, "status": "running"}

@@ -221,3 +221,29 @@ def test_bf16_autocast_only_on_bf16_hardware():
     cpl = "flags : avx512f avx512_bf16\n"
     assert not native_bf16(cpu, zen3) and native_bf16(cpu, spr) and native_bf16(cpu, cpl)
     assert not native_bf16(cpu, "")
+
+
+def test_warm_start_from_a_wider_model_pruned(dirs, tmp_path):
+    """--init_prune: a narrower network starts from the filters of the wider exported model that
+    prune.py keeps (written as RUN/init_pruned, byte for byte prune_model's), the provenance names the
+    wider model; with lr 0 the trained weights are those filters. Without --init_prune the wider model
+    is refused; --init_prune without --init_from is refused before anything is written."""
+    from pwfs_trainer.prune import prune_model
+    from pwfs_trainer.config import check_config
+    run(dirs, tmp_path / "wide", max_epochs=1)
+    export.export_model(str(tmp_path / "wide" / "best.pt"), str(tmp_path / "m"), onnx=False)
+    run(dirs, tmp_path / "narrow", max_epochs=1, channels=3, init_from=str(tmp_path / "m"), init_prune=True,
+        lr=0.0, weight_decay=0.0)
+    prune_model(str(tmp_path / "m"), 3, str(tmp_path / "p"))
+    for f in os.listdir(tmp_path / "p"):
+        assert (tmp_path / "p" / f).read_bytes() == (tmp_path / "narrow" / "init_pruned" / f).read_bytes(), f
+    ck = torch.load(tmp_path / "narrow" / "best.pt", weights_only=False)
+    assert ck["model"]["blocks.0.conv.weight"].shape[0] == 3
+    pruned = np.load(tmp_path / "p" / "conv1.weight.npy")
+    assert np.array_equal(ck["model"]["blocks.0.conv.weight"].numpy(), pruned)
+    pv = json.load(open(tmp_path / "narrow" / "log.json"))["provenance"]["init_from"]
+    assert pv["pruned_from_sha256"] == export.model_hash(tmp_path / "m") and pv["channels"] == 3
+    with pytest.raises(SystemExit, match="init_from"):
+        run(dirs, tmp_path / "refused", max_epochs=1, channels=3, init_from=str(tmp_path / "m"))
+    with pytest.raises(ValueError, match="init_prune"):
+        check_config(TrainConfig(**{**SMALL, "init_prune": True}))
