@@ -128,6 +128,12 @@ PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_
                        flux_input=True, flux_ref_mag=8.0, flux_weight=True, gain_flux_bins=4, gain_bins=8,
                        gain_fit_decay=0.99, gain_fit_draws=2, init_from="models/hybrid_quadrant", lr=3e-4,
                        max_epochs=15)
+# "ship_c8": the fast variant (models/hybrid_quadrant_flux_c8): the ship recipe on 8 filters per conv
+# block, warm-started from the default's 8 filters of largest importance (prune.py), 15 epochs. A
+# third of the default's conv MACs: the library's hybrid path 140-165 us against 240-290 us on 2
+# cores (bf16 build); the price, on the card's test sets through the C library: +2.1 % mean residual
+# at m8 (25.40 against 24.88 nm), +1.1 % at m9, -0.3 % at m10 (docs/results.md).
+PRESETS["ship_c8"] = dict(PRESETS["ship"], channels=8, init_from="models/hybrid_quadrant_flux", init_prune=True)
 # "loop": for the closed loop (docs/results.md, section 3a): residual maps recorded from loops (make
 # loop-data) beside open-loop maps; the base's gains fitted at magnitude 4 (nearly noiseless: the
 # optical gain alone, no Wiener shrinkage, which the loop's integrator already does over frames) in
