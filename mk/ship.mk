@@ -41,7 +41,9 @@ ship-data: calibrate
 # every epoch at magnitudes 7.5-10.5, warm-started from the committed magnitude-8 model
 # models/hybrid_quadrant). Resumable like the data: rerun to continue. That m8 model itself:
 # `make reproduce SHIP_CONFIG=ship_m8 SHIP_NAME=hybrid_quadrant SHIP=build/ship_m8` (its own run
-# directory; the data are the same, so link or copy build/ship/data and build/ship/test there).
+# directory; the data are the same, so link or copy build/ship/data and build/ship/test there). The
+# fast variant models/hybrid_quadrant_flux_c8 (8 filters, pruned from the default, then trained):
+# `make reproduce SHIP_CONFIG=ship_c8 SHIP_NAME=hybrid_quadrant_flux_c8 SHIP=build/ship_c8` (the same).
 SHIP_NAME ?= hybrid_quadrant_flux
 SHIP_CONFIG ?= ship
 SHIP_TRAIN_ARGS ?=
