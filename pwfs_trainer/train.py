@@ -330,9 +330,10 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
             from . import export
             try:
                 src = cfg.init_from
-                if cfg.init_prune:
+                if cfg.init_prune:      # every rank prunes alike; only rank 0 keeps its copy in the run
+                    import tempfile
                     from .prune import prune_model
-                    src = os.path.join(out_dir, "init_pruned")
+                    src = os.path.join(out_dir if main else tempfile.mkdtemp(prefix="init-pruned-"), "init_pruned")
                     prune_model(cfg.init_from, cfg.channels, src)
                 h = export.init_from_exported(model, src)
             except (ValueError, FormatError) as e:
