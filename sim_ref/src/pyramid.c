@@ -29,11 +29,18 @@ struct pwfs_pyramid {
     float point_mx[512], point_my[512]; /* modulation offsets per point, focal px */
     rebin_row *rebin;           /* [det], the same along both axes */
     int rebin_lo, rebin_hi;     /* simulation rows/columns that reach the detector */
-    fftwf_plan fwd, bwd;
+    /* The inverse 2-D FFT is done as FFTW's 2-D plan does it, rows then columns, so that the rows
+     * the field stop blanks can be skipped: bwd_row (one row, out of place from the row scratch)
+     * and bwd_cols (every column, in place). bwd_2d is the plain plan of the reference form
+     * (full_inverse), which gives the same bits (tests/c/test_pyramid.c). */
+    fftwf_plan fwd, bwd_row, bwd_cols, bwd_2d;
+    int full_inverse;
 };
 
 struct pwfs_pyramid_work {
     float complex *focal;  /* N x N */
+    float complex *row;    /* N: one masked focal-plane row, the input of bwd_row */
+    float complex *row_out; /* N: bwd_row's output where a row of out is not SIMD-aligned (odd N) */
     float complex *out;    /* N x N */
     float *intensity;      /* N x N, accumulated over wavelengths and points */
     float *rows;           /* (rebin_hi - rebin_lo) x det: intensity rebinned along x */
@@ -132,15 +139,28 @@ pwfs_pyramid *pwfs_pyramid_new(const pwfs_params *p, const uint8_t *pupil_mask, 
     }
 
     /* FFTW_ESTIMATE: deterministic plans, so frames are identical across runs and processes
-     * (measured on this machine: as fast as FFTW_MEASURE at 432^2). */
+     * (measured on this machine: as fast as FFTW_MEASURE at 432^2). The work buffers come from
+     * fftwf_alloc_*, aligned as these planning buffers; a row of out starts 8 N y bytes in, as
+     * aligned where N is even, else bwd_row writes to row_out (new-array execution needs the
+     * planned alignment). */
     float complex *tmp = fftwf_alloc_complex((size_t)N * N);
-    if (!tmp) goto oom;
+    float complex *tmp_row = fftwf_alloc_complex((size_t)N);
+    if (!tmp || !tmp_row) {
+        fftwf_free(tmp);
+        fftwf_free(tmp_row);
+        goto oom;
+    }
     py->fwd = fftwf_plan_dft_2d(N, N, (fftwf_complex *)tmp, (fftwf_complex *)tmp, FFTW_FORWARD,
                                 FFTW_ESTIMATE);
-    py->bwd = fftwf_plan_dft_2d(N, N, (fftwf_complex *)tmp, (fftwf_complex *)tmp, FFTW_BACKWARD,
-                                FFTW_ESTIMATE);
+    py->bwd_row = fftwf_plan_dft_1d(N, (fftwf_complex *)tmp_row, (fftwf_complex *)tmp, FFTW_BACKWARD,
+                                    FFTW_ESTIMATE);
+    py->bwd_cols = fftwf_plan_many_dft(1, &N, N, (fftwf_complex *)tmp, NULL, N, 1, (fftwf_complex *)tmp,
+                                       NULL, N, 1, FFTW_BACKWARD, FFTW_ESTIMATE);
+    py->bwd_2d = fftwf_plan_dft_2d(N, N, (fftwf_complex *)tmp, (fftwf_complex *)tmp, FFTW_BACKWARD,
+                                   FFTW_ESTIMATE);
     fftwf_free(tmp);
-    if (!py->fwd || !py->bwd) {
+    fftwf_free(tmp_row);
+    if (!py->fwd || !py->bwd_row || !py->bwd_cols || !py->bwd_2d) {
         snprintf(err, errlen, "FFTW could not plan a %d x %d transform", N, N);
         pwfs_pyramid_free(py);
         return NULL;
@@ -156,7 +176,9 @@ void pwfs_pyramid_free(pwfs_pyramid *py)
 {
     if (!py) return;
     if (py->fwd) fftwf_destroy_plan(py->fwd);
-    if (py->bwd) fftwf_destroy_plan(py->bwd);
+    if (py->bwd_row) fftwf_destroy_plan(py->bwd_row);
+    if (py->bwd_cols) fftwf_destroy_plan(py->bwd_cols);
+    if (py->bwd_2d) fftwf_destroy_plan(py->bwd_2d);
     free(py->pupil_idx);
     free(py->ramp);
     free(py->u);
@@ -172,10 +194,12 @@ pwfs_pyramid_work *pwfs_pyramid_work_new(const pwfs_pyramid *py)
     if (!w) return NULL;
     const size_t n2 = (size_t)py->N * py->N;
     w->focal = fftwf_alloc_complex(n2);
+    w->row = fftwf_alloc_complex((size_t)py->N);
+    w->row_out = fftwf_alloc_complex((size_t)py->N);
     w->out = fftwf_alloc_complex(n2);
     w->intensity = fftwf_alloc_real(n2);
     w->rows = malloc((size_t)(py->rebin_hi - py->rebin_lo) * py->det * sizeof *w->rows);
-    if (!w->focal || !w->out || !w->intensity || !w->rows) {
+    if (!w->focal || !w->row || !w->row_out || !w->out || !w->intensity || !w->rows) {
         pwfs_pyramid_work_free(w);
         return NULL;
     }
@@ -186,10 +210,73 @@ void pwfs_pyramid_work_free(pwfs_pyramid_work *w)
 {
     if (!w) return;
     fftwf_free(w->focal);
+    fftwf_free(w->row);
+    fftwf_free(w->row_out);
     fftwf_free(w->out);
     fftwf_free(w->intensity);
     free(w->rows);
     free(w);
+}
+
+/* One row y of the masked focal field of point pt into o[2N] (interleaved re, im). Real arithmetic
+ * on interleaved pairs: C99 complex '*' checks for NaN/Inf on every product (Annex G), which costs
+ * more than the FFT here. rx2 is the row's squared half-width of the field stop (row_stop_rx2). */
+static void mask_row(const pwfs_pyramid *py, const pwfs_pyramid_work *w, int pt, int y, float rx2, float *o)
+{
+    const int N = py->N;
+    const float *mxf = (const float *)(py->mask_x + (size_t)pt * N);
+    const float complex my = py->mask_y[(size_t)pt * N + y];
+    const float cr = crealf(my), ci = cimagf(my), pmx = py->point_mx[pt];
+    const float *f = (const float *)(w->focal + (size_t)y * N);
+    for (int x = 0; x < N; x++) {
+        const float dx = py->u[x] + pmx;
+        const float pass = dx * dx <= rx2 ? 1.0f : 0.0f;
+        const float mr = pass * (cr * mxf[2 * x] - ci * mxf[2 * x + 1]);
+        const float mi = pass * (cr * mxf[2 * x + 1] + ci * mxf[2 * x]);
+        o[2 * x] = f[2 * x] * mr - f[2 * x + 1] * mi;
+        o[2 * x + 1] = f[2 * x] * mi + f[2 * x + 1] * mr;
+    }
+}
+
+/* Field stop centred on the apex: the PSF sits at -m_j relative to the mask, so in these
+ * coordinates the stop is the disc |u + m_j| <= r; row y passes the x with dx^2 <= rx2. */
+static float row_stop_rx2(const pwfs_pyramid *py, int k, int pt, int y)
+{
+    const float r2 = py->stop_r2[k], dy = py->u[y] + py->point_my[pt];
+    return r2 > 0 ? r2 - dy * dy : 1e30f;
+}
+
+/* w->out = inverse 2-D FFT of the masked focal field of point pt: the plain form, every row
+ * masked, one 2-D plan (the reference the pruned form is tested against). */
+static void inverse_full(const pwfs_pyramid *py, pwfs_pyramid_work *w, int k, int pt)
+{
+    for (int y = 0; y < py->N; y++)
+        mask_row(py, w, pt, y, row_stop_rx2(py, k, pt, y), (float *)(w->out + (size_t)y * py->N));
+    fftwf_execute_dft(py->bwd_2d, (fftwf_complex *)w->out, (fftwf_complex *)w->out);
+}
+
+/* The same, as the 2-D plan computes it (rows, then columns), with the rows the stop blanks
+ * skipped: such a row (rx2 < 0: no dx^2 passes) is zero and so is its transform (zeros of either
+ * sign: the same intensities). A third to a half of the rows at the paper's stop; 15 % of a frame. */
+static void inverse_pruned(const pwfs_pyramid *py, pwfs_pyramid_work *w, int k, int pt)
+{
+    const int N = py->N;
+    for (int y = 0; y < N; y++) {
+        float complex *out_row = w->out + (size_t)y * N;
+        const float rx2 = row_stop_rx2(py, k, pt, y);
+        if (rx2 < 0) {
+            memset(out_row, 0, (size_t)N * sizeof *out_row);
+            continue;
+        }
+        mask_row(py, w, pt, y, rx2, (float *)w->row);
+        if (fftwf_alignment_of((float *)out_row) == 0) {
+            fftwf_execute_dft(py->bwd_row, (fftwf_complex *)w->row, (fftwf_complex *)out_row);
+        } else {
+            fftwf_execute_dft(py->bwd_row, (fftwf_complex *)w->row, (fftwf_complex *)w->row_out);
+            memcpy(out_row, w->row_out, (size_t)N * sizeof *out_row);
+        }
+    }
+    fftwf_execute_dft(py->bwd_cols, (fftwf_complex *)w->out, (fftwf_complex *)w->out);
 }
 
 void pwfs_pyramid_frame(const pwfs_pyramid *py, pwfs_pyramid_work *w, const double *opd_nm,
@@ -212,33 +299,13 @@ void pwfs_pyramid_frame(const pwfs_pyramid *py, pwfs_pyramid_work *w, const doub
         fftwf_execute_dft(py->fwd, (fftwf_complex *)w->focal, (fftwf_complex *)w->focal);
         const float weight = py->point_weight[k];
         for (int j = 0; j < py->n_points[k]; j++, pt++) {
-            const float complex *mx = py->mask_x + (size_t)pt * N;
-            const float complex *my = py->mask_y + (size_t)pt * N;
-            /* Real arithmetic on interleaved pairs: C99 complex '*' checks for NaN/Inf on every
-             * product (Annex G), which costs more than the FFT here. */
-            const float *mxf = (const float *)mx;
-            const float r2 = py->stop_r2[k], pmx = py->point_mx[pt], pmy = py->point_my[pt];
-            for (int y = 0; y < N; y++) {
-                const float cr = crealf(my[y]), ci = cimagf(my[y]);
-                const float *f = (const float *)(w->focal + (size_t)y * N);
-                float *o = (float *)(w->out + (size_t)y * N);
-                /* Field stop centred on the apex: the PSF sits at -m_j relative to the mask, so
-                 * in these coordinates the stop is the disc |u + m_j| <= r. */
-                const float dy = py->u[y] + pmy;
-                const float rx2 = r2 > 0 ? r2 - dy * dy : 1e30f;
-                for (int x = 0; x < N; x++) {
-                    const float dx = py->u[x] + pmx;
-                    const float pass = dx * dx <= rx2 ? 1.0f : 0.0f;
-                    const float mr = pass * (cr * mxf[2 * x] - ci * mxf[2 * x + 1]);
-                    const float mi = pass * (cr * mxf[2 * x + 1] + ci * mxf[2 * x]);
-                    o[2 * x] = f[2 * x] * mr - f[2 * x + 1] * mi;
-                    o[2 * x + 1] = f[2 * x] * mi + f[2 * x + 1] * mr;
-                }
-            }
-            fftwf_execute_dft(py->bwd, (fftwf_complex *)w->out, (fftwf_complex *)w->out);
-            const float *of = (const float *)w->out;
-            float *inten = w->intensity;
-            for (size_t i = 0; i < n2; i++)
+            if (py->full_inverse) inverse_full(py, w, k, pt);
+            else inverse_pruned(py, w, k, pt);
+            /* Only the rows the rebinning reads (all columns: they are contiguous). */
+            const float *of = (const float *)(w->out + (size_t)py->rebin_lo * N);
+            float *inten = w->intensity + (size_t)py->rebin_lo * N;
+            const size_t n_used = (size_t)(py->rebin_hi - py->rebin_lo) * N;
+            for (size_t i = 0; i < n_used; i++)
                 inten[i] += weight * (of[2 * i] * of[2 * i] + of[2 * i + 1] * of[2 * i + 1]);
         }
     }
@@ -263,6 +330,8 @@ void pwfs_pyramid_frame(const pwfs_pyramid *py, pwfs_pyramid_work *w, const doub
         }
     }
 }
+
+void pwfs_pyramid_set_full_inverse(pwfs_pyramid *py, int full) { py->full_inverse = full != 0; }
 
 int pwfs_pyramid_n_lambda(const pwfs_pyramid *py) { return py->n_lambda; }
 double pwfs_pyramid_lambda_nm(const pwfs_pyramid *py, int k) { return py->lambda_nm[k]; }

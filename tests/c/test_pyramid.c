@@ -1,5 +1,6 @@
 /* Pyramid optics on a reduced grid: flux conservation, four equal pupil images for a flat
- * wavefront, the sign convention of docs/optics.md, and the fixed-angle modulation. */
+ * wavefront, the sign convention of docs/optics.md, the fixed-angle modulation, and the inverse FFT
+ * that skips the rows the field stop blanks giving the plain 2-D transform's bits. */
 #include <stdarg.h>
 #include <stddef.h>
 #include <setjmp.h>
@@ -10,6 +11,7 @@
 #define M_PI 3.14159265358979323846
 #endif
 #include <stdlib.h>
+#include <string.h>
 #include "pupil.h"
 #include "pyramid.h"
 #include "slopes.h"
@@ -177,6 +179,60 @@ static void test_rejects_too_small_fft(void **state)
     assert_int_equal(pwfs_params_validate(&p, err, sizeof err), -1);
 }
 
+/* One frame of a random-ish wavefront with the pruned inverse and with the full one: the same bytes. */
+static void assert_pruned_equals_full(pwfs_params *p)
+{
+    char err[256];
+    assert_int_equal(pwfs_params_validate(p, err, sizeof err), 0);
+    const int P = p->pupil_px, D = p->detector_px;
+    uint8_t *mask = malloc((size_t)P * P);
+    double *opd = malloc((size_t)P * P * sizeof *opd);
+    float *a = malloc((size_t)D * D * sizeof *a), *b = malloc((size_t)D * D * sizeof *b);
+    assert_true(mask && opd && a && b);
+    pwfs_pupil_mask(p, mask);
+    for (int i = 0; i < P * P; i++) opd[i] = mask[i] ? 120.0 * sin(0.37 * i) + 60.0 * cos(0.011 * i * i) : 0;
+    pwfs_pyramid *py = pwfs_pyramid_new(p, mask, p->mod_radius_ld, 0, err, sizeof err);
+    assert_non_null(py);
+    pwfs_pyramid_work *w = pwfs_pyramid_work_new(py);
+    assert_non_null(w);
+    pwfs_pyramid_frame(py, w, opd, a);
+    pwfs_pyramid_set_full_inverse(py, 1);
+    pwfs_pyramid_frame(py, w, opd, b);
+    double total = 0;
+    for (int i = 0; i < D * D; i++) total += a[i];
+    print_message("N = %d, stop %.1f lambda/D: on-detector flux %.4f, frames %s\n", p->fft_px, p->field_stop_ld,
+                  total, memcmp(a, b, (size_t)D * D * sizeof *a) ? "DIFFER" : "identical");
+    assert_true(total > 0.5);
+    assert_memory_equal(a, b, (size_t)D * D * sizeof *a);
+    pwfs_pyramid_work_free(w);
+    pwfs_pyramid_free(py);
+    free(mask);
+    free(opd);
+    free(a);
+    free(b);
+}
+
+static void test_pruned_inverse_same_bits_as_full(void **state)
+{
+    (void)state;
+    pwfs_params p;
+    /* The paper's grid and stop (432 px, 103.4 lambda/D: 32-48 % of the rows blanked, by wavelength). */
+    pwfs_params_default(&p);
+    assert_pruned_equals_full(&p);
+    /* The reduced grid with a stop of 16 lambda/D (radius 20 of 120 px). */
+    small_params(&p);
+    p.field_stop_ld = 16;
+    assert_pruned_equals_full(&p);
+    /* An odd grid: every other row of the output is not SIMD-aligned (the row_out path). */
+    small_params(&p);
+    p.pupil_px = 49;
+    p.fft_px = 121;
+    p.detector_px = 38;
+    p.pupil_offset_det_px = 9;
+    p.field_stop_ld = 16;
+    assert_pruned_equals_full(&p);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -186,6 +242,7 @@ int main(void)
         cmocka_unit_test(test_modulation_points_scale_with_wavelength),
         cmocka_unit_test(test_field_stop_blocks_light_beyond_it),
         cmocka_unit_test(test_rejects_too_small_fft),
+        cmocka_unit_test(test_pruned_inverse_same_bits_as_full),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
