@@ -38,6 +38,38 @@ def compare(rows: dict, linear, neural) -> dict:
     return out
 
 
+# The issue's closed-loop targets: the neural loop >= the better linear one everywhere, and this
+# much better at the worst seeing where a linear loop still converges.
+WORST_SEEING_RATIO = 1.10
+
+
+def targets(conditions: list, neural) -> dict:
+    """Per neural reconstructor: whether it is >= the better linear loop in every condition, and per
+    magnitude the worst seeing at which some linear loop did not diverge, with the Strehl ratio
+    there against the better linear one and whether it reaches WORST_SEEING_RATIO."""
+    out = {}
+    for n in neural:
+        cs = [c for c in conditions if n in c["neural_vs_linear"]]
+        if not cs:
+            continue
+        worst = {}
+        for m in sorted({c["magnitude"] for c in cs}):
+            conv = [c for c in cs if c["magnitude"] == m and any(
+                not c["reconstructors"][l]["diverged"] for l in c["reconstructors"] if l in LINEAR)]
+            if not conv:
+                worst[fmt(m)] = None
+                continue
+            c = max(conv, key=lambda c: c["seeing_arcsec"])
+            v = c["neural_vs_linear"][n]
+            worst[fmt(m)] = {"seeing_arcsec": c["seeing_arcsec"], "better_linear": v["better_linear"],
+                             "strehl_ratio": v["strehl_ratio"],
+                             "meets_ratio": bool(v["strehl_ratio"] is not None
+                                                 and v["strehl_ratio"] >= WORST_SEEING_RATIO)}
+        out[n] = {"ge_linear_everywhere": all(c["neural_vs_linear"][n]["neural_ge_linear"] for c in cs),
+                  "worst_converging_seeing": worst, "ratio_target": WORST_SEEING_RATIO}
+    return out
+
+
 def _markdown(res: dict) -> str:
     st, recs = res["study"], res["reconstructors"]
     L = ["# Closed-loop study", ""]
@@ -86,6 +118,16 @@ def _markdown(res: dict) -> str:
                      f"{', '.join(v['linear_diverged_neural_stable'])} diverged, {n} did not.")
         if not saves:
             L.append("No condition where a linear loop diverged and a neural one did not.")
+        for n, t in res.get("targets", {}).items():
+            L.append(f"- {n} >= the better linear loop in every condition: {'yes' if t['ge_linear_everywhere'] else 'no'}.")
+            for m, w in t["worst_converging_seeing"].items():
+                if w is None:
+                    L.append(f"- {n}, magnitude {m}: every linear loop diverged at every seeing.")
+                    continue
+                ratio = f"{w['strehl_ratio']:.3f}" if w["strehl_ratio"] is not None else "n/a"
+                L.append(f"- {n}, magnitude {m}: at {fmt(w['seeing_arcsec'])}\" (the worst seeing of the study "
+                         f"where a linear loop converges) {ratio} x {w['better_linear']}'s Strehl "
+                         f"(target >= {t['ratio_target']:.2f}: {'met' if w['meets_ratio'] else 'not met'}).")
     L += ["", "Figures: `strehl_vs_seeing.png`, `gain_scan.png`.", ""]
     return "\n".join(L)
 
@@ -158,7 +200,8 @@ def results(study, recs, scans, mains, best, info, base_cfg, n_steps, n_scan_ste
             "frame_rate_hz": base_cfg["frame_rate_hz"], "steps": n_steps,
             "transient_steps": next(iter(mains.values()))[0].cfg["transient_steps"], "scan_steps": n_scan_steps,
             "best_gains": {fmt(s): {r: best[(s, r)] for r in recs} for s in study["seeing_arcsec"]},
-            "conditions": conditions, "scan": scan}
+            "conditions": conditions, "targets": targets(conditions, [r for r in recs if r in NEURAL]),
+            "scan": scan}
 
 
 def write_if_changed(path: Path, text: str) -> bool:

@@ -16,7 +16,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 PY = sys.executable
 
 from pwfs_loop.study import best_gain
-from pwfs_loop.study_results import compare
+from pwfs_loop.study_results import compare, targets
 
 STUDY = [PY, "-m", "pwfs_loop.study"]
 GRID = {"seeing_arcsec": [0.6, 1.0], "magnitudes": [8], "reconstructors": ["slopes", "hybrid"], "gains": [0.3, 0.6],
@@ -127,6 +127,24 @@ def test_best_gain_rule():
     v = compare(rows, ["slopes", "slopes_gc"], ["hybrid"])["hybrid"]
     assert v["better_linear"] == "slopes_gc" and v["strehl_ratio"] == pytest.approx(1.2) and v["neural_ge_linear"]
     assert v["linear_diverged_neural_stable"] == ["slopes"]
+
+
+def test_targets_worst_converging_seeing():
+    def cond(s, m, lin, hyb, slopes_div=False, gc_div=False):
+        rows = {"slopes": {"strehl_h_long": lin, "diverged": slopes_div},
+                "slopes_gc": {"strehl_h_long": lin - 0.01, "diverged": gc_div},
+                "hybrid": {"strehl_h_long": hyb, "diverged": False}}
+        return {"seeing_arcsec": s, "magnitude": m, "reconstructors": rows,
+                "neural_vs_linear": compare(rows, ["slopes", "slopes_gc"], ["hybrid"])}
+    cs = [cond(1.0, 8, 0.8, 0.81), cond(2.0, 8, 0.3, 0.36), cond(3.0, 8, 0.05, 0.2, True, True),
+          cond(1.0, 10, 0.7, 0.69), cond(2.0, 10, 0.2, 0.21, slopes_div=True)]
+    t = targets(cs, ["hybrid"])["hybrid"]
+    assert not t["ge_linear_everywhere"]                       # 0.69 < 0.7 at 1", m10
+    w8, w10 = t["worst_converging_seeing"]["8"], t["worst_converging_seeing"]["10"]
+    assert w8["seeing_arcsec"] == 2.0 and w8["strehl_ratio"] == pytest.approx(1.2) and w8["meets_ratio"]
+    # at 2", m10 slopes diverged but slopes_gc converged: still a converging seeing
+    assert w10["seeing_arcsec"] == 2.0 and not w10["meets_ratio"]
+    assert targets(cs[:3], ["hybrid"])["hybrid"]["ge_linear_everywhere"]
 
 
 def test_runs_are_paired(study):
