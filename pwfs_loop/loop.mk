@@ -77,7 +77,7 @@ $(LOOP_BIN): pwfs_loop/loop.mk $(VENV_STAMP)
 # The library is the one `make loop` builds from the generated model: give the model as for
 # `make generate` (MODEL=build/ship/model; generated against CALIB, build/calib/default). Every
 # STUDY_* left empty takes pwfs_loop/study.json's value: the full grid (seeing 0.6-1.4", magnitudes
-# 8-10, pwfs-loop's auto reconstructors, gains 0.2-0.7 scanned at magnitude 8, 1 s after a 0.2 s
+# 8-10, pwfs-loop's auto reconstructors, gains 0.2-1.0 scanned at magnitude 8, 1 s after a 0.2 s
 # transient; hours on 2 cores, printed before it starts). Comma lists. STUDY_ARGS=--dry-run
 # measures and prints the expected time only. Resumable: rerun after a stop.
 STUDY_OUT ?= $(BUILD)/loop-study
