@@ -31,10 +31,11 @@ struct pwfs_pyramid {
     int rebin_lo, rebin_hi;     /* simulation rows/columns that reach the detector */
     /* The inverse 2-D FFT is done as FFTW's 2-D plan does it, rows then columns, so that the rows
      * the field stop blanks can be skipped: bwd_row (one row, out of place from the row scratch)
-     * and bwd_cols (every column, in place). bwd_2d is the plain plan of the reference form
-     * (full_inverse), which gives the same bits (tests/c/test_pyramid.c). */
+     * and bwd_cols (every column, in place). bwd_2d is the plain 2-D plan (PWFS_INVERSE_PLAIN_2D);
+     * on the CPUs measured it gives the same bits, but FFTW may factor the two differently
+     * elsewhere (tests/c/test_pyramid.c). */
     fftwf_plan fwd, bwd_row, bwd_cols, bwd_2d;
-    int full_inverse;
+    pwfs_inverse_form inverse_form;
 };
 
 struct pwfs_pyramid_work {
@@ -246,25 +247,24 @@ static float row_stop_rx2(const pwfs_pyramid *py, int k, int pt, int y)
     return r2 > 0 ? r2 - dy * dy : 1e30f;
 }
 
-/* w->out = inverse 2-D FFT of the masked focal field of point pt: the plain form, every row
- * masked, one 2-D plan (the reference the pruned form is tested against). */
-static void inverse_full(const pwfs_pyramid *py, pwfs_pyramid_work *w, int k, int pt)
-{
-    for (int y = 0; y < py->N; y++)
-        mask_row(py, w, pt, y, row_stop_rx2(py, k, pt, y), (float *)(w->out + (size_t)y * py->N));
-    fftwf_execute_dft(py->bwd_2d, (fftwf_complex *)w->out, (fftwf_complex *)w->out);
-}
-
-/* The same, as the 2-D plan computes it (rows, then columns), with the rows the stop blanks
- * skipped: such a row (rx2 < 0: no dx^2 passes) is zero and so is its transform (zeros of either
- * sign: the same intensities). A third to a half of the rows at the paper's stop; 15 % of a frame. */
-static void inverse_pruned(const pwfs_pyramid *py, pwfs_pyramid_work *w, int k, int pt)
+/* w->out = inverse 2-D FFT of the masked focal field of point pt, in one of the forms of
+ * pwfs_inverse_form. PRUNED skips the rows the stop blanks: such a row (rx2 < 0: no dx^2 passes)
+ * is zero and so is its transform (zeros of either sign: the same intensities), a third to a half
+ * of the rows at the paper's stop, 15 % of a frame. ALL_ROWS is the same computation without the
+ * skipping; PLAIN_2D masks every row and runs the 2-D plan. */
+static void inverse_fft(const pwfs_pyramid *py, pwfs_pyramid_work *w, int k, int pt)
 {
     const int N = py->N;
+    if (py->inverse_form == PWFS_INVERSE_PLAIN_2D) {
+        for (int y = 0; y < N; y++)
+            mask_row(py, w, pt, y, row_stop_rx2(py, k, pt, y), (float *)(w->out + (size_t)y * N));
+        fftwf_execute_dft(py->bwd_2d, (fftwf_complex *)w->out, (fftwf_complex *)w->out);
+        return;
+    }
     for (int y = 0; y < N; y++) {
         float complex *out_row = w->out + (size_t)y * N;
         const float rx2 = row_stop_rx2(py, k, pt, y);
-        if (rx2 < 0) {
+        if (rx2 < 0 && py->inverse_form == PWFS_INVERSE_PRUNED) {
             memset(out_row, 0, (size_t)N * sizeof *out_row);
             continue;
         }
@@ -299,8 +299,7 @@ void pwfs_pyramid_frame(const pwfs_pyramid *py, pwfs_pyramid_work *w, const doub
         fftwf_execute_dft(py->fwd, (fftwf_complex *)w->focal, (fftwf_complex *)w->focal);
         const float weight = py->point_weight[k];
         for (int j = 0; j < py->n_points[k]; j++, pt++) {
-            if (py->full_inverse) inverse_full(py, w, k, pt);
-            else inverse_pruned(py, w, k, pt);
+            inverse_fft(py, w, k, pt);
             /* Only the rows the rebinning reads (all columns: they are contiguous). */
             const float *of = (const float *)(w->out + (size_t)py->rebin_lo * N);
             float *inten = w->intensity + (size_t)py->rebin_lo * N;
@@ -331,7 +330,7 @@ void pwfs_pyramid_frame(const pwfs_pyramid *py, pwfs_pyramid_work *w, const doub
     }
 }
 
-void pwfs_pyramid_set_full_inverse(pwfs_pyramid *py, int full) { py->full_inverse = full != 0; }
+void pwfs_pyramid_set_inverse_form(pwfs_pyramid *py, pwfs_inverse_form form) { py->inverse_form = form; }
 
 int pwfs_pyramid_n_lambda(const pwfs_pyramid *py) { return py->n_lambda; }
 double pwfs_pyramid_lambda_nm(const pwfs_pyramid *py, int k) { return py->lambda_nm[k]; }

@@ -26,9 +26,12 @@ void pwfs_pyramid_work_free(pwfs_pyramid_work *w);
 void pwfs_pyramid_frame(const pwfs_pyramid *py, pwfs_pyramid_work *w, const double *opd_nm,
                         float *frame);
 
-/* full != 0: every later frame takes the plain inverse FFT of the whole masked focal plane instead
- * of skipping the rows the field stop blanks; the same bits, slower (the reference for tests). */
-void pwfs_pyramid_set_full_inverse(pwfs_pyramid *py, int full);
+/* How a frame's inverse FFTs run (the reference forms are for tests). PRUNED (the default): rows
+ * then columns, skipping the rows the field stop blanks; ALL_ROWS: the same without the skipping
+ * (the same bits on every CPU); PLAIN_2D: FFTW's 2-D plan on the whole masked plane (the same bits
+ * where FFTW factors both alike, as on the CPUs measured; else equal to rounding). */
+typedef enum { PWFS_INVERSE_PRUNED = 0, PWFS_INVERSE_ALL_ROWS, PWFS_INVERSE_PLAIN_2D } pwfs_inverse_form;
+void pwfs_pyramid_set_inverse_form(pwfs_pyramid *py, pwfs_inverse_form form);
 
 /* Description for metadata: number of sub-bands, their wavelengths and modulation points. */
 int pwfs_pyramid_n_lambda(const pwfs_pyramid *py);

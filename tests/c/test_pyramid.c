@@ -1,6 +1,6 @@
 /* Pyramid optics on a reduced grid: flux conservation, four equal pupil images for a flat
  * wavefront, the sign convention of docs/optics.md, the fixed-angle modulation, and the inverse FFT
- * that skips the rows the field stop blanks giving the plain 2-D transform's bits. */
+ * that skips the rows the field stop blanks giving the bits of the unpruned one. */
 #include <stdarg.h>
 #include <stddef.h>
 #include <setjmp.h>
@@ -179,7 +179,18 @@ static void test_rejects_too_small_fft(void **state)
     assert_int_equal(pwfs_params_validate(&p, err, sizeof err), -1);
 }
 
-/* One frame of a random-ish wavefront with the pruned inverse and with the full one: the same bytes. */
+static float *frame_with(pwfs_pyramid *py, pwfs_pyramid_work *w, const double *opd, int D, pwfs_inverse_form form)
+{
+    float *f = malloc((size_t)D * D * sizeof *f);
+    assert_non_null(f);
+    pwfs_pyramid_set_inverse_form(py, form);
+    pwfs_pyramid_frame(py, w, opd, f);
+    return f;
+}
+
+/* One frame of a random-ish wavefront in the three inverse forms: the pruned one gives the bytes of
+ * the unpruned one on any CPU, and the plain 2-D plan's to rounding (the same bytes where FFTW factors
+ * both alike: reported, not required). */
 static void assert_pruned_equals_full(pwfs_params *p)
 {
     char err[256];
@@ -187,29 +198,35 @@ static void assert_pruned_equals_full(pwfs_params *p)
     const int P = p->pupil_px, D = p->detector_px;
     uint8_t *mask = malloc((size_t)P * P);
     double *opd = malloc((size_t)P * P * sizeof *opd);
-    float *a = malloc((size_t)D * D * sizeof *a), *b = malloc((size_t)D * D * sizeof *b);
-    assert_true(mask && opd && a && b);
+    assert_true(mask && opd);
     pwfs_pupil_mask(p, mask);
     for (int i = 0; i < P * P; i++) opd[i] = mask[i] ? 120.0 * sin(0.37 * i) + 60.0 * cos(0.011 * i * i) : 0;
     pwfs_pyramid *py = pwfs_pyramid_new(p, mask, p->mod_radius_ld, 0, err, sizeof err);
     assert_non_null(py);
     pwfs_pyramid_work *w = pwfs_pyramid_work_new(py);
     assert_non_null(w);
-    pwfs_pyramid_frame(py, w, opd, a);
-    pwfs_pyramid_set_full_inverse(py, 1);
-    pwfs_pyramid_frame(py, w, opd, b);
-    double total = 0;
-    for (int i = 0; i < D * D; i++) total += a[i];
-    print_message("N = %d, stop %.1f lambda/D: on-detector flux %.4f, frames %s\n", p->fft_px, p->field_stop_ld,
-                  total, memcmp(a, b, (size_t)D * D * sizeof *a) ? "DIFFER" : "identical");
+    float *a = frame_with(py, w, opd, D, PWFS_INVERSE_PRUNED);
+    float *b = frame_with(py, w, opd, D, PWFS_INVERSE_ALL_ROWS);
+    float *c = frame_with(py, w, opd, D, PWFS_INVERSE_PLAIN_2D);
+    double total = 0, peak = 0, dmax = 0;
+    for (int i = 0; i < D * D; i++) {
+        total += a[i];
+        peak = fmax(peak, fabs(a[i]));
+        dmax = fmax(dmax, fabs((double)a[i] - c[i]));
+    }
+    print_message("N = %d, stop %.1f lambda/D: on-detector flux %.4f; against the 2-D plan %s (max diff %.3g "
+                  "of a peak %.3g)\n", p->fft_px, p->field_stop_ld, total,
+                  memcmp(a, c, (size_t)D * D * sizeof *a) ? "to rounding" : "identical", dmax, peak);
     assert_true(total > 0.5);
     assert_memory_equal(a, b, (size_t)D * D * sizeof *a);
+    assert_true(dmax <= 1e-5 * peak);
     pwfs_pyramid_work_free(w);
     pwfs_pyramid_free(py);
     free(mask);
     free(opd);
     free(a);
     free(b);
+    free(c);
 }
 
 static void test_pruned_inverse_same_bits_as_full(void **state)
