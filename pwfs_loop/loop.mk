@@ -100,8 +100,10 @@ STUDY_FLAGS = $(strip $(call loop_study_opt,config,$(STUDY_CONFIG)) $(call loop_
   $(call loop_study_opt,transient-s,$(STUDY_TRANSIENT_S)) $(call loop_study_opt,duration-s,$(STUDY_DURATION_S)) \
   $(call loop_study_opt,scan-duration-s,$(STUDY_SCAN_DURATION_S)) $(call loop_study_opt,seed,$(STUDY_SEED)) \
   $(call loop_study_opt,jobs,$(STUDY_JOBS)) $(STUDY_ARGS))
+# STUDY_RUNTIME_SO=F.so runs the study on another model's library (`make loop-model` builds one).
+STUDY_RUNTIME_SO ?= $(LOOP_RT_SO)
 loop-study: loop | $(VENV_STAMP)
-	$(PY) -m pwfs_loop.study --out $(STUDY_OUT) --calib $(CALIB) --runtime-so $(LOOP_RT_SO) --sim-so $(LOOP_SIM_SO) $(STUDY_FLAGS)
+	$(PY) -m pwfs_loop.study --out $(STUDY_OUT) --calib $(CALIB) --runtime-so $(STUDY_RUNTIME_SO) --sim-so $(LOOP_SIM_SO) $(STUDY_FLAGS)
 
 # ---- Training data from the closed loop (pwfs_loop/residual_data.py, pwfs_loop/README.md) ---------------------
 # make loop-data LOOPDATA_OUT=DIR: one recorded loop per seed x seeing x magnitude x gain, driven by
@@ -129,6 +131,42 @@ loop-data: loop $(SIM_BIN) | $(VENV_STAMP)
 	@test -n "$(LOOPDATA_OUT)" || { echo "make loop-data: give LOOPDATA_OUT=DIR" >&2; exit 2; }
 	$(PY) -m pwfs_loop.residual_data --out $(LOOPDATA_OUT) --calib $(CALIB) --runtime-so $(LOOP_RT_SO) \
 	  --sim-so $(LOOP_SIM_SO) --sim $(SIM_BIN) $(LOOPDATA_FLAGS)
+
+# ---- The reconstructor trained on what the loop sees (pwfs_trainer/config.py preset `loop`) ---------
+# make loop-model [LOOPM=build/loop-model]: its data (residual maps from loops driven by the default
+# library's slopes_gc, seeds 1000-1001 for training and 1002 for validation, beside open-loop
+# noiseless maps at f-values 2.0, 1.8 and 2.2), the `loop` preset's training (warm start from the
+# default model), the export to $(LOOPM)/model, its generated C ($(LOOPM)/generated) and its loop
+# library $(LOOPM)/libpwfsrec.so; then `make loop-study STUDY_RUNTIME_SO=$(LOOPM)/libpwfsrec.so
+# STUDY_OUT=...`. Seeds: open-loop training 661-663, open-loop validation 671 (m10 noise 672), loop
+# validation noise 681 (m8) and 682 (m10). Resumable: every step skips what is complete.
+LOOPM ?= $(BUILD)/loop-model
+LOOPM_OL_FRAMES ?= 1000
+LOOPM_TRAIN = $(LOOPM)/data/train_loop $(foreach p,2.0 1.8 2.2,$(LOOPM)/data/train_ol_p$(p))
+LOOPM_VAL = $(LOOPM)/data/val_loop_m8 $(LOOPM)/data/val_loop_m10 $(LOOPM)/data/val_ol_m8 $(LOOPM)/data/val_ol_m10
+LOOPM_DATA_FLAGS = --calib $(CALIB) --runtime-so $(LOOP_RT_SO) --sim-so $(LOOP_SIM_SO) --sim $(SIM_BIN) \
+  --magnitudes 8,10 --gains 0.4 --steps 600 --every 5
+.PHONY: loop-model loop-model-data loop-model-train
+loop-model-data: loop $(SIM_BIN) | $(VENV_STAMP)
+	@mkdir -p $(LOOPM)/data
+	$(PY) -m pwfs_loop.residual_data --out $(LOOPM)/data/train_loop $(LOOPM_DATA_FLAGS) --seeing 0.6,1.0,1.4 --seeds 1000,1001
+	$(PY) -m pwfs_loop.residual_data --out $(LOOPM)/data/val_loop $(LOOPM_DATA_FLAGS) --seeing 0.8,1.2 --seeds 1002
+	$(SIM) noise --from $(LOOPM)/data/val_loop --out $(LOOPM)/data/val_loop_m8 --magnitude 8 --seed 681
+	$(SIM) noise --from $(LOOPM)/data/val_loop --out $(LOOPM)/data/val_loop_m10 --magnitude 10 --seed 682
+	@set -e; i=0; for p in 2.0 1.8 2.2; do i=$$((i + 1)); \
+	  $(SIM) dataset --calib $(CALIB) --out $(LOOPM)/data/train_ol_p$$p --frames $(LOOPM_OL_FRAMES) \
+	    --magnitude 8 --fvalue $$p --seed $$((660 + i)) --save-noiseless --threads $(SIM_THREADS); \
+	done
+	$(SIM) dataset --calib $(CALIB) --out $(LOOPM)/data/val_ol_m8 --frames 300 --magnitude 8 --fvalue 2.0 \
+	  --seed 671 --save-noiseless --threads $(SIM_THREADS)
+	$(SIM) noise --from $(LOOPM)/data/val_ol_m8 --out $(LOOPM)/data/val_ol_m10 --magnitude 10 --seed 672
+loop-model-train: loop-model-data | $(VENV_STAMP)
+	$(PY) -m pwfs_trainer.train --config loop --train $(LOOPM_TRAIN) --val $(LOOPM_VAL) --calib $(CALIB) --out $(LOOPM)/run
+loop-model: loop-model-train
+	$(PY) -m pwfs_trainer.export --ckpt $(LOOPM)/run/best.pt --out $(LOOPM)/model --name hybrid_quadrant_loop --calib $(CALIB)
+	$(PY) -m pwfs_codegen generate --model $(LOOPM)/model --calib $(CALIB) --prefix $(GEN_PREFIX) --storage $(STORAGE) \
+	  --saturation-adu $(SATURATION_ADU) --conv-precision $(CONV_PRECISION) --out $(LOOPM)/generated
+	$(MAKE) --no-print-directory loop-so LOOP_GEN_DIR=$(LOOPM)/generated LOOP_GEN_PREFIX=$(GEN_PREFIX) LOOP_SO=$(LOOPM)/libpwfsrec.so
 
 # ---- The loop's part of `make demo` ---------------------------------------------------------------
 # After the trainer's demo steps (demo-evaluate writes $(REPORT)/, replacing it) and the released
