@@ -254,3 +254,19 @@ def test_bad_study_config_one_line_nonzero_nothing_written(small, tmp_path, what
     else:
         assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["c.json"] + (["out"] if what == "not_a_study" else []))
+
+
+def test_committed_study_configs_load():
+    """Every study config shipped beside study.json is valid, down to its loop overrides: a renamed key
+    or a value out of range fails here, not hours into a run."""
+    from pwfs_loop.config import load
+    from pwfs_loop.study_config import STUDY_FILE, load_study
+    files = sorted(STUDY_FILE.parent.glob("study_*.json"))
+    assert files, "no pwfs_loop/study_*.json"
+    for f in files:
+        st = load_study(f)
+        cfg = load(st["loop_config"], {"seed": st["seed"]}, user=st["loop"])
+        assert cfg["dm"]["stroke_nm"] > 0
+    bad = load_study(STUDY_FILE.parent / "study_bad_seeing.json")
+    assert bad["seeing_arcsec"] == [2.0, 2.5] and bad["magnitudes"] == [8.0]
+    assert load(None, user=bad["loop"])["dm"]["stroke_nm"] == 30000.0
