@@ -1,10 +1,10 @@
 /* pwfs-bench: latency of the generated kernels through the library API, and the hardware floors.
  *
  *   pwfs-bench list
- *   pwfs-bench run --model ID --path cnn|slopes|frame|slopes_gc|hybrid --threads 1|2 --frames RING.npy --calls N
+ *   pwfs-bench run --model ID --path cnn|slopes|frame|slopes_gc|hybrid|hybrid_gated --threads 1|2 --frames RING.npy --calls N
  *                  [--warmup W] [--max-seconds S --min-calls M] [--lock 0|1] [--fifo PRIO]
  *                  [--raw-out F.u64] [--preempt-out F.u8] [--check-out F.npy --check-frames K] [--json-out F.json]
- *   pwfs-bench layers --model ID --path cnn|slopes|frame|slopes_gc|hybrid --frames RING.npy [--calls N] [--json-out F.json]
+ *   pwfs-bench layers --model ID --path cnn|slopes|frame|slopes_gc|hybrid|hybrid_gated --frames RING.npy [--calls N] [--json-out F.json]
  *   pwfs-bench floor-bw --bytes B --threads 1|2 [--seconds S] [--json-out F.json]
  *   pwfs-bench floor-fma [--seconds S] [--json-out F.json]
  *   pwfs-bench floor-dpbf16 [--seconds S] [--json-out F.json]   (AVX512_BF16 only)
@@ -42,7 +42,7 @@ static const bench_model MODELS[] = {BENCH_MODELS};
 #undef X
 #define N_MODELS (sizeof MODELS / sizeof MODELS[0])
 
-static const char *PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
+static const char *PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid", "hybrid_gated"};
 
 static void die(const char *msg)
 {
@@ -135,6 +135,10 @@ static op_cost cost_of_op(const pwfsrec_op *op)
     case PWFSREC_OP_ADD:
         c.flops = (double)op->u.add.n_values;
         break;
+    case PWFSREC_OP_GATE:
+        /* the rss2 fma chain, then at most a subtract and an fma per value */
+        c.flops = 4.0 * op->u.gate.n_values;
+        break;
     default:
         break;
     }
@@ -182,7 +186,8 @@ static int cmd_list(int argc, char **argv)
         fprintf(f, "%s\n  {\"id\": \"%s\", \"name\": \"%s\", \"build_hash\": \"%s\", \"frame_h\": %d, \"frame_w\": %d, "
                    "\"workspace_bytes\": %zu, \"paths\": {", i ? "," : "", MODELS[i].id, m->name, m->hash_hex,
                 (int)m->frame_h, (int)m->frame_w, m->workspace_bytes);
-        const pwfsrec_program *progs[PWFSREC_N_PATHS] = {&m->cnn, &m->slopes, &m->frame, &m->slopes_gc, &m->hybrid};
+        const pwfsrec_program *progs[PWFSREC_N_PATHS] = {&m->cnn, &m->slopes, &m->frame, &m->slopes_gc, &m->hybrid,
+                                                           &m->hybrid_gated};
         int first = 1;
         for (int p = 0; p < PWFSREC_N_PATHS; p++) {
             if (progs[p]->n_ops == 0) continue;
@@ -383,7 +388,8 @@ static int cmd_layers(int argc, char **argv)
     pwfsrec_npy_array ring;
     const pwfsrec_model *m = model_path_ring(argc, argv, &path, &ring);
     const char *id = opt_str(argc, argv, "--model", NULL);
-    const pwfsrec_program *progs[PWFSREC_N_PATHS] = {&m->cnn, &m->slopes, &m->frame, &m->slopes_gc, &m->hybrid};
+    const pwfsrec_program *progs[PWFSREC_N_PATHS] = {&m->cnn, &m->slopes, &m->frame, &m->slopes_gc, &m->hybrid,
+                                                           &m->hybrid_gated};
     const pwfsrec_program *g = progs[path];
     const size_t npx = (size_t)m->frame_h * m->frame_w;
     const long n_ring = (long)ring.shape[0];

@@ -1,5 +1,5 @@
 """python -m pwfs_codegen generate --model DIR [--calib DIR] --out DIR [--prefix P] [--storage fp32|fp16|bf16]
-[--saturation-adu N] [--conv-precision fp32|bf16]: writes the generated C for one model (see pwfs_codegen/README.md)."""
+[--saturation-adu N] [--conv-precision fp32|bf16] [--gate-rss-nm LO[,HI]]: writes the generated C for one model (see pwfs_codegen/README.md)."""
 import argparse
 import sys
 
@@ -21,9 +21,12 @@ def main(argv=None):
     g.add_argument("--conv-precision", default="fp32", choices=["fp32", "bf16"],
                    help="bf16: the convs after the first read bf16 tensors with bf16 weights "
                         "(docs/arithmetic.md section 4b)")
+    g.add_argument("--gate-rss-nm", help="LO[,HI] nm: add the hybrid_gated path, the slopes estimate while "
+                   "its RSS is below LO, the hybrid's above HI, a blend between (docs/arithmetic.md section 6b)")
     a = ap.parse_args(argv)
     try:
-        r = generate(a.model, a.calib, a.out, a.prefix, a.storage, a.saturation_adu, a.conv_precision)
+        r = generate(a.model, a.calib, a.out, a.prefix, a.storage, a.saturation_adu, a.conv_precision,
+                     a.gate_rss_nm)
     except (InputError, ValueError) as e:
         print(f"codegen: {e}", file=sys.stderr)
         return 2

@@ -22,7 +22,11 @@ GEN_MODEL = $(if $(MODEL),$(MODEL),$(DEFAULT_MODEL))
 # CALIB given on the command line (or environment) is used as is; mk/data.mk's default
 # ($(BUILD)/calib/default, made by `make calibrate`) is used once it exists, else DEFAULT_CALIB.
 GEN_CALIB = $(if $(filter command% environment%,$(origin CALIB)),$(CALIB),$(if $(wildcard $(CALIB)/metadata.json),$(CALIB),$(DEFAULT_CALIB)))
-GEN_ARGS = --model $(GEN_MODEL) --calib $(GEN_CALIB) --prefix $(GEN_PREFIX) --storage $(STORAGE) --saturation-adu $(SATURATION_ADU) --conv-precision $(CONV_PRECISION)
+# GATE_RSS_NM=LO,HI adds the hybrid_gated path (docs/arithmetic.md section 6b) to a model with a
+# hybrid path: the slopes estimate below LO nm of its RSS, the hybrid above HI. Empty: none.
+GATE_RSS_NM ?=
+GEN_GATE_ARG = $(if $(strip $(GATE_RSS_NM)),--gate-rss-nm $(strip $(GATE_RSS_NM)))
+GEN_ARGS = --model $(GEN_MODEL) --calib $(GEN_CALIB) --prefix $(GEN_PREFIX) --storage $(STORAGE) --saturation-adu $(SATURATION_ADU) --conv-precision $(CONV_PRECISION) $(GEN_GATE_ARG)
 GEN_FILES := $(GEN_DIR)/$(GEN_PREFIX).h $(GEN_DIR)/$(GEN_PREFIX).c $(GEN_DIR)/$(GEN_PREFIX)_weights.S
 GEN_STAMP := $(GEN_DIR)/.stamp
 

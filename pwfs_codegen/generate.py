@@ -17,10 +17,10 @@ from . import GENERATOR_VERSION
 from . import layout as L
 from .emit import array_body, c_name, c_string, check_prefix, float_literal
 from .fingerprint import mismatch as fingerprint_mismatch
-from .linear_base import plan_hybrid, plan_slopes_gc
+from .linear_base import parse_gate, plan_gated, plan_hybrid, plan_slopes_gc
 from .manifest import InputError, load_calibration, load_model
 
-PATHS = ("cnn", "slopes", "frame", "slopes_gc", "hybrid")    # pwfsrec_path order
+PATHS = ("cnn", "slopes", "frame", "slopes_gc", "hybrid", "hybrid_gated")    # pwfsrec_path order
 BLOB_MIN_ELEMENTS = 65536      # larger arrays go into the binary blob instead of C source
 TEMPLATES = os.path.join(os.path.dirname(__file__), "templates")
 
@@ -259,11 +259,16 @@ def _plan_linear(kind, calib, arr, storage, base):
     return {"ops": [pre, lin], "out": out_off, "n_out": n_modes, "end": out_off + nb * 16, "tables": tables}
 
 
-def options_line(prefix, storage, saturation_adu, conv_precision="fp32"):
+def options_line(prefix, storage, saturation_adu, conv_precision="fp32", gate=None):
     """The generator's options as the header, pwfsrec_model.options and the build hash state them.
-    conv=bf16 is appended only for --conv-precision bf16, so fp32 builds keep their hashes."""
+    conv=bf16 and gate_rss_nm=LO,HI are appended only when given, so builds without them keep their
+    hashes."""
     line = f"prefix={prefix} storage={storage} saturation_adu={int(saturation_adu)}"
-    return line + " conv=bf16" if conv_precision == "bf16" else line
+    if conv_precision == "bf16":
+        line += " conv=bf16"
+    if gate is not None:
+        line += " gate_rss_nm=" + ":".join(f"{lo:g},{hi:g}" for lo, hi in gate)
+    return line
 
 
 def make_build_hash(model_sha, calib_sha, options):
@@ -272,8 +277,13 @@ def make_build_hash(model_sha, calib_sha, options):
 
 
 def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", saturation_adu=65535,
-             conv_precision="fp32"):
+             conv_precision="fp32", gate=None):
+    """gate: None, or (lo_nm, hi_nm) (or the --gate-rss-nm text) for the hybrid_gated path."""
     check_prefix(prefix)
+    if gate is not None and not isinstance(gate, tuple):
+        gate = parse_gate(gate)
+    elif gate is not None and gate and not isinstance(gate[0], tuple):
+        gate = (tuple(gate),)
     if storage not in ("fp32", "fp16", "bf16"):
         raise InputError(f"--storage must be fp32, fp16 or bf16, not {storage!r}")
     if conv_precision not in ("fp32", "bf16"):
@@ -302,8 +312,13 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
                                                programs["cnn"]["end"], model_dir, calib_dir)
         if base.cnn_output == "residual":
             programs["hybrid"] = plan_hybrid(programs["slopes_gc"], programs["cnn"])
+            if gate is not None:
+                programs["hybrid_gated"] = plan_gated(programs["hybrid"], programs["slopes_gc"], gate, base, arr)
+    if gate is not None and "hybrid_gated" not in programs:
+        raise InputError(f"--gate-rss-nm needs a hybrid path: a model with a residual network "
+                         f"(cnn_output \"residual\") and a calibration ({model_dir})")
     ws_floats = max(p["end"] for p in programs.values())
-    options = options_line(prefix, storage, saturation_adu, conv_precision)
+    options = options_line(prefix, storage, saturation_adu, conv_precision, gate)
     build_hash = make_build_hash(model.model_hash, calib.calib_hash if calib else None, options)
     ctx = {
         "prefix": prefix, "PREFIX": prefix.upper(), "version": GENERATOR_VERSION, "options": options,

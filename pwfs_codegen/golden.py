@@ -252,6 +252,36 @@ def gain_schedule(v, edge2, gains, flux_scale=None, flux_edges=None):
     return out, fb * n_bins + b
 
 
+def gate_constants(lo_nm, hi_nm):
+    """Section 6b: lo2 = RN32(lo^2), hi2 = RN32(hi^2) of the doubles, inv_span2 = RN32(1 / (hi2 - lo2))
+    of the exact difference of the two float32 values, 0 when they are equal (a switch)."""
+    lo2, hi2 = edge_squares([lo_nm, hi_nm])
+    inv = np.float32(0.0) if hi2 == lo2 else rn32_exact(1 / (Fraction(float(hi2)) - Fraction(float(lo2))))
+    return lo2, hi2, inv
+
+
+def gate(net, lin, lo2, hi2, inv_span2):
+    """GATE (section 6b) over the rows of net, lin [N, n], with each row's thresholds lo2, hi2,
+    inv_span2 [N] (its flux bin's): rss2 = fma chain of lin[i]^2 from +0; out = lin where
+    rss2 < lo2, net where rss2 >= hi2, else fmaf(w, RN32(net - lin), lin) with
+    w = RN32(RN32(rss2 - lo2) * inv_span2). -> (out [N, n], w [N])."""
+    net = np.asarray(net, np.float32)
+    lin = np.asarray(lin, np.float32)
+    lo2, hi2, inv_span2 = (np.asarray(a, np.float32) for a in (lo2, hi2, inv_span2))
+    rss2 = np.zeros(lin.shape[0], np.float32)
+    for i in range(lin.shape[1]):
+        rss2 = fmaf(lin[:, i], lin[:, i], rss2)
+    with np.errstate(over="ignore", invalid="ignore"):
+        w = np.multiply(np.subtract(rss2, lo2, dtype=np.float32), inv_span2, dtype=np.float32)
+        d = np.subtract(net, lin, dtype=np.float32)
+        blend = fmaf(np.broadcast_to(w[:, None], d.shape).astype(np.float32), d, lin)
+    below = rss2 < lo2
+    above = rss2 >= hi2
+    out = np.where(below[:, None], lin, np.where(above[:, None], net, blend)).astype(np.float32)
+    w = np.where(below, np.float32(0), np.where(above, np.float32(1), w)).astype(np.float32)
+    return out, w
+
+
 def flux_plane_value(scale, flux_k, flux_max):
     """The flux plane's value per frame (section 3 step 6) from the frames' f32 CNN scale (step 3):
     v = sqrtf(RN32(scale * flux_k)), then (v < flux_max) ? v : flux_max. NumPy's float32 multiply and
@@ -270,7 +300,11 @@ def relu(v):
 class Golden:
     """Expected outputs for one model directory and/or one calibration directory."""
 
-    def __init__(self, model_dir=None, calib_dir=None, storage="fp32", saturation_adu=65535, conv_precision="fp32"):
+    def __init__(self, model_dir=None, calib_dir=None, storage="fp32", saturation_adu=65535, conv_precision="fp32",
+                 gate_rss_nm=None):
+        """gate_rss_nm: the generator's --gate-rss-nm as (lo, hi) nm pairs, one or one per flux bin of
+        the linear base, for hybrid_gated."""
+        self.gate_rss_nm = None if gate_rss_nm is None else tuple((float(lo), float(hi)) for lo, hi in gate_rss_nm)
         if conv_precision not in ("fp32", "bf16"):
             raise ValueError(f"conv_precision must be fp32 or bf16, not {conv_precision!r}")
         self.storage = storage
@@ -401,7 +435,8 @@ class Golden:
         """Whether the generator makes this path for the model and calibration given."""
         lb = self.model is not None and self.linear_base is not None and self.calib is not None
         return {"cnn": self.model is not None, "slopes": self.calib is not None, "frame": self.calib is not None,
-                "slopes_gc": lb, "hybrid": lb and self.cnn_output == "residual"}[path]
+                "slopes_gc": lb, "hybrid": lb and self.cnn_output == "residual",
+                "hybrid_gated": lb and self.cnn_output == "residual" and self.gate_rss_nm is not None}[path]
 
     def cnn_raw(self, frames, upto=None):
         """The network's output [N, n_modes] and status [N] before the output check (section 7)."""
@@ -540,3 +575,30 @@ class Golden:
             y = np.add(base, cnn, dtype=np.float32)
         y = np.where((status == OK)[:, None], y, np.float32(0)).astype(np.float32)
         return self._finish(y, status)
+
+    def hybrid_gated_w(self, frames):
+        """hybrid_gated (section 6b) with the gate's weight per frame: (y, status, w). lin is the
+        slopes_gc LINEAR's output (the first n rows of R_slopes on the slopes vector), net the hybrid's
+        sum; the status is the hybrid's, and only the gate's output is checked."""
+        lb = self.linear_base
+        s, inv_n, st_lin = self.slopes_vector_scaled(frames)
+        lin = linear_chain(self.calib["R_slopes"][: lb["n"]], s)
+        base, _ = gain_schedule(lin, lb["edge2"], lb["gains"], inv_n, lb["flux_edges"])
+        cnn, st_cnn = self.cnn_raw(frames)
+        status = np.where(st_lin != OK, st_lin, st_cnn).astype(object)
+        with np.errstate(over="ignore", invalid="ignore"):
+            net = np.add(base, cnn, dtype=np.float32)
+        consts = np.array([gate_constants(lo, hi) for lo, hi in self.gate_rss_nm], np.float32)   # [nf, 3]
+        if len(consts) > 1:     # the frame's flux bin, as GAIN's: fb = #{k : inv_n >= flux_edge[k]}
+            with np.errstate(invalid="ignore"):
+                fb = (np.asarray(inv_n, np.float32)[:, None] >= lb["flux_edges"][None, :]).sum(axis=1)
+        else:
+            fb = np.zeros(len(lin), np.int64)
+        y, w = gate(net, lin, consts[fb, 0], consts[fb, 1], consts[fb, 2])
+        y = np.where((status == OK)[:, None], y, np.float32(0)).astype(np.float32)
+        y, status = self._finish(y, status)
+        return y, status, w
+
+    def hybrid_gated(self, frames):
+        y, status, _ = self.hybrid_gated_w(frames)
+        return y, status

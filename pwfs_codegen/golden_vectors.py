@@ -1,6 +1,6 @@
 """python -m pwfs_codegen.golden_vectors --model DIR [--calib DIR] --out DIR [--storage fp32|fp16|bf16]
 [--conv-precision fp32|bf16] [--prefix pwfsnet] [--saturation-adu 65535] [--frames N]
-[--sim-frames FRAMES.npy ...] [--seed S]
+[--sim-frames FRAMES.npy ...] [--seed S] [--gate-rss-nm LO[,HI][:LO[,HI]...]]
 
 Writes the golden vectors pwfs-golden checks the C build against: input frames (uint16 and float32)
 and, for each path, the expected modes and status of the independent NumPy golden model
@@ -22,6 +22,7 @@ import sys
 import numpy as np
 
 from .generate import make_build_hash, options_line
+from .linear_base import parse_gate
 from .golden import Golden
 from .manifest import InputError, calib_hash, model_hash
 
@@ -84,8 +85,11 @@ def float_frames(u16, seed):
 
 
 def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", saturation_adu=65535,
-                  n_frames=6, sim_frames=(), seed=0, log=print, conv_precision="fp32"):
-    g = Golden(model_dir, calib_dir, storage, saturation_adu, conv_precision)
+                  n_frames=6, sim_frames=(), seed=0, log=print, conv_precision="fp32", gate=None):
+    """gate: the generator's --gate-rss-nm (its text, or (lo, hi) nm pairs), for the hybrid_gated path."""
+    if gate is not None and not isinstance(gate, tuple):
+        gate = parse_gate(gate)
+    g = Golden(model_dir, calib_dir, storage, saturation_adu, conv_precision, gate)
     i0 = g.calib and np.load(os.path.join(calib_dir, "reference_frame.npy"))
     if i0 is None:
         i0 = np.load(os.path.join(model_dir, g.model["preprocess"]["reference_frame"]))
@@ -99,7 +103,7 @@ def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", s
     os.makedirs(out, exist_ok=True)
     np.save(os.path.join(out, "frames_u16.npy"), u16)
     np.save(os.path.join(out, "frames_f32.npy"), f32)
-    paths = [p for p in ("cnn", "slopes", "frame", "slopes_gc", "hybrid") if g.has_path(p)]
+    paths = [p for p in ("cnn", "slopes", "frame", "slopes_gc", "hybrid", "hybrid_gated") if g.has_path(p)]
     summary = {}
     for path in paths:
         for kind, frames in (("u16", u16), ("f32", f32)):
@@ -124,8 +128,15 @@ def write_vectors(model_dir, calib_dir, out, storage="fp32", prefix="pwfsnet", s
         for kind, frames in (("u16", u16), ("f32", f32)):
             _, table, st = g.slopes_gc_tables(frames)
             summary[f"gain_tables_{kind}"] = sorted(set(table[st == "OK"].tolist()))
+    if g.has_path("hybrid_gated"):
+        # how the accepted frames split between the gate's ends and its blend, for the record
+        for kind, frames in (("u16", u16), ("f32", f32)):
+            _, st, w = g.hybrid_gated_w(frames)
+            w = w[st == "OK"]
+            summary[f"gate_{kind}"] = {"slopes": int((w == 0).sum()), "hybrid": int((w == 1).sum()),
+                                       "blend": int(((w > 0) & (w < 1)).sum())}
     bh = make_build_hash(model_hash(model_dir), calib_hash(calib_dir) if calib_dir else None,
-                         options_line(prefix, storage, saturation_adu, conv_precision))
+                         options_line(prefix, storage, saturation_adu, conv_precision, gate))
     with open(os.path.join(out, "build_hash.txt"), "w") as f:
         f.write(bh + "\n")
     with open(os.path.join(out, "summary.json"), "w") as f:
@@ -148,10 +159,11 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=6, help="synthetic frames (edge cases come on top)")
     ap.add_argument("--sim-frames", nargs="*", default=[])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--gate-rss-nm", help="the generator's LO[,HI] (adds hybrid_gated)")
     a = ap.parse_args(argv)
     try:
         write_vectors(a.model, a.calib, a.out, a.storage, a.prefix, a.saturation_adu, a.frames, a.sim_frames, a.seed,
-                      conv_precision=a.conv_precision)
+                      conv_precision=a.conv_precision, gate=a.gate_rss_nm)
     except (InputError, ValueError, OSError) as e:
         print(f"golden_vectors: {e}", file=sys.stderr)
         return 2

@@ -29,7 +29,7 @@ def main(argv=None):
     ap.add_argument("--magnitude", type=float, help="guide star magnitude")
     ap.add_argument("--steps", type=int, help="loop steps (frames)")
     ap.add_argument("--reconstructors",
-                    help="comma-separated: slopes, slopes_gc, hybrid, cnn, frame; or auto")
+                    help="comma-separated: slopes, slopes_gc, hybrid, hybrid_gated, cnn, frame; or auto")
     ap.add_argument("--seed", type=int, help="seed of the atmosphere and the detector noise")
     ap.add_argument("--threads", type=int, help="reconstructor loops run in parallel on this many threads")
     ap.add_argument("--gain", type=float, help="integrator gain (controller.gain)")

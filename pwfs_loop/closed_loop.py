@@ -15,8 +15,6 @@ import numpy as np
 
 from .runtime import STATUS_OK
 
-# reconstructor name -> runtime path; names the network does not cover are filled from `slopes`
-NEURAL = ("hybrid", "cnn")
 
 
 class Optics:

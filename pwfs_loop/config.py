@@ -54,7 +54,7 @@ def _npy_path_or_none(key, v):
 
 
 LINEAR = ("slopes", "slopes_gc", "frame")
-NEURAL = ("hybrid", "cnn")
+NEURAL = ("hybrid_gated", "hybrid", "cnn")
 
 
 def check_reconstructors(key, v):

@@ -47,11 +47,13 @@ def _check_inputs(cfg) -> dict:
 
 def _pick_reconstructors(cfg, rt: Runtime) -> list[str]:
     """"auto": slopes, slopes_gc when the model has it, hybrid when it has it, else cnn (a residual
-    model's cnn path returns the network's correction alone, no estimate of the modes)."""
+    model's cnn path returns the network's correction alone, no estimate of the modes), then
+    hybrid_gated when it has it."""
     want = cfg["reconstructors"]
     if want == "auto":
         want = ["slopes"] + (["slopes_gc"] if "slopes_gc" in rt.paths else []) + \
-               (["hybrid"] if "hybrid" in rt.paths else ["cnn"] if "cnn" in rt.paths else [])
+               (["hybrid"] if "hybrid" in rt.paths else ["cnn"] if "cnn" in rt.paths else []) + \
+               (["hybrid_gated"] if "hybrid_gated" in rt.paths else [])
     for name in want:
         if name not in rt.paths:
             raise ConfigError(f"reconstructor {name!r}: the model in {cfg['runtime_so']} has no such path "

@@ -115,14 +115,15 @@ EXTRA_C_TESTS += $(RT_UNIT_BIN)
 # of `make generate` at full size (only outside the sanitizer tier).
 GOLDEN_ROOT := $(BUILD)/golden
 # $(1) set name, $(2) random_calib args, $(3) random_model args, $(4) storage, $(5) synthetic frames,
-# $(6) conv precision (fp32 | bf16: the convs after the first in bf16, docs/arithmetic.md section 4b)
+# $(6) conv precision (fp32 | bf16: the convs after the first in bf16, docs/arithmetic.md section 4b),
+# $(7) extra generator options given to both the generator and the golden model (--gate-rss-nm LO,HI)
 define GOLDEN_SET
 $(GOLDEN_ROOT)/$(1)/calib/metadata.json: pwfs_codegen/random_calib.py pwfs_codegen/synthetic.py | $(VENV_STAMP)
 	$$(PY) -m pwfs_codegen.random_calib --out $$(@D) $(2) > /dev/null
 $(GOLDEN_ROOT)/$(1)/model/manifest.json: pwfs_codegen/random_model.py pwfs_codegen/synthetic.py $(GOLDEN_ROOT)/$(1)/calib/metadata.json
 	$$(PY) -m pwfs_codegen.random_model --out $$(@D) --calib $(GOLDEN_ROOT)/$(1)/calib $(3) > /dev/null
 $(GOLDEN_ROOT)/$(1)/gen/.stamp: $(CODEGEN_SRC) $(GOLDEN_ROOT)/$(1)/model/manifest.json
-	$$(PY) -m pwfs_codegen generate --model $(GOLDEN_ROOT)/$(1)/model --calib $(GOLDEN_ROOT)/$(1)/calib --out $$(@D) --prefix g_$(1) --storage $(4) --conv-precision $(6) > /dev/null
+	$$(PY) -m pwfs_codegen generate --model $(GOLDEN_ROOT)/$(1)/model --calib $(GOLDEN_ROOT)/$(1)/calib --out $$(@D) --prefix g_$(1) --storage $(4) --conv-precision $(6) $(7) > /dev/null
 	@touch $$@
 $(GOLDEN_ROOT)/$(1)/obj/model.o: $(GOLDEN_ROOT)/$(1)/gen/.stamp $(RT_HEADERS)
 	@mkdir -p $$(@D)
@@ -131,7 +132,7 @@ $(GOLDEN_ROOT)/$(1)/obj/weights.o: $(GOLDEN_ROOT)/$(1)/gen/.stamp
 	@mkdir -p $$(@D)
 	$(CC) -c -Wa,-I$(GOLDEN_ROOT)/$(1)/gen $(GOLDEN_ROOT)/$(1)/gen/g_$(1)_weights.S -o $$@
 $(GOLDEN_ROOT)/$(1)/vectors/build_hash.txt: $(GOLDEN_ROOT)/$(1)/gen/.stamp pwfs_codegen/golden.py pwfs_codegen/fma.py pwfs_codegen/golden_vectors.py
-	$$(PY) -m pwfs_codegen.golden_vectors --model $(GOLDEN_ROOT)/$(1)/model --calib $(GOLDEN_ROOT)/$(1)/calib --out $$(@D) --storage $(4) --conv-precision $(6) --prefix g_$(1) --frames $(5) > /dev/null
+	$$(PY) -m pwfs_codegen.golden_vectors --model $(GOLDEN_ROOT)/$(1)/model --calib $(GOLDEN_ROOT)/$(1)/calib --out $$(@D) --storage $(4) --conv-precision $(6) --prefix g_$(1) --frames $(5) $(7) > /dev/null
 $(GOLDEN_ROOT)/$(1)/pwfs-golden: $(GOLDEN_DEPS) $(RT_CORE_LIB) $(GOLDEN_ROOT)/$(1)/obj/model.o $(GOLDEN_ROOT)/$(1)/obj/weights.o
 	$(CC) $(RT_CFLAGS) -Iruntime_c/tools -DPWFS_MODEL=g_$(1)_model $(GOLDEN_SRC) $(GOLDEN_ROOT)/$(1)/obj/model.o $(GOLDEN_ROOT)/$(1)/obj/weights.o -o $$@ $(RT_CORE_LIB) $(CMOCKA_LIBS) $(RT_LIBS)
 $(GOLDEN_ROOT)/$(1)/pwfs-latency: $(LATENCY_DEPS) $(RT_CORE_LIB) $(GOLDEN_ROOT)/$(1)/obj/model.o $(GOLDEN_ROOT)/$(1)/obj/weights.o
@@ -148,18 +149,22 @@ $(eval $(call GOLDEN_SET,small,--seed 3 $(SMALL_CALIB),--seed 4 --channels 4 --b
 # frames put it below, near and at its cap), as the default model (models/hybrid_quadrant_flux) does; small and f16 have none
 $(eval $(call GOLDEN_SET,quad,--seed 5 --detector-px 48 --pupil-px 18 --offset-px 12 --n-modes 40,--seed 6 --layout quadrants --channels 13 --blocks 2 --kernel 5 --n-modes 24 --bias-linear --proj-relu --flux-channel,bf16,6,fp32))
 $(eval $(call GOLDEN_SET,f16,--seed 7 $(SMALL_CALIB),--seed 8 --channels 16 --blocks 1 --kernel 7 --n-modes 33,fp16,4,fp32))
-# slopes_gc and hybrid: a gain-scheduled linear base (5 gain tables) and a residual network
-$(eval $(call GOLDEN_SET,hyb,--seed 9 $(SMALL_CALIB),--seed 10 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 5 --residual --flux-channel,fp32,6,fp32))
+# slopes_gc, hybrid and hybrid_gated: a gain-scheduled linear base (5 gain tables), a residual
+# network, and a gate whose thresholds put the golden frames' slopes estimates (RSS 1.0-737 nm) on
+# both ends and in the blend (hyb_bf16 too); hflux has thresholds per flux bin, switches and blends
+GATE_HYB := --gate-rss-nm 2,8
+GATE_HFLUX := --gate-rss-nm 3:5,9:6:4,8
+$(eval $(call GOLDEN_SET,hyb,--seed 9 $(SMALL_CALIB),--seed 10 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 5 --residual --flux-channel,fp32,6,fp32,$(GATE_HYB)))
 # gain tables by flux too (linear_base.flux_scale_edges): 4 flux bins x 3 RSS bins, a residual network
 # with a flux plane; 12 synthetic frames (the edges are placed on them: --edge-frames) so that every
 # flux bin holds golden frames, one exactly on a flux edge, and each of them several RSS bins
-$(eval $(call GOLDEN_SET,hflux,--seed 11 $(SMALL_CALIB),--seed 12 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 3 --flux-bins 4 --edge-frames 12 --residual --flux-channel,fp32,12,fp32))
+$(eval $(call GOLDEN_SET,hflux,--seed 11 $(SMALL_CALIB),--seed 12 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 3 --flux-bins 4 --edge-frames 12 --residual --flux-channel,fp32,12,fp32,$(GATE_HFLUX)))
 # bf16 convolutions: quad_bf16 is shaped like quad (13 channels, odd: the pair planes' +0 padding
 # half and the +0 weight channel; channel groups 8,4,1; 5x5; bf16 storage), hyb_bf16 like hyb (4
 # channels, 3x3, a residual network on the gain-scheduled base); both keep conv1's fp32 chain and
 # run two bf16 convs, the last storing F32 for the gather
 $(eval $(call GOLDEN_SET,quad_bf16,--seed 13 --detector-px 48 --pupil-px 18 --offset-px 12 --n-modes 40,--seed 14 --layout quadrants --channels 13 --blocks 2 --kernel 5 --n-modes 24 --bias-linear --proj-relu --flux-channel,bf16,6,bf16))
-$(eval $(call GOLDEN_SET,hyb_bf16,--seed 15 $(SMALL_CALIB),--seed 16 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 5 --residual --flux-channel,fp32,6,bf16))
+$(eval $(call GOLDEN_SET,hyb_bf16,--seed 15 $(SMALL_CALIB),--seed 16 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 5 --residual --flux-channel,fp32,6,bf16,$(GATE_HYB)))
 EXTRA_C_TESTS += $(GOLDEN_TESTS)
 # pwfs-latency's smoke run: every path, kernel variant and thread count of the small set, on its
 # golden frames, a few hundred calls (so also under ASan/UBSan in test-sanitize); no time is judged.
@@ -204,7 +209,7 @@ $(GOLDEN_SIM)/.stamp: $(SIM_BIN)
 	$(SIM) dataset --calib $(GOLDEN_SIM)/calib --out $(GOLDEN_SIM)/m10_high --frames 1 --magnitude 10 --seed 23 --rms-min-nm 150 --rms-max-nm 200 2>/dev/null
 	@touch $@
 $(GOLDEN_ROOT)/default/build_hash.txt: $(GEN_STAMP) pwfs_codegen/golden.py pwfs_codegen/fma.py pwfs_codegen/golden_vectors.py $(GOLDEN_SIM)/.stamp
-	$(PY) -m pwfs_codegen.golden_vectors --model $(GEN_MODEL) --calib $(GEN_CALIB) --out $(@D) --storage $(STORAGE) --conv-precision $(CONV_PRECISION) --prefix $(GEN_PREFIX) --saturation-adu $(SATURATION_ADU) --frames 1 --sim-frames $(GOLDEN_SIM_FRAMES)
+	$(PY) -m pwfs_codegen.golden_vectors --model $(GEN_MODEL) --calib $(GEN_CALIB) --out $(@D) --storage $(STORAGE) --conv-precision $(CONV_PRECISION) --prefix $(GEN_PREFIX) --saturation-adu $(SATURATION_ADU) $(GEN_GATE_ARG) --frames 1 --sim-frames $(GOLDEN_SIM_FRAMES)
 $(BUILD)/tests/golden_default: $(BUILD)/bin/pwfs-golden $(GOLDEN_ROOT)/default/build_hash.txt
 	@mkdir -p $(@D)
 	printf '#!/bin/sh\n# generated by runtime_c/runtime.mk: the default (paper-size) model\nexec %s --dir %s "$$@"\n' $(abspath $(BUILD)/bin/pwfs-golden) $(abspath $(GOLDEN_ROOT)/default) > $@

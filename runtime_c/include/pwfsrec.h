@@ -39,7 +39,8 @@ typedef enum {
     PWFSREC_E_CTX_SIZE = 4,          /* context storage smaller than the model needs */
     PWFSREC_E_ARG = 5,               /* an option or argument is out of range */
     PWFSREC_E_PATH = 6,              /* this model was generated without that path (no calibration;
-                                      * slopes_gc: no linear_base; hybrid: no residual network) */
+                                      * slopes_gc: no linear_base; hybrid: no residual network;
+                                      * hybrid_gated: no --gate-rss-nm) */
     PWFSREC_E_CPU = 7,               /* the requested kernel variant needs an ISA this CPU lacks */
     PWFSREC_E_THREAD = 8,            /* the worker thread could not be started (or the library
                                       * has no POSIX layer: use start_worker = 0 and run_part) */
@@ -56,12 +57,14 @@ const char *pwfsrec_status_string(pwfsrec_status st);
 
 /* CNN: the network's output. SLOPES, FRAME: the linear reconstructors. SLOPES_GC: the slopes
  * reconstructor's first n modes with the gain-scheduled modal gains (GAIN op). HYBRID: SLOPES_GC
- * plus the network's output, for a network trained to predict the residual of that estimate. */
+ * plus the network's output, for a network trained to predict the residual of that estimate.
+ * HYBRID_GATED: the slopes estimate of those modes while its RSS is below the generator's lower
+ * threshold, the hybrid's above the upper one, a blend between (GATE op): the closed-loop path. */
 typedef enum {
     PWFSREC_PATH_CNN = 0, PWFSREC_PATH_SLOPES = 1, PWFSREC_PATH_FRAME = 2, PWFSREC_PATH_SLOPES_GC = 3,
-    PWFSREC_PATH_HYBRID = 4
+    PWFSREC_PATH_HYBRID = 4, PWFSREC_PATH_HYBRID_GATED = 5
 } pwfsrec_path;
-#define PWFSREC_N_PATHS 5
+#define PWFSREC_N_PATHS 6
 /* AUTO: AVX512_BF16 where the CPU has it, else AVX-512, else AVX2 (+FMA, F16C), else the portable
  * reference. AVX512_BF16 is the AVX-512 set with the bf16 convs (a model generated with
  * --conv-precision bf16) on VDPBF16PS; the other SIMD sets run those convs as FMAs under FTZ+DAZ.

@@ -121,6 +121,12 @@ pwfsrec_status pwfsrec_gain_f32(const pwfsrec_op *op, const float *in, float *ou
 pwfsrec_status pwfsrec_add_f32(const pwfsrec_op *op, const float *a, const float *b, float *out, int part,
                                int n_parts);
 
+/* GATE (pwfsrec_model.h): every part picks the flux bin from `flux_scale` (as GAIN does; ignored
+ * with one flux bin), computes rss2 over all of lin, then writes its share of out (unit = values).
+ * `w_out` (may be NULL) receives the weight used: 0 (lin), 1 (net) or the blend's w. */
+pwfsrec_status pwfsrec_gate_f32(const pwfsrec_op *op, const float *net, const float *lin, float *out,
+                                float flux_scale, int part, int n_parts, float *w_out);
+
 /* Exact widening of stored 16-bit weights (portable; used by the _ref kernels). */
 float pwfsrec_f16_to_f32(uint16_t h);
 static inline float pwfsrec_bf16_to_f32(uint16_t b)

@@ -1,6 +1,6 @@
 /* pwfsrec_model.h: the constant model descriptor that generated code (build/generated/) fills in
  * and the runtime (libpwfsrec) executes. Everything here is const data: a model is a list of
- * programs (CNN, slopes, frame, gain-scheduled slopes, hybrid), each a fixed sequence of ops over
+ * programs (CNN, slopes, frame, gain-scheduled slopes, hybrid, gated hybrid), each a fixed sequence of ops over
  * one workspace.
  *
  * Workspace addressing: every op names its input and output by an offset in floats from the
@@ -17,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 8u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 9u      /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
 #define PWFSREC_MAX_PRE_OPS 2     /* preprocessing ops per program: the hybrid has PRE_SLOPES and PRE_CNN */
@@ -31,7 +31,8 @@ typedef enum {
     PWFSREC_OP_GATHER = 6,      /* out[j] = in[index[j]] */
     PWFSREC_OP_LINEAR = 7,      /* out = W in (+ bias), W in 16-row blocks */
     PWFSREC_OP_GAIN = 8,        /* gain-scheduled modal gains: out = gains[bin(rss2(in))] * in */
-    PWFSREC_OP_ADD = 9          /* out = in + in2, elementwise */
+    PWFSREC_OP_ADD = 9,         /* out = in + in2, elementwise */
+    PWFSREC_OP_GATE = 10        /* out = in2, in, or a blend of the two, by the RSS of in2 */
 } pwfsrec_op_type;
 
 typedef enum { PWFSREC_LAYOUT_FULL = 0, PWFSREC_LAYOUT_QUADRANTS = 1 } pwfsrec_layout;
@@ -188,9 +189,33 @@ typedef struct {
     int32_t n_values;         /* >= 1 */
 } pwfsrec_add_args;
 
+/* GATE (u.gate; docs/arithmetic.md section 6b): the network's correction only where the estimate says
+ * the pyramid is non-linear. Why: in a closed loop the residual is small in good seeing, the pyramid
+ * nearly linear there, and the integrator already averages the noise over frames, so the plain slopes
+ * estimate is the best the loop can get; a per-frame correction fitted on single open-loop frames
+ * (the gain schedule's shrinkage, the network's) costs Strehl there and pays only where the residual
+ * is large. The thresholds depend on the star's flux (a faint star's estimate carries more noise),
+ * chosen as GAIN chooses its tables. lin = in2 (the slopes reconstructor's first n_values modes, nm),
+ * net = in (the hybrid's output, nm), s = the flux scale of the program's PRE_SLOPES op:
+ *   fb   = number of k in 0 .. nf-2 with s >= flux_edges[k]            (GAIN's flux bin)
+ *   rss2 = fma chain from +0 over i = 0 .. n_values-1 of lin[i] * lin[i]   (GAIN's chain)
+ *   rss2 <  lo2[fb]: out[i] = lin[i];   rss2 >= hi2[fb]: out[i] = net[i]   (lo2 == hi2: a switch)
+ *   else: w = (rss2 - lo2[fb]) * inv_span2[fb] (two f32 operations), out[i] = fmaf(w, net[i] - lin[i], lin[i])
+ * A NaN rss2 takes the blend, whose NaN the run's output check refuses. out must overlap neither
+ * input (the other part still reads all of in2 for rss2). A GATE op with nf > 1 must follow a
+ * PRE_SLOPES op in its program (pwfsrec_init checks it). Unit = values. */
+typedef struct {
+    int32_t in2;              /* workspace offset of lin, floats */
+    int32_t n_values;         /* >= 1 */
+    int32_t n_flux_bins;      /* nf >= 0 (0 and 1: one flux bin) */
+    const float *flux_edges;  /* [nf - 1] as GAIN's, 1/ADU, strictly ascending, finite, > 0; NULL when nf <= 1 */
+    const float *lo2, *hi2;   /* [nf] RN32(lo_nm^2) <= RN32(hi_nm^2), nm^2, finite, > 0 */
+    const float *inv_span2;   /* [nf] RN32(1 / (hi2 - lo2)) in exact arithmetic, 1/nm^2; 0 where lo2 == hi2 */
+} pwfsrec_gate_args;
+
 /* One op: a common header, then the arguments of its type in the union member named by the type
  * (PRE_* -> pre, CONV2D -> conv, RELU -> relu, GATHER -> gather, LINEAR -> linear, GAIN -> gain,
- * ADD -> add). Only that member is meaningful; generated code initialises only it. */
+ * ADD -> add, GATE -> gate). Only that member is meaningful; generated code initialises only it. */
 typedef struct {
     int32_t type;             /* pwfsrec_op_type */
     const char *name;         /* layer name in manifest.json (for layer-by-layer debugging) */
@@ -203,6 +228,7 @@ typedef struct {
         pwfsrec_linear_args linear;
         pwfsrec_gain_args gain;
         pwfsrec_add_args add;
+        pwfsrec_gate_args gate;
     } u;
 } pwfsrec_op;
 
@@ -228,6 +254,8 @@ typedef struct pwfsrec_model {
     const char *model_hash_hex;  /* model hash, 64 hex digits: the manifest and tensors generated from */
     const char *calib_hash_hex;  /* calibration files hash, or NULL when generated without a calibration */
     const char *options;         /* the generator's options line: prefix, weight storage, saturation level */
+    pwfsrec_program hybrid_gated;  /* the hybrid's ops, then GATE on the slopes estimate and the hybrid's
+                                    * output (generated with --gate-rss-nm) */
 } pwfsrec_model;
 
 #endif

@@ -1,6 +1,7 @@
 /* Start-up and shutdown (not real-time): descriptor validation, workspace zeroing and prefaulting,
  * kernel selection; memory locking, pinning and the worker thread are the platform layer's
  * (pwfsrec_platform.h), so this file is plain C99. */
+#include <float.h>
 #include <math.h>
 #include <string.h>
 
@@ -153,6 +154,27 @@ static int op_fits(const pwfsrec_op *op, size_t ws_floats)
         out_end = op->out + (int64_t)a->n_values;
         break;
     }
+    case PWFSREC_OP_GATE: {
+        const pwfsrec_gate_args *a = &op->u.gate;
+        const int32_t nf = a->n_flux_bins > 1 ? a->n_flux_bins : 1;
+        if (a->n_values <= 0 || a->n_flux_bins < 0 || a->lo2 == NULL || a->hi2 == NULL || a->inv_span2 == NULL ||
+            (nf > 1 && a->flux_edges == NULL) || a->in2 < 0 || a->in2 + (int64_t)a->n_values > (int64_t)ws_floats)
+            return 0;
+        if (!ascending_positive(a->flux_edges, nf - 1)) return 0;
+        /* per flux bin: finite thresholds, 0 < lo2 <= hi2; the blend's factor finite and > 0, and
+         * exactly 0 for a switch */
+        for (int32_t f = 0; f < nf; f++) {
+            const float lo2 = a->lo2[f], hi2 = a->hi2[f], inv = a->inv_span2[f];
+            if (!(lo2 > 0.0f && lo2 <= hi2 && hi2 <= FLT_MAX)) return 0;
+            if (lo2 == hi2 ? inv != 0.0f : !(inv > 0.0f && inv <= FLT_MAX)) return 0;
+        }
+        in_end = op->in + (int64_t)a->n_values;
+        out_end = op->out + (int64_t)a->n_values;
+        /* out must overlap neither input: the other part reads all of in2 for rss2, and in for its share */
+        if ((op->out < in_end && op->in < out_end) ||
+            (op->out < a->in2 + (int64_t)a->n_values && a->in2 < out_end)) return 0;
+        break;
+    }
     default:
         return 0;
     }
@@ -178,6 +200,7 @@ static int model_ok(const pwfsrec_model *m)
             have_slopes |= op->type == PWFSREC_OP_PRE_SLOPES;
             /* flux bins are chosen by a PRE_SLOPES op's scale: without one there is none to use */
             if (op->type == PWFSREC_OP_GAIN && gain_flux_bins(&op->u.gain) > 1 && !have_slopes) return 0;
+            if (op->type == PWFSREC_OP_GATE && op->u.gate.n_flux_bins > 1 && !have_slopes) return 0;
         }
     }
     return 1;

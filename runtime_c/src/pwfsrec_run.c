@@ -49,6 +49,7 @@ const pwfsrec_program *pwfsrec_program_of(const pwfsrec_model *m, pwfsrec_path p
     case PWFSREC_PATH_FRAME: return &m->frame;
     case PWFSREC_PATH_SLOPES_GC: return &m->slopes_gc;
     case PWFSREC_PATH_HYBRID: return &m->hybrid;
+    case PWFSREC_PATH_HYBRID_GATED: return &m->hybrid_gated;
     }
     return NULL;
 }
@@ -168,6 +169,8 @@ static pwfsrec_status run_op(const pwfsrec_ctx *ctx, const pwfsrec_op *op, const
         return pwfsrec_gain_f32(op, ws + op->in, ws + op->out, scale, part, n_parts, NULL);
     case PWFSREC_OP_ADD:
         return pwfsrec_add_f32(op, ws + op->in, ws + op->u.add.in2, ws + op->out, part, n_parts);
+    case PWFSREC_OP_GATE:   /* scale: as GAIN's */
+        return pwfsrec_gate_f32(op, ws + op->in, ws + op->u.gate.in2, ws + op->out, scale, part, n_parts, NULL);
     case PWFSREC_OP_LINEAR:
         switch (op->u.linear.wtype) {
         case PWFSREC_W_F32:
@@ -295,16 +298,18 @@ const float *pwfsrec_debug_run_ops(pwfsrec_ctx *ctx, const pwfsrec_model *model,
     const pwfsrec_program *prog = (s == PWFSREC_OK) ? pwfsrec_program_of(model, path) : NULL;
     if (s == PWFSREC_OK && (op_begin < 0 || op_end <= op_begin || op_end > prog->n_ops || ctx->have_worker))
         s = PWFSREC_E_ARG;
-    /* only preprocessing ops and a flux-binned GAIN read the frame's scales: a range holding a
-     * preprocessing op (the hybrid's PRE_CNN) validates the frame for it first, as a call does; one
-     * holding a flux-binned GAIN takes the scales from the program's first op on (its PRE_SLOPES
-     * comes before it), computed, not run */
+    /* only preprocessing ops and a flux-binned GAIN or GATE read the frame's scales: a range holding
+     * a preprocessing op (the hybrid's PRE_CNN) validates the frame for it first, as a call does; one
+     * holding a flux-binned GAIN or GATE takes the scales from the program's first op on (its
+     * PRE_SLOPES comes before it), computed, not run */
     float scales[PWFSREC_MAX_PRE_OPS] = {0.0f, 0.0f};
     int n_pre = 0, k_first = op_begin;
     for (int k = op_begin; s == PWFSREC_OK && k < op_end; k++) {
         const pwfsrec_op *op = &prog->ops[k];
         n_pre += op->type <= PWFSREC_OP_PRE_SLOPES;
-        if (op->type == PWFSREC_OP_GAIN && op->u.gain.n_flux_bins > 1) k_first = 0;
+        if ((op->type == PWFSREC_OP_GAIN && op->u.gain.n_flux_bins > 1) ||
+            (op->type == PWFSREC_OP_GATE && op->u.gate.n_flux_bins > 1))
+            k_first = 0;
     }
     if (s == PWFSREC_OK && (n_pre || k_first < op_begin)) s = frame_scales(ctx, prog, k_first, op_end, frame, 0, scales);
     float slopes_scale = 0.0f;

@@ -26,13 +26,13 @@
 extern const pwfsrec_model PWFS_MODEL;
 #define MODEL (&PWFS_MODEL)
 
-static const char *const PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
+static const char *const PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid", "hybrid_gated"};
 #define N_VARIANTS 4
 static const int VARIANTS[N_VARIANTS] = {PWFSREC_KERNELS_REF, PWFSREC_KERNELS_AVX2, PWFSREC_KERNELS_AVX512,
                                          PWFSREC_KERNELS_AVX512_BF16};
 static const char *const VARIANT_NAMES[N_VARIANTS] = {"ref", "avx2", "avx512", "avx512bf16"};
 static const char USAGE[] = "usage: pwfs-latency --frames F.npy [--calls N] [--warmup W] "
-                            "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels ref|avx2|avx512|avx512bf16|all] "
+                            "[--path cnn|slopes|frame|slopes_gc|hybrid|hybrid_gated] [--threads 1|2] [--kernels ref|avx2|avx512|avx512bf16|all] "
                             "[--idle yield|spin]";
 
 static int supported(int kernels)

@@ -1,4 +1,4 @@
-/* pwfs-reconstruct --frames FRAMES.npy --out MODES.npy [--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2]
+/* pwfs-reconstruct --frames FRAMES.npy --out MODES.npy [--path cnn|slopes|frame|slopes_gc|hybrid|hybrid_gated] [--threads 1|2]
  *                  [--kernels auto|ref|avx2|avx512|avx512bf16] [--status-out STATUS.npy]
  * pwfs-reconstruct --info [--kernels ...]
  * Runs the built library (the model linked into libpwfsrec) over a stack of frames, uint16
@@ -19,12 +19,12 @@
 #include "pwfsrec_kernels.h"
 
 extern const pwfsrec_model PWFS_MODEL;
-static const char *const PATH_NAME[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
+static const char *const PATH_NAME[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid", "hybrid_gated"};
 
 static int usage(const char *msg, const char *arg)
 {
     fprintf(stderr, "pwfs-reconstruct: %s%s\nusage: pwfs-reconstruct --frames F.npy --out M.npy "
-                    "[--path cnn|slopes|frame|slopes_gc|hybrid] [--threads 1|2] [--kernels auto|ref|avx2|avx512|avx512bf16] "
+                    "[--path cnn|slopes|frame|slopes_gc|hybrid|hybrid_gated] [--threads 1|2] [--kernels auto|ref|avx2|avx512|avx512bf16] "
                     "[--status-out S.npy]\n       pwfs-reconstruct --info [--kernels ...]\n", msg, arg ? arg : "");
     return 2;
 }
@@ -107,7 +107,8 @@ int main(int argc, char **argv)
             else if (!strcmp(v, "frame")) path = PWFSREC_PATH_FRAME;
             else if (!strcmp(v, "slopes_gc")) path = PWFSREC_PATH_SLOPES_GC;
             else if (!strcmp(v, "hybrid")) path = PWFSREC_PATH_HYBRID;
-            else return usage("--path must be cnn, slopes, frame, slopes_gc or hybrid", NULL);
+            else if (!strcmp(v, "hybrid_gated")) path = PWFSREC_PATH_HYBRID_GATED;
+            else return usage("--path must be cnn, slopes, frame, slopes_gc, hybrid or hybrid_gated", NULL);
         } else if (!strcmp(a, "--threads")) {
             if (strcmp(v, "1") && strcmp(v, "2")) return usage("--threads must be 1 or 2", NULL);
             opt.threads = atoi(v);

@@ -44,11 +44,12 @@ extern const pwfsrec_model PWFS_MODEL;
 
 static const char *g_dir = ".";
 static const float SENTINEL = 12345.678f;      /* what an untouched output row holds */
-static const char *PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
+static const char *PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid", "hybrid_gated"};
 
 static const pwfsrec_program *prog_of(const pwfsrec_model *m, int p)
 {
-    return p == 0 ? &m->cnn : p == 1 ? &m->slopes : p == 2 ? &m->frame : p == 3 ? &m->slopes_gc : &m->hybrid;
+    return p == 0 ? &m->cnn : p == 1 ? &m->slopes : p == 2 ? &m->frame : p == 3 ? &m->slopes_gc
+         : p == 4 ? &m->hybrid : &m->hybrid_gated;
 }
 
 /* Every kernel variant, in the order the checks run them; `supported` says whether this CPU runs it. */
@@ -307,11 +308,12 @@ static void test_mixed_paths(void **s)
 {
     (void)s;
     const pwfsrec_path paths[PWFSREC_N_PATHS] = {PWFSREC_PATH_CNN, PWFSREC_PATH_SLOPES, PWFSREC_PATH_FRAME,
-                                                 PWFSREC_PATH_SLOPES_GC, PWFSREC_PATH_HYBRID};
+                                                 PWFSREC_PATH_SLOPES_GC, PWFSREC_PATH_HYBRID,
+                                                 PWFSREC_PATH_HYBRID_GATED};
     pwfsrec_npy_array fr, ex[PWFSREC_N_PATHS], stx[PWFSREC_N_PATHS];
     char name[256];
     assert_int_equal(load("frames_u16.npy", &fr), 0);
-    int present[PWFSREC_N_PATHS] = {0, 0, 0, 0, 0}, max_modes = 1;
+    int present[PWFSREC_N_PATHS] = {0}, max_modes = 1;
     for (int p = 0; p < PWFSREC_N_PATHS; p++) {
         if (pwfsrec_n_modes(MODEL, paths[p]) == 0) continue;
         present[p] = 1;
@@ -386,6 +388,7 @@ static size_t op_extent(const pwfsrec_op *op)
          : op->type == PWFSREC_OP_GATHER ? (size_t)op->u.gather.n
          : op->type == PWFSREC_OP_GAIN ? (size_t)op->u.gain.n_values
          : op->type == PWFSREC_OP_ADD ? (size_t)op->u.add.n_values
+         : op->type == PWFSREC_OP_GATE ? (size_t)op->u.gate.n_values
          : op->type == PWFSREC_OP_PRE_SLOPES ? 2 * (size_t)op->u.pre.n_valid
          : op->type == PWFSREC_OP_RELU ? (size_t)op->u.relu.count
          : op->type == PWFSREC_OP_PRE_FRAME ? (size_t)op->u.pre.geom.h * op->u.pre.geom.w

@@ -21,7 +21,7 @@
 extern const pwfsrec_model PWFS_MODEL;
 #define MODEL (&PWFS_MODEL)
 
-static const char *const PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid"};
+static const char *const PATH_NAMES[PWFSREC_N_PATHS] = {"cnn", "slopes", "frame", "slopes_gc", "hybrid", "hybrid_gated"};
 static const uint32_t SENTINEL = 0x7FC0DEADu;   /* a NaN pattern no output has */
 static int g_fail;
 
