@@ -75,6 +75,33 @@ def test_slopes_loop_closes_and_reports(small, tmp_path):
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]   # no temporary left
 
 
+def _gated_so(small, gate, name):
+    """The small model generated again with `--gate-rss-nm gate` (adds hybrid_gated), in its own .so."""
+    d = small["dir"]
+    run(PY, "-m", "pwfs_codegen", "generate", "--model", d / "model", "--calib", small["calib"].path,
+        "--out", d / f"gen_{name}", "--prefix", "g_loop", "--gate-rss-nm", gate)
+    so = d / f"lib_{name}" / "libpwfsrec.so"
+    run("make", "-s", "loop-so", f"LOOP_GEN_DIR={d / f'gen_{name}'}", "LOOP_GEN_PREFIX=g_loop", f"LOOP_SO={so}")
+    return so
+
+
+def test_gated_loop_is_the_slopes_loop_when_closed_and_the_hybrid_loop_when_open(small, tmp_path):
+    """hybrid_gated in the loop: with thresholds above every estimate it is the slopes reconstructor
+    (the same residual at every step, bit for bit, as the slopes loop on the same turbulence and
+    noise), with thresholds below every estimate the hybrid; `auto` runs it once the model has it."""
+    for gate, twin in (("1e6", "slopes"), ("1e-3", "hybrid")):
+        so = _gated_so(small, gate, twin)
+        out = tmp_path / twin
+        loop(small, out, "--runtime-so", so, "--reconstructors", "auto", "--magnitude", 8)
+        s = summary(out)
+        assert list(s["reconstructors"]) == ["slopes", "slopes_gc", "hybrid", "hybrid_gated"]
+        a = np.load(out / "hybrid_gated_residual_nm.npy")
+        assert np.array_equal(a, np.load(out / f"{twin}_residual_nm.npy"))
+        other = "hybrid" if twin == "slopes" else "slopes"
+        assert not np.array_equal(a, np.load(out / f"{other}_residual_nm.npy"))
+        assert s["reconstructors"]["hybrid_gated"]["modes_from_path"] == 20
+
+
 def test_deterministic_for_a_seed_with_one_or_two_threads(small, tmp_path):
     a, b = tmp_path / "t1", tmp_path / "t2"
     loop(small, a, "--threads", 1, "--seed", 7, "--reconstructors", "slopes,hybrid")
