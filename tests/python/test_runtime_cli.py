@@ -14,6 +14,7 @@ import torch
 
 from pwfs_codegen.golden import Golden
 from pwfs_codegen.golden_vectors import synthetic_frames
+from pwfs_codegen.linear_base import parse_gate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 BUILD = os.environ.get("PWFS_BUILD", os.path.join(ROOT, "build"))
@@ -28,8 +29,10 @@ def default_build(tmp_path_factory):
     a = shlex.split(open(args_file).read())
     opts = dict(zip(a[::2], a[1::2]))
     d = tmp_path_factory.mktemp("cli")
+    gate = parse_gate(opts["--gate-rss-nm"]) if "--gate-rss-nm" in opts else None
+    opts["gate"] = gate
     g = Golden(opts["--model"], opts["--calib"], opts["--storage"], int(opts["--saturation-adu"]),
-               opts.get("--conv-precision", "fp32"))
+               opts.get("--conv-precision", "fp32"), gate)
     i0 = np.load(os.path.join(opts["--calib"], "reference_frame.npy"))
     frames = synthetic_frames(i0, 3, 21, int(opts["--saturation-adu"]), g.calib["valid"])[:3]
     np.save(d / "frames.npy", frames)
@@ -40,7 +43,7 @@ def run_cli(*args):
     return subprocess.run([CLI, *map(str, args)], capture_output=True, text=True)
 
 
-@pytest.mark.parametrize("path", ["cnn", "slopes", "frame", "slopes_gc", "hybrid"])
+@pytest.mark.parametrize("path", ["cnn", "slopes", "frame", "slopes_gc", "hybrid", "hybrid_gated"])
 def test_cli_is_bit_exact_with_the_golden_model(default_build, path):
     d, g = default_build["dir"], default_build["golden"]
     if not g.has_path(path):             # a model without linear_base (or not residual): a clear refusal
@@ -130,7 +133,7 @@ def test_cli_bad_input(default_build, tmp_path):
     r = run_cli("--frames", tmp_path / "bad.npy", "--out", out, "--threads", "3")
     assert r.returncode == 2 and "--threads must be 1 or 2" in r.stderr
     r = run_cli("--frames", tmp_path / "bad.npy", "--out", out, "--path", "nope")
-    assert r.returncode == 2 and "--path must be cnn, slopes, frame, slopes_gc or hybrid" in r.stderr
+    assert r.returncode == 2 and "--path must be cnn, slopes, frame, slopes_gc, hybrid or hybrid_gated" in r.stderr
 
 
 def test_cli_unknown_option_and_missing_value():
@@ -158,7 +161,8 @@ def test_info_is_the_identity_of_the_generated_build(default_build):
     assert info["build_hash"] == stated(r"\* build hash: ([0-9a-f]{64})")
     assert info["options"] == stated(r"\* options: (.*)") == options_line(o["--prefix"], o["--storage"],
                                                                            o["--saturation-adu"],
-                                                                           o.get("--conv-precision", "fp32"))
+                                                                           o.get("--conv-precision", "fp32"),
+                                                                           o["gate"])
     assert info["build_hash"] == make_build_hash(info["model_sha256"], info["calib_sha256"], info["options"])
     assert info["model_name"] == json.load(open(os.path.join(o["--model"], "manifest.json")))["name"]
     defines = {k.lower(): int(v) for k, v in re.findall(r"#define \w+_N_MODES_(\w+) (\d+)", header)}
