@@ -223,6 +223,23 @@ def edge_squares(edges_nm):
     return np.array([rn32_exact(Fraction(float(e)) ** 2) for e in edges_nm], np.float32)
 
 
+def rss2_chain(v):
+    """rss2 of GAIN and GATE (sections 6, 6b) per row of v [N, n]: the fma chain of v[i]^2 from +0."""
+    rss2 = np.zeros(v.shape[0], np.float32)
+    for i in range(v.shape[1]):
+        rss2 = fmaf(v[:, i], v[:, i], rss2)
+    return rss2
+
+
+def flux_bin(flux_scale, flux_edges):
+    """The flux bin of GAIN and GATE per frame: #{k : flux_scale >= flux_edges[k]} in float32 (a NaN
+    scale compares false: bin 0)."""
+    fe = np.asarray(flux_edges, np.float32).reshape(-1)
+    sc = np.asarray(flux_scale, np.float32).reshape(-1)
+    with np.errstate(invalid="ignore"):
+        return (sc[:, None] >= fe[None, :]).sum(axis=1).astype(np.int64)
+
+
 def gain_schedule(v, edge2, gains, flux_scale=None, flux_edges=None):
     """GAIN (section 6) over the rows of v [N, n]. Without flux edges: edge2 [B-1], gains [B, n].
     With them: flux_scale [N] (the slopes' f32 inv_n of each frame, 1 / mean valid-pixel ADU),
@@ -231,19 +248,14 @@ def gain_schedule(v, edge2, gains, flux_scale=None, flux_edges=None):
     bin = #{k : rss2 >= edge2[fb][k]}, out = RN32(gains[fb][bin] * v).
     -> (out [N, n], table [N]: fb * B + bin)."""
     v = np.asarray(v, np.float32)
-    rss2 = np.zeros(v.shape[0], np.float32)
-    for i in range(v.shape[1]):
-        rss2 = fmaf(v[:, i], v[:, i], rss2)
+    rss2 = rss2_chain(v)
     g = np.asarray(gains, np.float32)
     if flux_edges is None:
         g = g[None]
         e2 = np.asarray(edge2, np.float32).reshape(1, -1)
         fb = np.zeros(v.shape[0], np.int64)
     else:
-        fe = np.asarray(flux_edges, np.float32).reshape(-1)
-        sc = np.asarray(flux_scale, np.float32).reshape(-1)
-        with np.errstate(invalid="ignore"):
-            fb = (sc[:, None] >= fe[None, :]).sum(axis=1).astype(np.int64)
+        fb = flux_bin(flux_scale, flux_edges)
         e2 = np.asarray(edge2, np.float32).reshape(g.shape[0], g.shape[1] - 1)
     n_bins = g.shape[1]
     b = (rss2[:, None] >= e2[fb]).sum(axis=1) if n_bins > 1 else np.zeros(v.shape[0], np.int64)
@@ -268,9 +280,7 @@ def gate(net, lin, lo2, hi2, inv_span2):
     net = np.asarray(net, np.float32)
     lin = np.asarray(lin, np.float32)
     lo2, hi2, inv_span2 = (np.asarray(a, np.float32) for a in (lo2, hi2, inv_span2))
-    rss2 = np.zeros(lin.shape[0], np.float32)
-    for i in range(lin.shape[1]):
-        rss2 = fmaf(lin[:, i], lin[:, i], rss2)
+    rss2 = rss2_chain(lin)
     with np.errstate(over="ignore", invalid="ignore"):
         w = np.multiply(np.subtract(rss2, lo2, dtype=np.float32), inv_span2, dtype=np.float32)
         d = np.subtract(net, lin, dtype=np.float32)
@@ -589,11 +599,7 @@ class Golden:
         with np.errstate(over="ignore", invalid="ignore"):
             net = np.add(base, cnn, dtype=np.float32)
         consts = np.array([gate_constants(lo, hi) for lo, hi in self.gate_rss_nm], np.float32)   # [nf, 3]
-        if len(consts) > 1:     # the frame's flux bin, as GAIN's: fb = #{k : inv_n >= flux_edge[k]}
-            with np.errstate(invalid="ignore"):
-                fb = (np.asarray(inv_n, np.float32)[:, None] >= lb["flux_edges"][None, :]).sum(axis=1)
-        else:
-            fb = np.zeros(len(lin), np.int64)
+        fb = flux_bin(inv_n, lb["flux_edges"]) if len(consts) > 1 else np.zeros(len(lin), np.int64)
         y, w = gate(net, lin, consts[fb, 0], consts[fb, 1], consts[fb, 2])
         y = np.where((status == OK)[:, None], y, np.float32(0)).astype(np.float32)
         y, status = self._finish(y, status)

@@ -14,6 +14,8 @@
 #ifndef PWFSREC_KERNELS_H
 #define PWFSREC_KERNELS_H
 
+#include <math.h>
+
 #include "pwfsrec.h"
 
 /* [lo, hi) of n units for this part. */
@@ -21,6 +23,24 @@ static inline void pwfsrec_share(int32_t n, int part, int n_parts, int32_t *lo, 
 {
     *lo = (int32_t)(((int64_t)n * part) / n_parts);
     *hi = (int32_t)(((int64_t)n * (part + 1)) / n_parts);
+}
+
+/* The flux bin of the GAIN and GATE ops: how many of the nf - 1 ascending edges the frame's flux
+ * scale s reaches (s >= edge; a NaN s reaches none); 0 when nf <= 1. */
+static inline int32_t pwfsrec_flux_bin(float s, const float *edges, int32_t nf)
+{
+    int32_t fb = 0;
+    for (int32_t k = 0; k < nf - 1; k++) fb += (s >= edges[k]);
+    return fb;
+}
+
+/* rss2 of the GAIN and GATE ops: one fma chain of v[i]^2 from +0 in increasing i (nm^2), so the two
+ * ops give the same bits for the same estimate. */
+static inline float pwfsrec_rss2_f32(const float *v, int32_t n)
+{
+    float rss2 = 0.0f;
+    for (int32_t i = 0; i < n; i++) rss2 = fmaf(v[i], v[i], rss2);
+    return rss2;
 }
 
 int pwfsrec_cpu_has_avx512(void);

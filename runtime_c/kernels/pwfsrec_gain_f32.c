@@ -10,8 +10,6 @@
  * A NaN flux_scale or rss2 compares false with every edge (bin 0) and an infinite rss2 reaches the
  * last bin; a NaN or infinite rss2 makes the outputs non-finite and the run's output check refuses
  * them. */
-#include <math.h>
-
 #include "pwfsrec_kernels.h"
 
 pwfsrec_status pwfsrec_gain_f32(const pwfsrec_op *op, const float *in, float *out, float flux_scale, int part,
@@ -24,10 +22,8 @@ pwfsrec_status pwfsrec_gain_f32(const pwfsrec_op *op, const float *in, float *ou
         (a->n_bins > 1 && a->edge2 == NULL) || (nf > 1 && a->flux_edges == NULL))
         return PWFSREC_E_ARG;
     const int32_t n = a->n_values;
-    int32_t fb = 0;
-    for (int32_t k = 0; k < nf - 1; k++) fb += (flux_scale >= a->flux_edges[k]);
-    float rss2 = 0.0f;
-    for (int32_t i = 0; i < n; i++) rss2 = fmaf(in[i], in[i], rss2);
+    const int32_t fb = pwfsrec_flux_bin(flux_scale, a->flux_edges, nf);
+    const float rss2 = pwfsrec_rss2_f32(in, n);
     const float *e2 = a->edge2 ? a->edge2 + (size_t)fb * (size_t)(a->n_bins - 1) : NULL;
     int32_t bin = 0;
     for (int32_t k = 0; k < a->n_bins - 1; k++) bin += (rss2 >= e2[k]);

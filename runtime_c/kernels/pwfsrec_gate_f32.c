@@ -19,12 +19,10 @@ pwfsrec_status pwfsrec_gate_f32(const pwfsrec_op *op, const float *net, const fl
     if (a->n_values <= 0 || a->n_flux_bins < 0 || a->lo2 == NULL || a->hi2 == NULL || a->inv_span2 == NULL ||
         (nf > 1 && a->flux_edges == NULL))
         return PWFSREC_E_ARG;
-    int32_t fb = 0;
-    for (int32_t k = 0; k < nf - 1; k++) fb += (flux_scale >= a->flux_edges[k]);
+    const int32_t fb = pwfsrec_flux_bin(flux_scale, a->flux_edges, nf);
     const float lo2 = a->lo2[fb], hi2 = a->hi2[fb];
     const int32_t n = a->n_values;
-    float rss2 = 0.0f;
-    for (int32_t i = 0; i < n; i++) rss2 = fmaf(lin[i], lin[i], rss2);
+    const float rss2 = pwfsrec_rss2_f32(lin, n);
     int32_t i0, i1;
     pwfsrec_share(n, part, n_parts, &i0, &i1);
     if (rss2 < lo2) {
