@@ -2,7 +2,8 @@
 -> leaky integrator with a frame delay -> modal DM, at the frame rate.
 
 One ClosedLoop per reconstructor, all seeing the same turbulence and the same detector-noise streams
-(seed, step): the comparison between reconstructors is paired. Each loop owns its Wfs and Runtime
+(seed, step, pixel): the comparison between reconstructors is paired, and loops whose frames agree
+draw the same noise. Each loop owns its Wfs and Runtime
 contexts, so loops run on separate threads; each loop's numbers depend only on the configuration,
 never on the thread count.
 """
@@ -87,6 +88,7 @@ class ClosedLoop:
         self.stroke = cfg["dm"]["stroke_nm"]
         self.photons_mag = cfg["wfs"]["magnitude"]
         self.noise = cfg["wfs"]["noise"]
+        self.noise_streams = cfg["wfs"]["noise_streams"]
         self.seed = cfg["seed"]
         self.adu = np.empty((wfs.detector_px,) * 2, np.uint16)
         self.frac = np.empty((wfs.detector_px,) * 2, np.float32)
@@ -146,7 +148,7 @@ class ClosedLoop:
             self.n_recorded = row + 1
         self.wfs.frame(res_grid, out=self.frac)
         if self.noise:
-            self.wfs.expose(self.frac, self.photons_mag, self.seed, k, out=self.adu)
+            self.wfs.expose(self.frac, self.photons_mag, self.seed, k, out=self.adu, streams=self.noise_streams)
             frame = self.adu
         else:
             frame = self.frac * np.float32(self.photons)

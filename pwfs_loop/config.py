@@ -39,6 +39,14 @@ def _bool(key, v):
     return v
 
 
+def _one_of(choices):
+    def check(key, v):
+        if v not in choices:
+            raise ConfigError(f"{key} must be one of {', '.join(map(repr, choices))}, not {v!r}")
+        return v
+    return check
+
+
 def _str(key, v):
     if not isinstance(v, str) or not v:
         raise ConfigError(f"{key} must be a non-empty string, not {v!r}")
@@ -53,6 +61,9 @@ def _npy_path_or_none(key, v):
     return v
 
 
+# detector-noise streams of the loop's frames (Wfs.expose): one per pixel by default, "frame" is
+# `pwfs-sim frame`'s single stream (pwfs_loop/src/pwfsloop_sim.c says why the loop wants the former)
+NOISE_STREAMS = ("pixel", "frame")
 LINEAR = ("slopes", "slopes_gc", "frame")
 NEURAL = ("hybrid_gated", "hybrid", "cnn")
 
@@ -131,7 +142,8 @@ SCHEMA = {
         "r0_m": _num(0.005, 10), "seeing_arcsec": _num(0.05, 10, allow_none=True),
         "L0_m": _num(0.1, 1e4), "screen_px": _num(16, 8192, integer=True), "layers": _layers,
     },
-    "wfs": {"magnitude": _num(-10, 30), "noise": _bool, "monochromatic": _bool},
+    "wfs": {"magnitude": _num(-10, 30), "noise": _bool, "noise_streams": _one_of(NOISE_STREAMS),
+            "monochromatic": _bool},
     "dm": {"n_modes": _num(1, integer=True, allow_none=True), "stroke_nm": _num(0, lo_open=True)},
     "controller": {"gain": _num(0, 2), "gain_groups": _groups, "leak": _num(0, 1),
                    "delay_frames": _num(1, 100, integer=True)},

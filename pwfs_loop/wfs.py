@@ -4,6 +4,7 @@ modulated polychromatic pyramid and the EMCCD, exactly the chain of `pwfs-sim fr
     w = Wfs("build/calib/default")
     frac = w.frame(opd_nm)                        # noiseless, fractions of the entering photons
     adu = w.expose(frac, magnitude=8, seed=S, index=i)   # uint16 ADU, noise stream (S, i)
+    adu = w.expose(frac, 8, S, i, streams="pixel")         # one stream per pixel (S, i, pixel)
 
 Arrays go to C by pointer (float64 OPD [P, P], float32 / uint16 frames), without copies when they
 already have that dtype and layout. One Wfs per thread: each holds its own FFT work arrays.
@@ -15,6 +16,8 @@ import threading
 from pathlib import Path
 
 import numpy as np
+
+from .config import NOISE_STREAMS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SO = ROOT / "build" / "lib" / "libpwfsloop_sim.so"
@@ -43,6 +46,8 @@ def _lib(so_path):
         lib.pwfsloop_sim_expose.argtypes = [C.c_void_p, C.c_void_p, C.c_double, C.c_ulonglong, C.c_ulonglong,
                                             C.c_void_p]
         lib.pwfsloop_sim_expose.restype = None
+        lib.pwfsloop_sim_expose_per_pixel.argtypes = lib.pwfsloop_sim_expose.argtypes
+        lib.pwfsloop_sim_expose_per_pixel.restype = None
         _libs[so_path] = lib
     return _libs[so_path]
 
@@ -80,16 +85,20 @@ class Wfs:
         return out
 
     def expose(self, frac: np.ndarray, magnitude: float, seed: int, index: int = 0,
-               out: np.ndarray | None = None) -> np.ndarray:
-        """EMCCD frame (uint16 ADU) of a noiseless frame at a magnitude, noise stream (seed, index)."""
+               out: np.ndarray | None = None, streams: str = "frame") -> np.ndarray:
+        """EMCCD frame (uint16 ADU) of a noiseless frame at a magnitude. streams "frame": one noise
+        stream (seed, index), `pwfs-sim frame`'s; "pixel": one stream per pixel (seed, index, pixel),
+        so that a pixel's noise depends on its own photon count only (pwfsloop_sim.c)."""
+        if streams not in NOISE_STREAMS:
+            raise ValueError(f"streams must be one of {', '.join(NOISE_STREAMS)}, not {streams!r}")
         frac = np.ascontiguousarray(frac, np.float32)
         if frac.shape != (self.detector_px, self.detector_px):
             raise ValueError(f"frame must be [{self.detector_px}, {self.detector_px}], got {frac.shape}")
         if out is None:
             out = np.empty(frac.shape, np.uint16)
         assert out.dtype == np.uint16 and out.flags.c_contiguous and out.shape == frac.shape
-        self.lib.pwfsloop_sim_expose(self._h, frac.ctypes.data, self.photons(magnitude), int(seed), int(index),
-                                     out.ctypes.data)
+        fn = self.lib.pwfsloop_sim_expose if streams == "frame" else self.lib.pwfsloop_sim_expose_per_pixel
+        fn(self._h, frac.ctypes.data, self.photons(magnitude), int(seed), int(index), out.ctypes.data)
         return out
 
     def close(self):

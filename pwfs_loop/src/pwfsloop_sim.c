@@ -95,3 +95,23 @@ void pwfsloop_sim_expose(const void *h, const float *frame_frac, double photons,
     pwfs_rng_init(&rng, (uint64_t)seed, (uint64_t)index, PWFS_STREAM_NOISE);
     pwfs_detector_expose(&s->cal.p, frame_frac, s->cal.p.detector_px * s->cal.p.detector_px, photons, &rng, adu);
 }
+
+/* The same exposure with one noise stream per pixel, keyed by (seed, index, pixel): common random
+ * numbers for paired loops. Poisson and gamma sampling by rejection draw a number of uniforms that
+ * depends on the photon count, so with one stream per frame a change in one pixel's count shifts
+ * the noise of every pixel after it. Two loops whose residuals differ slightly then see unrelated
+ * noise from then on, and their Strehl ratios differ by the noise of the mean rather than by what
+ * their reconstructors do. With one stream per pixel, pixels whose mean counts agree (nearly all,
+ * when the residuals are close) draw the same electrons, and two loops that reach the same state
+ * stay together. Each pixel's distribution is the same as with pwfsloop_sim_expose. */
+void pwfsloop_sim_expose_per_pixel(const void *h, const float *frame_frac, double photons,
+                                   unsigned long long seed, unsigned long long index, uint16_t *adu)
+{
+    const pwfsloop_sim *s = h;
+    const int n = s->cal.p.detector_px * s->cal.p.detector_px;
+    for (int i = 0; i < n; i++) {
+        pwfs_rng rng;
+        pwfs_rng_init(&rng, (uint64_t)seed, (uint64_t)index * (uint64_t)n + (uint64_t)i, PWFS_STREAM_PIXEL_NOISE);
+        pwfs_detector_expose(&s->cal.p, frame_frac + i, 1, photons, &rng, adu + i);
+    }
+}

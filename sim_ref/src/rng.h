@@ -5,7 +5,9 @@
 
 #include <stdint.h>
 
-enum { PWFS_STREAM_WAVEFRONT = 0, PWFS_STREAM_NOISE = 1 };
+/* PWFS_STREAM_PIXEL_NOISE: one stream per detector pixel, index = frame index x n_pixels + pixel
+ * (the closed-loop harness: a pixel's noise does not depend on the other pixels' photon counts). */
+enum { PWFS_STREAM_WAVEFRONT = 0, PWFS_STREAM_NOISE = 1, PWFS_STREAM_PIXEL_NOISE = 2 };
 
 typedef struct {
     uint64_t s[4]; /* xoshiro256** state */

@@ -119,15 +119,19 @@ def test_wfs_binding_is_bit_exact_with_pwfs_sim_frame(sim, calib, tmp_path):
     assert np.allclose(got.astype(np.float64) * w.photons(9.0), ph, rtol=1e-6)
 
 
-def test_wfs_noise_statistics(calib):
+@pytest.mark.parametrize("streams", ["frame", "pixel"])
+def test_wfs_noise_statistics(calib, streams):
     """Mean ADU = photons x fraction x EM gain / (e-/ADU) over independent noise streams (index)."""
     w = Wfs(calib.path, so_path=SIM_SO)
     p = calib.meta["params"]
     frac = w.frame(np.zeros(calib.pupil.shape))
     n = 400
     acc = np.zeros(frac.shape)
+    acc2 = np.zeros(frac.shape)
     for i in range(n):
-        acc += w.expose(frac, 8.0, 5, index=i)
+        e = w.expose(frac, 8.0, 5, index=i, streams=streams).astype(np.float64)
+        acc += e
+        acc2 += e * e
     mean = acc / n
     expect = (w.photons(8.0) * frac + p["dark_e"]) * p["em_gain"] / p["e_per_adu"]
     bright = frac > 0.5 * frac.max()
@@ -135,6 +139,33 @@ def test_wfs_noise_statistics(calib):
     sig = np.sqrt(2 * (w.photons(8.0) * frac[bright]) / n) * p["em_gain"] / p["e_per_adu"]
     assert np.all(np.abs(mean[bright] - expect[bright]) < 4 * sig + 0.5)
     assert abs(mean[bright].sum() / expect[bright].sum() - 1) < 0.01
+    # EMCCD excess noise: variance = 2 x mean electrons x gain^2 (in ADU^2), read noise aside
+    var = acc2 / n - mean ** 2
+    want_var = 2 * (w.photons(8.0) * frac[bright] + p["dark_e"]) * (p["em_gain"] / p["e_per_adu"]) ** 2
+    assert abs(var[bright].sum() / want_var.sum() - 1) < 0.05
     # different indices are different streams, the same index the same
-    assert not np.array_equal(w.expose(frac, 8.0, 5, 0), w.expose(frac, 8.0, 5, 1))
-    assert np.array_equal(w.expose(frac, 8.0, 5, 3), w.expose(frac, 8.0, 5, 3))
+    assert not np.array_equal(w.expose(frac, 8.0, 5, 0, streams=streams), w.expose(frac, 8.0, 5, 1, streams=streams))
+    assert np.array_equal(w.expose(frac, 8.0, 5, 3, streams=streams), w.expose(frac, 8.0, 5, 3, streams=streams))
+
+
+def test_wfs_pixel_streams_are_local(calib):
+    """With one stream per pixel a pixel's ADU depends on its own photon count only: raising one
+    pixel's flux changes that pixel alone, in every frame (with one stream per frame, a rejection
+    step that goes the other way shifts the draws of every pixel after it)."""
+    w = Wfs(calib.path, so_path=SIM_SO)
+    frac = w.frame(np.random.default_rng(2).normal(0, 60, calib.pupil.shape) * calib.pupil)
+    lit = np.flatnonzero(frac > 0.2 * frac.max())
+    j = np.unravel_index(lit[len(lit) // 3], frac.shape)   # lit, not saturated once doubled
+    bumped = frac.copy()
+    bumped[j] *= 2.0
+    # a bright star: tens of photons per pixel, where the Poisson draw is by rejection
+    n_bumped = 0
+    for i in range(20):
+        a, b = (w.expose(f, 4.0, 3, i, streams="pixel") for f in (frac, bumped))
+        assert not np.any(np.delete(a != b, np.ravel_multi_index(j, a.shape)))
+        n_bumped += int(a[j] != b[j])
+    assert n_bumped >= 18          # the bumped pixel itself (doubled flux: a different count)
+    # pixel streams are not the frame stream, and bad names are refused
+    assert not np.array_equal(w.expose(frac, 9.0, 3, 7, streams="pixel"), w.expose(frac, 9.0, 3, 7))
+    with pytest.raises(ValueError, match="streams must be one of"):
+        w.expose(frac, 9.0, 3, 7, streams="row")

@@ -149,7 +149,7 @@ def test_reconstructor_errors_hold_the_dm(small, tmp_path):
     assert np.all(np.load(out / "slopes_status.npy") == 10)
 
 
-@pytest.mark.parametrize("what", ["unknown_key", "range", "no_calib", "other_calib", "bad_rec", "bad_flag"])
+@pytest.mark.parametrize("what", ["unknown_key", "range", "choice", "no_calib", "other_calib", "bad_rec", "bad_flag"])
 def test_bad_config_one_line_nonzero_nothing_written(small, tmp_path, what):
     d = tmp_path
     cfg = json.loads(small["cfg"].read_text())
@@ -158,6 +158,8 @@ def test_bad_config_one_line_nonzero_nothing_written(small, tmp_path, what):
         cfg["controller"] = {"gian": 0.3}
     elif what == "range":
         cfg["controller"] = {"delay_frames": 0}
+    elif what == "choice":
+        cfg["wfs"] = {"noise_streams": "row"}
     elif what == "no_calib":
         cfg["calib"] = str(d / "nowhere")
     elif what == "other_calib":
@@ -172,6 +174,6 @@ def test_bad_config_one_line_nonzero_nothing_written(small, tmp_path, what):
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("pwfs-loop: "), r.stderr
-    assert {"unknown_key": "gian", "range": "delay_frames", "no_calib": "nowhere", "other_calib": "another calibration",
+    assert {"unknown_key": "gian", "range": "delay_frames", "choice": "noise_streams", "no_calib": "nowhere", "other_calib": "another calibration",
             "bad_rec": "magic", "bad_flag": "seeing"}[what] in lines[0]
     assert not out.exists() and [p.name for p in d.iterdir()] == ["c.json"]
