@@ -5,7 +5,16 @@ import math
 import os
 from pathlib import Path
 
+import numpy as np
+
 from .config import LINEAR, NEURAL
+
+# The noise of a paired difference: batch means of the per-step difference of instantaneous H-band
+# Strehl over this many blocks of the measured steps (each block, 100 steps in a 1 s run, far longer
+# than the loop's correlation time). The long-exposure Strehl is the mean PSF's peak; with every PSF
+# peaking on axis it is the mean of the instantaneous peaks (to 1e-15 in the study's loops), so the
+# same error applies to it.
+NOISE_BLOCKS = 10
 
 
 def fmt(x: float) -> str:
@@ -20,9 +29,24 @@ def _rec_row(r: dict, gain: float, rel: Path) -> dict:
             "error_frames": r["error_frames"], "run": str(rel)}
 
 
-def compare(rows: dict, linear, neural) -> dict:
-    """Per neural reconstructor: its Strehl against the better linear one's, and the linear loops
-    that diverged where it did not."""
+def paired_se(neural_strehl, linear_strehl) -> float | None:
+    """Standard error of the mean per-step Strehl difference of two paired loops (the same
+    turbulence and noise streams), by batch means over NOISE_BLOCKS blocks. None where a loop stopped
+    early (a diverged loop's steps after it are NaN) or the series are too short."""
+    a, b = np.asarray(neural_strehl, np.float64), np.asarray(linear_strehl, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or a.size < 2 * NOISE_BLOCKS or not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        return None
+    d = a - b
+    n = d.size // NOISE_BLOCKS * NOISE_BLOCKS
+    m = d[d.size - n:].reshape(NOISE_BLOCKS, -1).mean(axis=1)
+    return float(m.std(ddof=1) / math.sqrt(NOISE_BLOCKS))
+
+
+def compare(rows: dict, linear, neural, se=None) -> dict:
+    """Per neural reconstructor: its Strehl against the better linear one's, the difference with its
+    paired standard error (`se(neural, linear)`, None where unknown), and the linear loops that
+    diverged where it did not. `neural_ge_linear_within_noise`: not below by 2 standard errors or more
+    (the strict comparison where the error is unknown)."""
     out = {}
     lin = [n for n in linear if n in rows]
     if not lin:
@@ -32,8 +56,11 @@ def compare(rows: dict, linear, neural) -> dict:
         if n not in rows:
             continue
         sn, sl = rows[n]["strehl_h_long"], rows[best]["strehl_h_long"]
+        err = se(n, best) if se is not None else None
         out[n] = {"better_linear": best, "strehl_h_long": sn, "linear_strehl_h_long": sl,
                   "strehl_ratio": sn / sl if sl > 0 else None, "neural_ge_linear": bool(sn >= sl),
+                  "strehl_diff": sn - sl, "strehl_diff_se": err,
+                  "neural_ge_linear_within_noise": bool(sn >= sl if err is None else sn - sl > -2 * err),
                   "linear_diverged_neural_stable": [l for l in lin if rows[l]["diverged"] and not rows[n]["diverged"]]}
     return out
 
@@ -66,8 +93,18 @@ def targets(conditions: list, neural) -> dict:
                              "meets_ratio": bool(v["strehl_ratio"] is not None
                                                  and v["strehl_ratio"] >= WORST_SEEING_RATIO)}
         out[n] = {"ge_linear_everywhere": all(c["neural_vs_linear"][n]["neural_ge_linear"] for c in cs),
+                  "ge_linear_within_noise_everywhere": all(
+                      c["neural_vs_linear"][n].get("neural_ge_linear_within_noise", c["neural_vs_linear"][n]["neural_ge_linear"])
+                      for c in cs),
                   "worst_converging_seeing": worst, "ratio_target": WORST_SEEING_RATIO}
     return out
+
+
+def _diff(v: dict) -> str:
+    d, e = v.get("strehl_diff"), v.get("strehl_diff_se")
+    if d is None or not math.isfinite(d):
+        return "n/a"
+    return f"{d:+.5f}" + (f" ({e:.5f})" if e is not None else " (n/a)")
 
 
 def _markdown(res: dict) -> str:
@@ -100,13 +137,15 @@ def _markdown(res: dict) -> str:
         L.append("Not applicable: the study has no neural or no linear reconstructor.")
     else:
         L += ["| seeing (\") | magnitude | neural | H Strehl | better linear | H Strehl | ratio | neural >= linear | "
-              "linear diverged, neural stable |", "|---|---|---|---|---|---|---|---|---|"]
+              "difference (paired SE) | not below by 2 SE | linear diverged, neural stable |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
         for c in res["conditions"]:
             for n, v in c["neural_vs_linear"].items():
                 ratio = f"{v['strehl_ratio']:.3f}" if v["strehl_ratio"] is not None else "n/a"
                 L.append(f"| {fmt(c['seeing_arcsec'])} | {fmt(c['magnitude'])} | {n} | {v['strehl_h_long']:.3f} | "
                          f"{v['better_linear']} | {v['linear_strehl_h_long']:.3f} | {ratio} | "
-                         f"{'yes' if v['neural_ge_linear'] else 'no'} | "
+                         f"{'yes' if v['neural_ge_linear'] else 'no'} | {_diff(v)} | "
+                         f"{'yes' if v.get('neural_ge_linear_within_noise', v['neural_ge_linear']) else 'no'} | "
                          f"{', '.join(v['linear_diverged_neural_stable']) or '-'} |")
         ge = sum(v["neural_ge_linear"] for c in res["conditions"] for v in c["neural_vs_linear"].values())
         tot = sum(len(c["neural_vs_linear"]) for c in res["conditions"])
@@ -119,7 +158,9 @@ def _markdown(res: dict) -> str:
         if not saves:
             L.append("No condition where a linear loop diverged and a neural one did not.")
         for n, t in res.get("targets", {}).items():
-            L.append(f"- {n} >= the better linear loop in every condition: {'yes' if t['ge_linear_everywhere'] else 'no'}.")
+            L.append(f"- {n} >= the better linear loop in every condition: {'yes' if t['ge_linear_everywhere'] else 'no'}; "
+                     f"nowhere below it by 2 paired standard errors or more: "
+                     f"{'yes' if t.get('ge_linear_within_noise_everywhere', t['ge_linear_everywhere']) else 'no'}.")
             for m, w in t["worst_converging_seeing"].items():
                 if w is None:
                     L.append(f"- {n}, magnitude {m}: every linear loop diverged at every seeing.")
@@ -188,9 +229,16 @@ def results(study, recs, scans, mains, best, info, base_cfg, n_steps, n_scan_ste
                 run, summ = mains[(s, m, r)]
                 rows[r] = _rec_row(summ["reconstructors"][r], run.gain, run.rel)
                 ol = summ["open_loop_nm_mean"]
+            def se(a, b, s=s, m=m):
+                (ra, _), (rb, _) = mains[(s, m, a)], mains[(s, m, b)]
+                k = ra.cfg["transient_steps"]
+                try:
+                    return paired_se(np.load(ra.dir / f"{a}_strehl_h.npy")[k:], np.load(rb.dir / f"{b}_strehl_h.npy")[k:])
+                except (OSError, ValueError):
+                    return None
             conditions.append({"seeing_arcsec": s, "magnitude": m, "open_loop_nm": ol, "reconstructors": rows,
                                "neural_vs_linear": compare(rows, [r for r in recs if r in LINEAR],
-                                                           [r for r in recs if r in NEURAL])})
+                                                           [r for r in recs if r in NEURAL], se)})
     scan = {fmt(s): {r: {fmt(g): _rec_row(scans[(s, r, g)][1]["reconstructors"][r], g, scans[(s, r, g)][0].rel)
                           for g in study["gains"]} for r in recs} for s in study["seeing_arcsec"]}
     kept = {k: v for k, v in study.items() if k not in ("jobs", "probe_steps")}   # no effect on the numbers

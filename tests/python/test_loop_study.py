@@ -16,7 +16,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 PY = sys.executable
 
 from pwfs_loop.study import best_gain
-from pwfs_loop.study_results import compare, targets
+from pwfs_loop.study_results import NOISE_BLOCKS, compare, paired_se, targets
 
 STUDY = [PY, "-m", "pwfs_loop.study"]
 GRID = {"seeing_arcsec": [0.6, 1.0], "magnitudes": [8], "reconstructors": ["slopes", "hybrid"], "gains": [0.3, 0.6],
@@ -96,6 +96,13 @@ def test_study_runs_every_run_and_tabulates_them(study):
         assert v["better_linear"] == "slopes" and v["strehl_ratio"] == pytest.approx(sh / sl, rel=1e-12)
         assert v["neural_ge_linear"] == (sh >= sl)
         assert f"| hybrid | {sh:.3f} | slopes | {sl:.3f} | {sh / sl:.3f} | {'yes' if sh >= sl else 'no'} |" in md
+        # the paired error comes from the two runs' per-step Strehl after the transient
+        per = {n: np.load(out / c["reconstructors"][n]["run"] / f"{n}_strehl_h.npy")[15:] for n in ("hybrid", "slopes")}
+        assert v["strehl_diff"] == sh - sl
+        assert v["strehl_diff_se"] == paired_se(per["hybrid"], per["slopes"])
+        if v["strehl_diff_se"] is not None:
+            assert v["strehl_diff_se"] > 0
+            assert v["neural_ge_linear_within_noise"] == (sh - sl > -2 * v["strehl_diff_se"])
     # the slopes loop closes (the random network does not): Strehl falls with seeing
     sl = [c["reconstructors"]["slopes"]["strehl_h_long"] for c in res["conditions"]]
     assert sl[0] > sl[1] and not any(c["reconstructors"]["slopes"]["diverged"] for c in res["conditions"])
@@ -127,6 +134,45 @@ def test_best_gain_rule():
     v = compare(rows, ["slopes", "slopes_gc"], ["hybrid"])["hybrid"]
     assert v["better_linear"] == "slopes_gc" and v["strehl_ratio"] == pytest.approx(1.2) and v["neural_ge_linear"]
     assert v["linear_diverged_neural_stable"] == ["slopes"]
+
+
+def test_paired_se_is_the_batch_means_error():
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0.5, 0.9, 1000)
+    # white per-step differences: the error of the mean is sigma / sqrt(n) (within the batch-means
+    # estimate's own spread, ~25 % with 10 blocks)
+    se = paired_se(base + 0.01 + rng.normal(0, 0.002, 1000), base)
+    assert 0.6 * 0.002 / np.sqrt(1000) < se < 1.4 * 0.002 / np.sqrt(1000)
+    # correlated differences (AR(1), 20-step correlation): several times the white-noise figure,
+    # which is what a per-step standard error would wrongly give
+    e = np.zeros(1000)
+    for k in range(1, 1000):
+        e[k] = 0.95 * e[k - 1] + rng.normal(0, 0.002)
+    se = paired_se(base + e, base)
+    assert se > 3 * e.std() / np.sqrt(1000)
+    # the same loop twice: no difference, no error
+    assert paired_se(base, base) == 0.0
+    # a loop that stopped early (NaN steps), different lengths, too few steps: unknown
+    stopped = base.copy()
+    stopped[600:] = np.nan
+    assert paired_se(stopped, base) is None and paired_se(base[:500], base) is None
+    assert paired_se(base[:2 * NOISE_BLOCKS - 1], base[:2 * NOISE_BLOCKS - 1]) is None
+
+
+def test_within_noise_judges_by_the_paired_error():
+    rows = {"slopes": {"strehl_h_long": 0.9000, "diverged": False}, "hybrid": {"strehl_h_long": 0.8999, "diverged": False}}
+    tight = compare(rows, ["slopes"], ["hybrid"], lambda n, lin: 0.00001)["hybrid"]
+    loose = compare(rows, ["slopes"], ["hybrid"], lambda n, lin: 0.0001)["hybrid"]
+    unknown = compare(rows, ["slopes"], ["hybrid"], lambda n, lin: None)["hybrid"]
+    assert not tight["neural_ge_linear"] and not loose["neural_ge_linear"]
+    assert tight["strehl_diff"] == pytest.approx(-0.0001, abs=1e-12) and loose["strehl_diff_se"] == 0.0001
+    assert not tight["neural_ge_linear_within_noise"] and loose["neural_ge_linear_within_noise"]
+    assert not unknown["neural_ge_linear_within_noise"]      # no error known: the strict comparison
+    cond = lambda v: {"magnitude": 8, "seeing_arcsec": 1.0, "neural_vs_linear": {"hybrid": v},  # noqa: E731
+                      "reconstructors": {"slopes": {"diverged": False}, "hybrid": {"diverged": False}}}
+    assert targets([cond(loose)], ["hybrid"])["hybrid"]["ge_linear_within_noise_everywhere"]
+    assert not targets([cond(loose)], ["hybrid"])["hybrid"]["ge_linear_everywhere"]
+    assert not targets([cond(tight)], ["hybrid"])["hybrid"]["ge_linear_within_noise_everywhere"]
 
 
 def test_targets_worst_converging_seeing():
