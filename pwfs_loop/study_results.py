@@ -93,16 +93,15 @@ def targets(conditions: list, neural) -> dict:
                              "meets_ratio": bool(v["strehl_ratio"] is not None
                                                  and v["strehl_ratio"] >= WORST_SEEING_RATIO)}
         out[n] = {"ge_linear_everywhere": all(c["neural_vs_linear"][n]["neural_ge_linear"] for c in cs),
-                  "ge_linear_within_noise_everywhere": all(
-                      c["neural_vs_linear"][n].get("neural_ge_linear_within_noise", c["neural_vs_linear"][n]["neural_ge_linear"])
-                      for c in cs),
+                  "ge_linear_within_noise_everywhere": all(c["neural_vs_linear"][n]["neural_ge_linear_within_noise"]
+                                                           for c in cs),
                   "worst_converging_seeing": worst, "ratio_target": WORST_SEEING_RATIO}
     return out
 
 
 def _diff(v: dict) -> str:
-    d, e = v.get("strehl_diff"), v.get("strehl_diff_se")
-    if d is None or not math.isfinite(d):
+    d, e = v["strehl_diff"], v["strehl_diff_se"]
+    if not math.isfinite(d):
         return "n/a"
     return f"{d:+.5f}" + (f" ({e:.5f})" if e is not None else " (n/a)")
 
@@ -145,7 +144,7 @@ def _markdown(res: dict) -> str:
                 L.append(f"| {fmt(c['seeing_arcsec'])} | {fmt(c['magnitude'])} | {n} | {v['strehl_h_long']:.3f} | "
                          f"{v['better_linear']} | {v['linear_strehl_h_long']:.3f} | {ratio} | "
                          f"{'yes' if v['neural_ge_linear'] else 'no'} | {_diff(v)} | "
-                         f"{'yes' if v.get('neural_ge_linear_within_noise', v['neural_ge_linear']) else 'no'} | "
+                         f"{'yes' if v['neural_ge_linear_within_noise'] else 'no'} | "
                          f"{', '.join(v['linear_diverged_neural_stable']) or '-'} |")
         ge = sum(v["neural_ge_linear"] for c in res["conditions"] for v in c["neural_vs_linear"].values())
         tot = sum(len(c["neural_vs_linear"]) for c in res["conditions"])
@@ -160,7 +159,7 @@ def _markdown(res: dict) -> str:
         for n, t in res.get("targets", {}).items():
             L.append(f"- {n} >= the better linear loop in every condition: {'yes' if t['ge_linear_everywhere'] else 'no'}; "
                      f"nowhere below it by 2 paired standard errors or more: "
-                     f"{'yes' if t.get('ge_linear_within_noise_everywhere', t['ge_linear_everywhere']) else 'no'}.")
+                     f"{'yes' if t['ge_linear_within_noise_everywhere'] else 'no'}.")
             for m, w in t["worst_converging_seeing"].items():
                 if w is None:
                     L.append(f"- {n}, magnitude {m}: every linear loop diverged at every seeing.")
@@ -232,10 +231,7 @@ def results(study, recs, scans, mains, best, info, base_cfg, n_steps, n_scan_ste
             def se(a, b, s=s, m=m):
                 (ra, _), (rb, _) = mains[(s, m, a)], mains[(s, m, b)]
                 k = ra.cfg["transient_steps"]
-                try:
-                    return paired_se(np.load(ra.dir / f"{a}_strehl_h.npy")[k:], np.load(rb.dir / f"{b}_strehl_h.npy")[k:])
-                except (OSError, ValueError):
-                    return None
+                return paired_se(np.load(ra.dir / f"{a}_strehl_h.npy")[k:], np.load(rb.dir / f"{b}_strehl_h.npy")[k:])
             conditions.append({"seeing_arcsec": s, "magnitude": m, "open_loop_nm": ol, "reconstructors": rows,
                                "neural_vs_linear": compare(rows, [r for r in recs if r in LINEAR],
                                                            [r for r in recs if r in NEURAL], se)})
