@@ -3,9 +3,8 @@
 
 One ClosedLoop per reconstructor, all seeing the same turbulence and the same detector-noise streams
 (seed, step, pixel): the comparison between reconstructors is paired, and loops whose frames agree
-draw the same noise. Each loop owns its Wfs and Runtime
-contexts, so loops run on separate threads; each loop's numbers depend only on the configuration,
-never on the thread count.
+draw the same noise. Each loop owns its Wfs and Runtime contexts, so loops run on separate threads;
+each loop's numbers depend only on the configuration, never on the thread count.
 """
 from __future__ import annotations
 
