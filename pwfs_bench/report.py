@@ -206,6 +206,10 @@ def render_md(doc, pngs):
                          f"{o['gflops']:.1f} | {'' if fr is None else f'{100 * fr:.0f} %'} | "
                          f"{o['gbps']:.1f} |")
         L.append("")
+        L.append("Sum of the ops' medians against the median of a whole sequence (timed in the same rounds): "
+                 + "; ".join(f"{fam} {sum(o['p50_ns'] for o in d['ops']) / 1e3:,.1f} / {d['total_p50_ns'] / 1e3:,.1f} us"
+                             for fam, d in doc["layers_1t"].items()) + ".")
+        L.append("")
     L += ["## Floors (measured in this run)", ""]
     for i, r in enumerate(doc["floors"]["fma"]):
         isa = {"avx512": "AVX-512, 16 independent zmm accumulators",
