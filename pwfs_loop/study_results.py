@@ -43,7 +43,8 @@ def paired_se(neural_strehl, linear_strehl) -> float | None:
 
 
 def compare(rows: dict, linear, neural, se=None) -> dict:
-    """Per neural reconstructor: its Strehl against the better linear one's, the difference with its
+    """Per neural reconstructor: its Strehl against the better linear one's (the converged linear loop
+    with the highest Strehl; the highest of all where every linear loop diverged), the difference with its
     paired standard error (`se(neural, linear)`, None where unknown), and the linear loops that
     diverged where it did not. `neural_ge_linear_within_noise`: not below by 2 standard errors or more
     (the strict comparison where the error is unknown)."""
@@ -51,7 +52,10 @@ def compare(rows: dict, linear, neural, se=None) -> dict:
     lin = [n for n in linear if n in rows]
     if not lin:
         return out
-    best = max(lin, key=lambda n: (rows[n]["strehl_h_long"] if math.isfinite(rows[n]["strehl_h_long"]) else -1.0))
+    # A converged loop before any diverged one, whatever the Strehl a diverged loop had before it
+    # ran away: a loop that diverges is not the better linear reconstructor an RTC would run.
+    best = max(lin, key=lambda n: (not rows[n]["diverged"],
+                                   rows[n]["strehl_h_long"] if math.isfinite(rows[n]["strehl_h_long"]) else -1.0))
     for n in neural:
         if n not in rows:
             continue

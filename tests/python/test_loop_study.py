@@ -134,6 +134,12 @@ def test_best_gain_rule():
     v = compare(rows, ["slopes", "slopes_gc"], ["hybrid"])["hybrid"]
     assert v["better_linear"] == "slopes_gc" and v["strehl_ratio"] == pytest.approx(1.2) and v["neural_ge_linear"]
     assert v["linear_diverged_neural_stable"] == ["slopes"]
+    # a linear loop that diverged late, with more Strehl over its run than the converged one, is not
+    # the better linear loop; where every linear loop diverged, the highest Strehl is
+    rows["slopes"]["strehl_h_long"] = 0.55
+    assert compare(rows, ["slopes", "slopes_gc"], ["hybrid"])["hybrid"]["better_linear"] == "slopes_gc"
+    rows["slopes_gc"]["diverged"] = True
+    assert compare(rows, ["slopes", "slopes_gc"], ["hybrid"])["hybrid"]["better_linear"] == "slopes"
 
 
 def test_paired_se_is_the_batch_means_error():
@@ -183,13 +189,15 @@ def test_targets_worst_converging_seeing():
         return {"seeing_arcsec": s, "magnitude": m, "reconstructors": rows,
                 "neural_vs_linear": compare(rows, ["slopes", "slopes_gc"], ["hybrid"])}
     cs = [cond(1.0, 8, 0.8, 0.81), cond(2.0, 8, 0.3, 0.36), cond(3.0, 8, 0.05, 0.2, True, True),
-          cond(1.0, 10, 0.7, 0.69), cond(2.0, 10, 0.2, 0.21, slopes_div=True)]
+          cond(1.0, 10, 0.7, 0.69), cond(2.0, 10, 0.2, 0.2, slopes_div=True)]
     t = targets(cs, ["hybrid"])["hybrid"]
     assert not t["ge_linear_everywhere"]                       # 0.69 < 0.7 at 1", m10
     w8, w10 = t["worst_converging_seeing"]["8"], t["worst_converging_seeing"]["10"]
     assert w8["seeing_arcsec"] == 2.0 and w8["strehl_ratio"] == pytest.approx(1.2) and w8["meets_ratio"]
-    # at 2", m10 slopes diverged but slopes_gc converged: still a converging seeing
-    assert w10["seeing_arcsec"] == 2.0 and not w10["meets_ratio"]
+    # at 2", m10 slopes diverged but slopes_gc converged: still a converging seeing, and the ratio is
+    # against the converged loop (0.2 / 0.19), not the diverged one's higher Strehl before it ran away
+    assert w10["seeing_arcsec"] == 2.0 and w10["better_linear"] == "slopes_gc"
+    assert w10["strehl_ratio"] == pytest.approx(0.2 / 0.19) and not w10["meets_ratio"]
     assert targets(cs[:3], ["hybrid"])["hybrid"]["ge_linear_everywhere"]
 
 
