@@ -85,8 +85,9 @@ def targets(conditions: list, neural) -> dict:
             continue
         worst = {}
         for m in sorted({c["magnitude"] for c in cs}):
-            conv = [c for c in cs if c["magnitude"] == m and any(
-                not c["reconstructors"][l]["diverged"] for l in c["reconstructors"] if l in LINEAR)]
+            # compare's better linear loop is a converged one wherever any linear loop converged
+            conv = [c for c in cs if c["magnitude"] == m
+                    and not c["reconstructors"][c["neural_vs_linear"][n]["better_linear"]]["diverged"]]
             if not conv:
                 worst[fmt(m)] = None
                 continue
