@@ -54,8 +54,15 @@ def make_ring(h, w, n, frames_from, calib, seed, saturation=65535):
 def _linear_base_entry(lb):
     """The shipped entry's linear base: its modes and gain tables (flux bins x RSS bins, with the two
     counts too when linear_base.flux_scale_edges makes flux bins; rss_edges_nm is then one list of
-    RSS edges per flux bin)."""
+    RSS edges per flux bin; with linear_base.shape_edges flux x shape x RSS bins, each count, and
+    the shape axis' first mode)."""
     edges = lb["rss_edges_nm"]
+    if lb.get("shape_edges") is not None:
+        n_flux = len(lb["flux_scale_edges"]) + 1 if lb.get("flux_scale_edges") else 1
+        cell = edges[0][0] if n_flux > 1 else edges[0]           # one (flux, shape) cell's RSS edges
+        n_shape, n_rss = len(edges[0] if n_flux > 1 else edges), len(cell) + 1
+        return {"n_modes": lb["n_modes"], "gain_tables": n_flux * n_shape * n_rss, "flux_bins": n_flux,
+                "shape_bins": n_shape, "shape_from_mode": lb["shape_from_mode"], "rss_bins": n_rss}
     if not lb.get("flux_scale_edges"):
         return {"n_modes": lb["n_modes"], "gain_tables": len(edges) + 1}
     n_flux, n_rss = len(lb["flux_scale_edges"]) + 1, len(edges[0]) + 1

@@ -93,8 +93,9 @@ def shipped_onnx(model_dir, calib, out_path):
     linear_base and cnn_output "residual", the hybrid's linear part (docs/arithmetic.md sections 5-6):
     the slopes of the valid pixels, the first n rows of the calibration's slopes reconstructor, with
     linear_base.flux_scale_edges the flux bin of the slopes' inv_n (1 / mean valid-pixel flux) among
-    the flux edges, the estimate's rss2, its bin among (that flux bin's) squared edges, that table's
-    gains, and the sum with the network's output. In float32 ONNX ops, not the runtime's exact chains, so it agrees with the C to rounding."""
+    the flux edges, the estimate's rss2, with linear_base.shape_edges the shape bin of its share in
+    modes shape_from_mode..n-1 (hi2 >= RN32(q^2) rss2), its bin among (that flux and shape cell's)
+    squared edges, that table's gains, and the sum with the network's output. In float32 ONNX ops, not the runtime's exact chains, so it agrees with the C to rounding."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -178,7 +179,40 @@ def shipped_onnx(model_dir, calib, out_path):
             return node("ReduceSum", [ge], name, keepdims=0)
 
         fse = lb.get("flux_scale_edges")
-        if fse:
+        if lb.get("shape_edges") is not None:
+            # shape axis (docs/arithmetic.md section 6): within the flux bin, the share of the
+            # estimate's rss2 in modes K..n-1, hi2 >= RN32(q^2) * rss2 per shape edge (one float32
+            # multiply, as the C), picks the cell; then that cell's RSS edges and tables
+            k_from = int(lb["shape_from_mode"])
+            n_flux = 1 if not fse else len(fse) + 1
+            n_shape, n_bins = gains.shape[-3], gains.shape[-2]
+            q = lb["shape_edges"] if fse else [lb["shape_edges"]]
+            se2 = np.stack([edge2_f32(e) for e in q]).astype(np.float32)                 # [F, S-1]
+            rss2 = node("ReduceSumSquare", [v], "lb.rss2", keepdims=0)
+            hi = node("Slice", [v, const("lb.hi_from", np.array([k_from], np.int64)),
+                                const("lb.hi_to", np.array([n], np.int64)),
+                                const("lb.hi_axis", np.array([1], np.int64))], "lb.hi")
+            hi2 = node("ReduceSumSquare", [hi], "lb.hi2", keepdims=0)
+            if fse:
+                fb = count_ge(inv_n, const("lb.flux_edges", flux_edges_f32(fse)), "lb.fbin")
+                se2_row = node("Gather", [const("lb.shape_edge2", se2), fb], "lb.shape_edge2_row", axis=0)
+            else:
+                se2_row = const("lb.shape_edge2", se2[0])
+            thr = node("Mul", [se2_row, rss2], "lb.shape_thr")
+            cell = count_ge(hi2, thr, "lb.sbin")
+            if fse:
+                cell = node("Add", [node("Mul", [fb, const("lb.ns", np.int64(n_shape))], "lb.fb_ns"), cell], "lb.cell")
+            table = cell
+            if n_bins > 1:
+                edges = lb["rss_edges_nm"] if fse else [lb["rss_edges_nm"]]
+                e2 = np.stack([edge2_f32(e) for row in edges for e in row]).astype(np.float32)  # [F*S, B-1]
+                e2_row = node("Gather", [const("lb.edge2", e2), cell], "lb.edge2_row", axis=0)
+                b = count_ge(rss2, e2_row, "lb.bin")
+                cell_nb = node("Mul", [cell, const("lb.nb", np.int64(n_bins))], "lb.cell_nb")
+                table = node("Add", [cell_nb, b], "lb.table")
+            g = node("Gather", [const("lb.gains", gains.reshape(n_flux * n_shape * n_bins, n)), table], "lb.g", axis=0)
+            sched = f"{n_flux} x {n_shape} x {n_bins}-table (flux x shape from mode {k_from} x RSS) "
+        elif fse:
             # flux bins: the frame's 1 / mean valid-pixel flux (the slopes' inv_n, from the valid
             # pixels' sum as the C takes it) picks the bin, then that bin's RSS edges and tables
             n_flux, n_bins = gains.shape[0], gains.shape[1]
@@ -202,7 +236,8 @@ def shipped_onnx(model_dir, calib, out_path):
         node("Add", [base, "cnn.out"], "modes")
         what += ("; around it in the same graph: the preprocessing from the raw uint16 frame, the slopes, "
                  f"the MVM on the first {n} rows of reconstructor_slopes.npy, the "
-                 + (f"{gains.shape[0]} x {gains.shape[1]}-table (flux x RSS) " if fse else f"{gains.shape[0]}-table ")
+                 + (sched if lb.get("shape_edges") is not None else
+                    f"{gains.shape[0]} x {gains.shape[1]}-table (flux x RSS) " if fse else f"{gains.shape[0]}-table ")
                  + "gain schedule and the add (ONNX ops)")
     else:
         node("Identity", ["cnn.out"], "modes")

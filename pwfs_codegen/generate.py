@@ -328,6 +328,8 @@ def generate(model_dir, calib_dir, out_dir, prefix="pwfsnet", storage="fp32", sa
         "n_modes": {k: programs[k]["n_out"] if k in programs else 0 for k in PATHS}, "paths": PATHS,
         "gain_flux": next((o for o in programs["slopes_gc"]["ops"] if o["tpl"] == "op_gain" and o["n_flux_bins"] > 1),
                           None) if "slopes_gc" in programs else None,
+        "gain_shape": next((o for o in programs["slopes_gc"]["ops"] if o["tpl"] == "op_gain" and o["shape"]),
+                           None) if "slopes_gc" in programs else None,
     }
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), undefined=jinja2.StrictUndefined,
                              trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)

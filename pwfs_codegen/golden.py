@@ -223,6 +223,15 @@ def edge_squares(edges_nm):
     return np.array([rn32_exact(Fraction(float(e)) ** 2) for e in edges_nm], np.float32)
 
 
+def _squares_nested(edges):
+    """edge_squares over the innermost lists of nested lists of edges, as a float32 array of their
+    shape (every list at one level the same length)."""
+    if edges and isinstance(edges[0], list):
+        rows = [_squares_nested(e) for e in edges]
+        return np.stack(rows).astype(np.float32) if rows else np.zeros(0, np.float32)
+    return edge_squares(edges)
+
+
 def rss2_chain(v):
     """rss2 of GAIN and GATE (sections 6, 6b) per row of v [N, n]: the fma chain of v[i]^2 from +0."""
     rss2 = np.zeros(v.shape[0], np.float32)
@@ -240,28 +249,42 @@ def flux_bin(flux_scale, flux_edges):
         return (sc[:, None] >= fe[None, :]).sum(axis=1).astype(np.int64)
 
 
-def gain_schedule(v, edge2, gains, flux_scale=None, flux_edges=None):
+def gain_schedule(v, edge2, gains, flux_scale=None, flux_edges=None, shape_from=None, shape_edge2=None):
     """GAIN (section 6) over the rows of v [N, n]. Without flux edges: edge2 [B-1], gains [B, n].
     With them: flux_scale [N] (the slopes' f32 inv_n of each frame, 1 / mean valid-pixel ADU),
     flux_edges [F-1], edge2 [F, B-1], gains [F, B, n], and fb = #{k : flux_scale >= flux_edges[k]}
     (a NaN scale compares false: bin 0). rss2 = fma chain of v[i]^2 from +0 in increasing i,
     bin = #{k : rss2 >= edge2[fb][k]}, out = RN32(gains[fb][bin] * v).
-    -> (out [N, n], table [N]: fb * B + bin)."""
+    With a shape axis (shape_from K, shape_edge2 [F, S-1] or [S-1]; edge2 then [F, S, B-1] or
+    [S, B-1], gains [F, S, B, n] or [S, B, n]): hi2 = fma chain of v[i]^2 from +0 over i >= K,
+    sb = #{j : hi2 >= RN32(shape_edge2[fb][j] * rss2)}, the cell fb * S + sb takes fb's place.
+    -> (out [N, n], table [N]: cell * B + bin, cell = fb without a shape axis)."""
     v = np.asarray(v, np.float32)
     rss2 = rss2_chain(v)
     g = np.asarray(gains, np.float32)
     if flux_edges is None:
         g = g[None]
-        e2 = np.asarray(edge2, np.float32).reshape(1, -1)
         fb = np.zeros(v.shape[0], np.int64)
     else:
         fb = flux_bin(flux_scale, flux_edges)
-        e2 = np.asarray(edge2, np.float32).reshape(g.shape[0], g.shape[1] - 1)
+    n_flux = g.shape[0]
+    cell = fb
+    if shape_edge2 is not None:
+        n_shape = g.shape[1]
+        q2 = np.asarray(shape_edge2, np.float32).reshape(n_flux, n_shape - 1)
+        hi2 = rss2_chain(v[:, int(shape_from):])
+        with np.errstate(over="ignore", invalid="ignore"):
+            t = np.multiply(q2[fb], rss2[:, None], dtype=np.float32)      # RN32(q2 * rss2), one rounding
+            sb = (hi2[:, None] >= t).sum(axis=1)
+        cell = fb * n_shape + sb
+        g = g.reshape(n_flux * n_shape, g.shape[2], g.shape[3])
     n_bins = g.shape[1]
-    b = (rss2[:, None] >= e2[fb]).sum(axis=1) if n_bins > 1 else np.zeros(v.shape[0], np.int64)
+    e2 = np.asarray(edge2, np.float32).reshape(g.shape[0], n_bins - 1)
+    with np.errstate(invalid="ignore"):
+        b = (rss2[:, None] >= e2[cell]).sum(axis=1) if n_bins > 1 else np.zeros(v.shape[0], np.int64)
     with np.errstate(over="ignore", invalid="ignore"):
-        out = np.multiply(g[fb, b], v, dtype=np.float32)
-    return out, fb * n_bins + b
+        out = np.multiply(g[cell, b], v, dtype=np.float32)
+    return out, cell * n_bins + b
 
 
 def gate_constants(lo_nm, hi_nm):
@@ -343,11 +366,17 @@ class Golden:
                 # section 6: flux_edge[k] = RN32(f_k) of the JSON doubles; one edge2 row per flux bin
                 self.linear_base["flux_edges"] = np.array([np.float32(float(f)) for f in lb["flux_scale_edges"]],
                                                           np.float32)
-                self.linear_base["edge2"] = np.array([edge_squares(e) for e in lb["rss_edges_nm"]],
-                                                     np.float32).reshape(len(lb["rss_edges_nm"]), -1)
             elif lb is not None:
                 self.linear_base["flux_edges"] = None
-                self.linear_base["edge2"] = edge_squares(lb["rss_edges_nm"])
+            if lb is not None:
+                # edge2 = RN32(e^2) with the shape of rss_edges_nm ([F][S][B-1], [F][B-1], [S][B-1] or
+                # [B-1]); shape_edge2 = RN32(q^2) of shape_edges likewise, or None without the keys.
+                # Read here from the JSON itself, not through pwfs_formats, so the two readers agree only
+                # if both are right.
+                self.linear_base["edge2"] = _squares_nested(lb["rss_edges_nm"])
+                self.linear_base["shape_from"] = int(lb["shape_from_mode"]) if "shape_edges" in lb else None
+                self.linear_base["shape_edge2"] = (_squares_nested(lb["shape_edges"]) if "shape_edges" in lb
+                                                   else None)
         self.calib = None
         if calib_dir is not None:
             ld = lambda n: np.load(os.path.join(calib_dir, n + ".npy"))  # noqa: E731
@@ -568,7 +597,8 @@ class Golden:
         lb = self.linear_base
         s, inv_n, status = self.slopes_vector_scaled(frames)
         lin = linear_chain(self.calib["R_slopes"][: lb["n"]], s)
-        y, table = gain_schedule(lin, lb["edge2"], lb["gains"], inv_n, lb["flux_edges"])
+        y, table = gain_schedule(lin, lb["edge2"], lb["gains"], inv_n, lb["flux_edges"], lb["shape_from"],
+                                 lb["shape_edge2"])
         return y, table, status
 
     def slopes_gc(self, frames):
@@ -593,7 +623,8 @@ class Golden:
         lb = self.linear_base
         s, inv_n, st_lin = self.slopes_vector_scaled(frames)
         lin = linear_chain(self.calib["R_slopes"][: lb["n"]], s)
-        base, _ = gain_schedule(lin, lb["edge2"], lb["gains"], inv_n, lb["flux_edges"])
+        base, _ = gain_schedule(lin, lb["edge2"], lb["gains"], inv_n, lb["flux_edges"], lb["shape_from"],
+                                lb["shape_edge2"])
         cnn, st_cnn = self.cnn_raw(frames)
         status = np.where(st_lin != OK, st_lin, st_cnn).astype(object)
         with np.errstate(over="ignore", invalid="ignore"):

@@ -38,9 +38,29 @@ def plan_slopes_gc(base, calib, slopes_tables, arr, storage, ws_base, model_dir,
     gain_out = L.align(lin_out + nb * L.LANES)
     end = gain_out + L.align(n)
     edges = base.rss_edges_nm
-    nf, nbins = base.n_flux_bins, base.n_bins
+    nf, nbins, ns = base.n_flux_bins, base.n_bins, base.n_shape_bins
     fmt = lambda es: ", ".join(f"{e:g}" for e in es)  # noqa: E731
-    if nf == 1:
+    shape = None
+    if ns > 1:
+        fdim = f"[{nf}]" if nf > 1 else ""
+        cells = edges if nf == 1 else [c for row in edges for c in row]
+        e2 = (arr.add("slopes_gc_edge2", base.edge2,
+                      f"linear_base: RN32(rss_edges_nm[fb][sb][k]^2), nm^2, {fdim}[{ns}][{nbins - 1}]; edges (nm) per "
+                      f"(flux, shape) cell: " + "; ".join(fmt(e) or "none" for e in cells)) if nbins > 1 else None)
+        g = arr.add("slopes_gc_gains", base.gains, f"linear_base gains: {fdim}[{ns}][{nbins}][{n}]")
+        q = base.shape_edges if nf == 1 else [x for row in base.shape_edges for x in row]
+        q2 = arr.add("slopes_gc_shape_edge2", base.shape_edge2,
+                     f"linear_base: RN32(shape_edges^2), {fdim}[{ns - 1}] (shares of the RSS in modes "
+                     f"{base.shape_from}..{n - 1}); edges {fmt(q)}")
+        fe = (arr.add("slopes_gc_flux_edges", base.flux_edges,
+                      f"linear_base: RN32(flux_scale_edges), 1/ADU (the slopes' flux scale, 1 / mean valid-pixel "
+                      f"ADU), edges {fmt(base.flux_scale_edges)}") if nf > 1 else None)
+        edge_note = "; ".join(fmt(e) or "none" for e in cells)
+        shape = {"n_shape_bins": ns, "shape_from": base.shape_from, "shape_edge2": q2,
+                 "shape_edges_note": "; ".join(fmt(r) for r in base.shape_edges) if nf > 1 else fmt(q),
+                 "n_shape_name": f"{arr.prefix.upper()}_GAIN_SHAPE_BINS",
+                 "shape_from_name": f"{arr.prefix.upper()}_GAIN_SHAPE_FROM"}
+    elif nf == 1:
         e2 = (arr.add("slopes_gc_edge2", base.edge2, f"linear_base: RN32(rss_edges_nm^2), nm^2, edges {fmt(edges)} nm")
               if nbins > 1 else None)
         g = arr.add("slopes_gc_gains", base.gains, f"linear_base gains: [{nbins}][{n}]")
@@ -65,7 +85,8 @@ def plan_slopes_gc(base, calib, slopes_tables, arr, storage, ws_base, model_dir,
             "in": lin_out, "out": gain_out, "n_values": n, "n_bins": nbins, "edge2": e2, "gains": g,
             "edges": edge_note, "n_flux_bins": nf, "flux_edges": fe,
             "flux_edges_note": fmt(base.flux_scale_edges),
-            "n_flux_name": f"{arr.prefix.upper()}_GAIN_FLUX_BINS", "n_bins_name": f"{arr.prefix.upper()}_GAIN_RSS_BINS"}
+            "n_flux_name": f"{arr.prefix.upper()}_GAIN_FLUX_BINS", "n_bins_name": f"{arr.prefix.upper()}_GAIN_RSS_BINS",
+            "shape": shape}
     return {"ops": [pre, lin, gain], "out": gain_out, "n_out": n, "end": end}
 
 

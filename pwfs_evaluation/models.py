@@ -93,9 +93,11 @@ def manifest_table(manifest, arrays):
     lb = manifest.get("linear_base")
     if not lb:
         return None
-    fe = lb.get("flux_scale_edges")
+    fe, se = lb.get("flux_scale_edges"), lb.get("shape_edges")
     return GainTable(np.asarray(lb["rss_edges_nm"], np.float64), np.asarray(arrays[lb["gains"]], np.float32),
-                     None if fe is None else np.asarray(fe, np.float32))
+                     None if fe is None else np.asarray(fe, np.float32),
+                     None if se is None else int(lb["shape_from_mode"]),
+                     None if se is None else np.asarray(se, np.float64))
 
 
 def train_dirs(pv_train):

@@ -55,6 +55,11 @@ class TrainConfig:
     gain_fit_mag: float = 0.0     # > 0: fit the gains at this magnitude alone (0: the training range)
     gain_flux_bins: int = 1       # > 1: that many bins of the frame's flux, each with its own RSS bins
     gain_fit_decay: float = 1.0   # weight b^rms per frame in the gain fit (1: unweighted; gains.py)
+    # Shape axis: > 1 bins of q = sqrt(RSS of the estimate's modes gain_shape_from.. / its RSS) within
+    # each flux bin, each with its own RSS bins. Why: wavefronts of the same RSS but different spectra
+    # (more or less high-order power) see different optical gains (1: no shape axis).
+    gain_shape_bins: int = 1
+    gain_shape_from: int = 100
     # Warm start: an exported model directory whose weights initialise the network (same
     # architecture; a flux plane the exported model lacks starts with zero taps). "": seeded init.
     init_from: str = ""
@@ -151,6 +156,10 @@ def check_config(cfg):
     if cfg.gain_bins < 1 or cfg.gain_fit_draws < 1 or cfg.gain_flux_bins < 1:
         raise ValueError(f"--gain_bins ({cfg.gain_bins}), --gain_flux_bins ({cfg.gain_flux_bins}) and "
                          f"--gain_fit_draws ({cfg.gain_fit_draws}) must be >= 1")
+    if cfg.gain_shape_bins < 1:
+        raise ValueError(f"--gain_shape_bins must be >= 1, not {cfg.gain_shape_bins}")
+    if cfg.gain_shape_bins > 1 and not (1 <= cfg.gain_shape_from < cfg.n_modes):
+        raise ValueError(f"--gain_shape_from must be in [1, n_modes-1 = {cfg.n_modes - 1}], not {cfg.gain_shape_from}")
     if not (0 < cfg.gain_fit_decay <= 1):
         raise ValueError(f"--gain_fit_decay must be in (0, 1], not {cfg.gain_fit_decay}")
     if not (-5 <= cfg.mag_min <= cfg.mag_max <= 30):

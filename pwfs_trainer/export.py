@@ -122,21 +122,32 @@ def with_linear_base(manifest, ck, tensors, n_modes):
     """A network trained on the residual of the gain-scheduled slopes estimate (train.py
     target=residual) carries its base: "linear_base" (the gain table linear_gains.npy, float32
     [B, n_modes], and the B-1 RSS bin edges; with a flux axis "flux_scale_edges", [F, B, n_modes]
-    gains and one row of RSS edges per flux bin) and "cnn_output": "residual", right after "n_modes"."""
+    gains and one row of RSS edges per flux bin; with a shape axis "shape_from_mode" and
+    "shape_edges" (one row per flux bin), one more level of RSS edges and gains [(F,) S, B, n_modes])
+    and "cnn_output": "residual", right after "n_modes"."""
     lb = ck.get("linear_base")
     if ck["config"].get("target", "modes") != "residual" or not lb:
         return manifest
     sched = lb["scheduled"]
     g = np.asarray(sched["gains"], np.float32)
     edges = np.asarray(sched["edges"], np.float64)
-    fe = sched.get("flux_edges")
-    want = (edges.shape[-1] + 1, n_modes) if fe is None else (len(fe) + 1, edges.shape[-1] + 1, n_modes)
-    if g.shape != want or edges.ndim != (1 if fe is None else 2) or lb["n_modes"] != n_modes:
+    fe, se = sched.get("flux_edges"), sched.get("shape_edges")
+    lead = (() if fe is None else (len(fe) + 1,))
+    if se is not None:
+        se = np.asarray(se, np.float64)
+        if se.shape[:-1] != lead or se.shape[-1] < 1:
+            raise ValueError(f"the checkpoint's shape edges {se.shape} do not fit its gain table {g.shape}")
+        lead += (se.shape[-1] + 1,)
+    want = lead + (edges.shape[-1] + 1, n_modes)
+    if g.shape != want or edges.shape[:-1] != lead or lb["n_modes"] != n_modes:
         raise ValueError(f"the checkpoint's gain table {g.shape} does not fit {n_modes} modes")
     tensors["linear_gains.npy"] = g
     base = {"reconstructor": "slopes", "n_modes": n_modes}
     if fe is not None:
         base["flux_scale_edges"] = [float(np.float32(e)) for e in fe]
+    if se is not None:
+        base["shape_from_mode"] = int(sched["shape_from"])
+        base["shape_edges"] = se.tolist()
     base.update({"rss_edges_nm": edges.tolist(), "gains": "linear_gains.npy"})
     out = {}
     for k, v in manifest.items():
@@ -200,7 +211,8 @@ def numpy_linear_base(model_dir, calib_dir, frames):
     """The gain-scheduled slopes estimate (N, n_modes) float64 of raw frames (N, H, W) from an exported
     model's linear_base (None when it has none): docs/optics.md slopes, rows 0..n-1 of the
     calibration's reconstructor_slopes.npy, bin b = number of edges <= the estimate's RSS (within the
-    flux bin of the frame's slopes scale RN32(n_valid / valid-pixel sum) when it has flux_scale_edges)."""
+    flux bin of the frame's slopes scale RN32(n_valid / valid-pixel sum) when it has flux_scale_edges,
+    and within the shape bin of its high-order share when it has shape_edges)."""
     manifest, arrays = load_exported(model_dir)
     lb = manifest.get("linear_base")
     if lb is None:
@@ -215,14 +227,21 @@ def numpy_linear_base(model_dir, calib_dir, frames):
     chat = s @ r.T
     g = arrays[lb["gains"]].astype(np.float64)
     edges = np.asarray(lb["rss_edges_nm"], np.float64)
-    fe = lb.get("flux_scale_edges")
+    fe, q = lb.get("flux_scale_edges"), lb.get("shape_edges")
     if fe is None:
         fb, edges, g = np.zeros(len(f), np.int64), edges[None], g[None]
+        q = None if q is None else [q]
     else:
         scale = np.float32(valid.shape[1]) / (i1 + i2 + i3 + i4).sum(1).astype(np.float32)
         fb = (scale[:, None] >= np.asarray(fe, np.float32)[None, :]).sum(1)
-    b = (np.sqrt((chat ** 2).sum(1))[:, None] >= edges[fb]).sum(1)
-    return chat * g[fb, b]
+    if q is None:                       # one shape bin per flux bin
+        sb, edges, g = np.zeros(len(f), np.int64), edges[:, None], g[:, None]
+    else:                               # shape bin: hi2 >= q^2 rss2, as gains.GainTable.apply
+        q2 = np.asarray(q, np.float64)[fb] ** 2
+        hi2, rss2 = (chat[:, lb["shape_from_mode"]:] ** 2).sum(1), (chat ** 2).sum(1)
+        sb = (hi2[:, None] >= q2 * rss2[:, None]).sum(1)
+    b = (np.sqrt((chat ** 2).sum(1))[:, None] >= edges[fb, sb]).sum(1)
+    return chat * g[fb, sb, b]
 
 
 def numpy_forward(model_dir, frames, calib_dir=None):

@@ -217,12 +217,14 @@ def linear_estimates(sets, lin, cfg, det, device, draws):
 
 
 def fit_linear_base(sets, lin, cfg, det, device):
-    """The checkpoint's "linear_base": the scheduled table (cfg.gain_bins bins) the residual target
-    uses, and the per-mode table (one bin) for the evaluation's baselines."""
+    """The checkpoint's "linear_base": the scheduled table (cfg.gain_flux_bins x cfg.gain_shape_bins x
+    cfg.gain_bins bins) the residual target uses, and the per-mode table (one bin) for the
+    evaluation's baselines."""
     chat, truth, scale, rms = linear_estimates(sets, lin, cfg, det, device,
                                                cfg.gain_fit_draws if cfg.fresh_noise else 1)
     w = cfg.gain_fit_decay ** rms if cfg.gain_fit_decay < 1 else None
-    sched = gains.fit_gains(chat, truth, cfg.gain_bins, scale, cfg.gain_flux_bins, w)
+    sched = gains.fit_gains(chat, truth, cfg.gain_bins, scale, cfg.gain_flux_bins, w,
+                            cfg.gain_shape_bins, cfg.gain_shape_from)
     per_mode = gains.fit_gains(chat, truth, 1)
     res = lambda est: float(np.sqrt(((est - truth) ** 2).sum(1)).mean())  # noqa: E731
     return {"reconstructor": "slopes", "n_modes": cfg.n_modes, "scheduled": sched.state_dict(),
@@ -317,9 +319,11 @@ def train(cfg, train_dir, val_dir, calib_dir, out_dir, progress=True):
         linear_base = fit_linear_base(tr, lin, cfg, det, device) if lin is not None else None
         if linear_base is not None and main:
             r = linear_base["fit_rss_nm"]
+            shape_from = f"; shape from mode {cfg.gain_shape_from}" if cfg.gain_shape_bins > 1 else ""
             print(f"train: linear base fitted on {linear_base['n_fit']} frames, mean residual RSS "
                   f"{r['linear']:.2f} (slopes) -> {r['per_mode']:.2f} (per-mode gains) -> "
-                  f"{r['scheduled']:.2f} nm ({cfg.gain_flux_bins} flux x {cfg.gain_bins} RSS bins)", file=sys.stderr)
+                  f"{r['scheduled']:.2f} nm ({cfg.gain_flux_bins} flux x {cfg.gain_shape_bins} shape x "
+                  f"{cfg.gain_bins} RSS bins{shape_from})", file=sys.stderr)
         mask = data.mask_indices(calib.valid_pixels, calib.frame_shape, cfg.layout)
         c, h, w = data.layout_shape(calib.frame_shape, cfg.layout, cfg.flux_input)
         mcfg = ModelConfig(in_channels=c, height=h, width=w, channels=cfg.channels, depth=cfg.depth,

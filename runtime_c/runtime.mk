@@ -159,6 +159,10 @@ $(eval $(call GOLDEN_SET,hyb,--seed 9 $(SMALL_CALIB),--seed 10 --channels 4 --bl
 # with a flux plane; 12 synthetic frames (the edges are placed on them: --edge-frames) so that every
 # flux bin holds golden frames, one exactly on a flux edge, and each of them several RSS bins
 $(eval $(call GOLDEN_SET,hflux,--seed 11 $(SMALL_CALIB),--seed 12 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 3 --flux-bins 4 --edge-frames 12 --residual --flux-channel,fp32,12,fp32,$(GATE_HFLUX)))
+# a shape axis too (linear_base.shape_from_mode, shape_edges): hflux's recipe with 3 shape bins split
+# at mode 8, 4 flux x 3 shape x 3 RSS bins; 48 synthetic frames so that every one of the 36 tables
+# holds golden frames, one frame exactly on a shape edge (hi2 == RN32(q^2 * rss2))
+$(eval $(call GOLDEN_SET,hshape,--seed 11 $(SMALL_CALIB),--seed 12 --channels 4 --blocks 2 --kernel 3 --n-modes 20 --linear-base 3 --flux-bins 4 --shape-bins 3 --shape-from 8 --edge-frames 48 --residual --flux-channel,fp32,48,fp32,$(GATE_HFLUX)))
 # bf16 convolutions: quad_bf16 is shaped like quad (13 channels, odd: the pair planes' +0 padding
 # half and the +0 weight channel; channel groups 8,4,1; 5x5; bf16 storage), hyb_bf16 like hyb (4
 # channels, 3x3, a residual network on the gain-scheduled base); both keep conv1's fp32 chain and

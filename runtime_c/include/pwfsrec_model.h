@@ -17,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define PWFSREC_MODEL_ABI 9u      /* bumped when this header's structs change */
+#define PWFSREC_MODEL_ABI 10u     /* bumped when this header's structs change */
 #define PWFSREC_ALIGN_BYTES 64    /* workspace and weight alignment (one cache line, one zmm) */
 #define PWFSREC_LANES 16          /* floats per SIMD block: MVM row blocks, conv pixel tiles */
 #define PWFSREC_MAX_PRE_OPS 2     /* preprocessing ops per program: the hybrid has PRE_SLOPES and PRE_CNN */
@@ -165,10 +165,18 @@ typedef struct {
  *   fb   = number of k in 0 .. nf-2 with s >= flux_edges[k]               (0 .. nf-1, 0 = brightest)
  *   rss2 = fma chain from +0 over i = 0 .. n_values-1 of v[i] * v[i]    (nm^2; one chain, never
  *          split: with two parts each computes the whole chain, same bits)
- *   bin  = number of k in 0 .. n_bins-2 with rss2 >= edge2[fb * (n_bins-1) + k]   (0 .. n_bins-1)
- *   out[i] = gains[(fb * n_bins + bin) * n_values + i] * v[i]          (one f32 multiply)
+ *   with ns = n_shape_bins > 1 and K = shape_from (a shape axis: the high-order share of the RSS,
+ *   because two estimates of one RSS but different spectra see different optical gains):
+ *   hi2  = fma chain from +0 over i = K .. n_values-1 of v[i] * v[i]    (a second chain, same rules)
+ *   sb   = number of j in 0 .. ns-2 with hi2 >= RN32(shape_edge2[fb * (ns-1) + j] * rss2)
+ *                                                                       (0 .. ns-1; one f32 multiply)
+ *   cell = fb * ns + sb;   with ns <= 1: cell = fb
+ *   bin  = number of k in 0 .. n_bins-2 with rss2 >= edge2[cell * (n_bins-1) + k]  (0 .. n_bins-1)
+ *   out[i] = gains[(cell * n_bins + bin) * n_values + i] * v[i]        (one f32 multiply)
  * with nf = n_flux_bins (0 counts as 1: a zero-initialised descriptor, or one generated for a
- * model without flux bins, which leaves the two flux fields out, schedules on the RSS alone).
+ * model without flux bins, which leaves the two flux fields out, schedules on the RSS alone) and
+ * ns = n_shape_bins likewise (0 and 1: no shape axis, the three shape fields unused). rss2 = 0
+ * gives hi2 = 0 >= 0 for every j: the last shape bin.
  * A GAIN op with nf > 1 must follow a PRE_SLOPES op in its program (pwfsrec_init checks it).
  * `out` must not overlap `in` (the other part still reads all of `in` for rss2). Unit = values. */
 typedef struct {
@@ -180,6 +188,11 @@ typedef struct {
     int32_t n_flux_bins;      /* nf, flux bins, >= 0 (0 and 1: one flux bin) */
     const float *flux_edges;  /* [nf - 1] RN32(flux_scale_edges[k]), 1/ADU, strictly ascending,
                                * finite, > 0; NULL when nf <= 1 */
+    int32_t n_shape_bins;     /* ns, shape bins, >= 0 (0 and 1: no shape axis) */
+    int32_t shape_from;       /* K, the first high-order value: 1 .. n_values-1 when ns > 1 */
+    const float *shape_edge2; /* [nf][ns - 1] RN32(shape_edges[fb][j]^2), each row strictly ascending,
+                               * finite, in (0, 1]; NULL when ns <= 1. With ns > 1, edge2 is
+                               * [nf][ns][n_bins - 1] and gains [nf][ns][n_bins][n_values] */
 } pwfsrec_gain_args;
 
 /* ADD (u.add): out[i] = in[i] + in2[i] (one f32 add), i < n_values; the hybrid's linear estimate

@@ -55,6 +55,13 @@ static int32_t gain_flux_bins(const pwfsrec_gain_args *a)
     return a->n_flux_bins > 1 ? a->n_flux_bins : 1;
 }
 
+/* Its shape bins per flux bin, likewise: 0 counts as 1 (no shape axis), so descriptors written
+ * before the shape fields existed keep their tables. */
+static int32_t gain_shape_bins(const pwfsrec_gain_args *a)
+{
+    return a->n_shape_bins > 1 ? a->n_shape_bins : 1;
+}
+
 /* e[0 .. n-1] finite, > 0 and strictly ascending (the kernels count edges below a value, which is
  * a bin index only for ascending edges); n <= 0 needs nothing. */
 static int ascending_positive(const float *e, int32_t n)
@@ -133,14 +140,22 @@ static int op_fits(const pwfsrec_op *op, size_t ws_floats)
     case PWFSREC_OP_GAIN: {
         const pwfsrec_gain_args *a = &op->u.gain;
         const int32_t nf = gain_flux_bins(a);
-        if (a->gains == NULL || a->n_values <= 0 || a->n_bins < 1 || a->n_flux_bins < 0 ||
+        const int32_t ns = gain_shape_bins(a);
+        if (a->gains == NULL || a->n_values <= 0 || a->n_bins < 1 || a->n_flux_bins < 0 || a->n_shape_bins < 0 ||
             (a->n_bins > 1 && a->edge2 == NULL) || (nf > 1 && a->flux_edges == NULL))
             return 0;
-        /* each flux bin's RSS edges and the flux edges: finite, > 0, strictly ascending */
-        for (int32_t f = 0; f < nf; f++)
-            if (!ascending_positive(a->edge2 ? a->edge2 + (size_t)f * (size_t)(a->n_bins - 1) : NULL, a->n_bins - 1))
+        if (ns > 1 && (a->shape_edge2 == NULL || a->shape_from < 1 || a->shape_from > a->n_values - 1)) return 0;
+        /* each (flux, shape) cell's RSS edges and the flux edges: finite, > 0, strictly ascending */
+        for (int32_t c = 0; c < nf * ns; c++)
+            if (!ascending_positive(a->edge2 ? a->edge2 + (size_t)c * (size_t)(a->n_bins - 1) : NULL, a->n_bins - 1))
                 return 0;
         if (!ascending_positive(a->flux_edges, nf - 1)) return 0;
+        /* each flux bin's shape edges: ascending in (0, 1], since a share of the RSS is at most 1 */
+        if (ns > 1)
+            for (int32_t f = 0; f < nf; f++) {
+                const float *q2 = a->shape_edge2 + (size_t)f * (size_t)(ns - 1);
+                if (!ascending_positive(q2, ns - 1) || !(q2[ns - 2] <= 1.0f)) return 0;
+            }
         in_end = op->in + (int64_t)a->n_values;
         out_end = op->out + (int64_t)a->n_values;
         /* out must not overlap in: the other part reads all of in for rss2 while this one writes */
@@ -237,8 +252,12 @@ static void prefault_model(const pwfsrec_model *m)
                 prefault(a->w_blocked, nw);
                 if (a->w_bf16x2) prefault(a->w_bf16x2, nw / 2);
             } else if (op->type == PWFSREC_OP_GAIN) {
-                prefault(op->u.gain.gains, (size_t)gain_flux_bins(&op->u.gain) * (size_t)op->u.gain.n_bins *
-                                           (size_t)op->u.gain.n_values * sizeof(float));
+                const pwfsrec_gain_args *a = &op->u.gain;
+                const size_t cells = (size_t)gain_flux_bins(a) * (size_t)gain_shape_bins(a);
+                prefault(a->gains, cells * (size_t)a->n_bins * (size_t)a->n_values * sizeof(float));
+                if (a->edge2) prefault(a->edge2, cells * (size_t)(a->n_bins - 1) * sizeof(float));
+                if (gain_shape_bins(a) > 1)
+                    prefault(a->shape_edge2, (size_t)gain_flux_bins(a) * (size_t)(a->n_shape_bins - 1) * sizeof(float));
             }
         }
     }

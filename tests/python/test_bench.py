@@ -262,3 +262,34 @@ def test_shipped_onnx_of_a_flux_binned_linear_base(tmp_path, flux_bins):
     for i in ok:
         y = sess.run(None, {"frame": frames[i]})[0][0]
         assert np.allclose(y, want[i], rtol=1e-4, atol=1e-4 * np.abs(want[i]).max()), i
+
+
+@pytest.mark.parametrize("flux_bins", [1, 2])
+def test_shipped_onnx_of_a_shape_axis_linear_base(tmp_path, flux_bins):
+    """The same with a shape axis (shape_from_mode, shape_edges; gains [(F,) S, B, n]), the base
+    fitted and exported by the trainer (test_trainer_gains.write_shape_model): ONNX Runtime gives the
+    golden hybrid's modes to float32 rounding on frames in every cell the golden model uses."""
+    import numpy as np
+    import onnxruntime as ort
+
+    from pwfs_bench.models import shipped_onnx
+    from pwfs_codegen.golden import Golden
+    from test_trainer_gains import write_shape_model
+    mdir, cal, frames, _, _ = write_shape_model(tmp_path, flux_bins)
+    info = shipped_onnx(str(mdir), str(cal), str(tmp_path / "s.onnx"))
+    assert info["path"] == "hybrid" and f"{flux_bins} x 2 x 2-table (flux x shape from mode 4 x RSS)" in info["onnx"]
+    from pwfs_bench.kernels import _linear_base_entry
+    from pwfs_formats import load_exported
+    assert _linear_base_entry(load_exported(mdir)[0]["linear_base"]) == {
+        "n_modes": 10, "gain_tables": 4 * flux_bins, "flux_bins": flux_bins, "shape_bins": 2, "shape_from_mode": 4,
+        "rss_bins": 2}
+    g = Golden(str(mdir), str(cal))
+    frames = frames[:40]
+    want, st = g.hybrid(frames)
+    _, table, _ = g.slopes_gc_tables(frames)
+    ok = np.flatnonzero(st == "OK")
+    assert len(set((table[ok] // 2).tolist())) == 2 * flux_bins          # every (flux, shape) cell
+    sess = ort.InferenceSession(str(tmp_path / "s.onnx"), providers=["CPUExecutionProvider"])
+    for i in ok:
+        y = sess.run(None, {"frame": frames[i]})[0][0]
+        assert np.allclose(y, want[i], rtol=1e-4, atol=1e-4 * np.abs(want[i]).max()), i

@@ -5,6 +5,10 @@ hash over the gains, and the generated wrappers of a B = 1 (plain gain) model th
 Flux bins (`linear_base.flux_scale_edges`): the golden model's flux bin on constructed cases and as a
 composition of unbinned models, one-line errors for each bad key, no flux fields in the C of a model
 without them, and flux-binned models through the C library against the golden model.
+The shape axis (`linear_base.shape_from_mode`, `shape_edges`): the golden model's shape bin against
+an independent Fraction reference (a tie with the rounded product, rss2 = 0, NaN, random rows),
+the cell indexing with flux bins, the generated fields (none without the keys), shape-binned models
+through the C library, and one-line errors through the generator.
 
 The C check links against `$PWFS_BUILD/lib/libpwfsrec_core.a` (default build/, made by `make`)."""
 import json
@@ -352,21 +356,18 @@ def test_random_model_flux_bins_need_a_linear_base(tmp_path):
         write_model(str(tmp_path / "x"), 1, channels=2, blocks=1, kernel=3, n_modes=4, flux_bins=3)
 
 
-def test_flux_binned_models_through_the_c_library_match_the_golden_model(hyb, tmp_path):
-    """slopes_gc of a flux-binned model without a network's residual and slopes_gc and hybrid of one
-    with it, generated, compiled and run through the library on the golden frames (every flux bin):
-    bit for bit the golden model's (the golden set hflux checks the same on every kernel variant)."""
+def _c_matches_golden(hyb, tmp_path, n_frames, cells_a, cells_b):
+    """Models a (slopes_gc) and b (slopes_gc and hybrid) in tmp_path, linked into one wrapper and run
+    on n_frames golden frames: the frames reach the table cells (table // 2) cells_a and cells_b, and
+    every OK frame's outputs are bit for bit the golden models'."""
     from pwfs_codegen.golden_vectors import synthetic_frames
-    write_model(str(tmp_path / "a"), 25, channels=2, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
-                linear_base=2, flux_bins=3)
-    _flux_model(hyb, tmp_path / "b")
     exe = link_models(tmp_path, {"a_net": tmp_path / "a", "b_net": tmp_path / "b"}, WRAPPERS_C, "w", hyb / "cal")
     ga, gb = Golden(str(tmp_path / "a"), str(hyb / "cal")), Golden(str(tmp_path / "b"), str(hyb / "cal"))
-    frames = synthetic_frames(np.load(hyb / "cal" / "reference_frame.npy"), 6, 0, 65535, ga.calib["valid"])
+    frames = synthetic_frames(np.load(hyb / "cal" / "reference_frame.npy"), n_frames, 0, 65535, ga.calib["valid"])
     _, ta, sa = ga.slopes_gc_tables(frames)
     _, tb, sb = gb.slopes_gc_tables(frames)
     ok = np.flatnonzero((sa == "OK") & (sb == "OK") & (gb.hybrid(frames)[1] == "OK"))
-    assert set((ta[ok] // 2).tolist()) == {0, 1, 2} and set((tb[ok] // 2).tolist()) == {0, 1, 2}
+    assert set((ta[ok] // 2).tolist()) == cells_a and set((tb[ok] // 2).tolist()) == cells_b
     for i in ok:
         frames[i].tofile(tmp_path / "frame.bin")
         r = subprocess.run([str(exe), str(tmp_path / "frame.bin")], capture_output=True)
@@ -375,3 +376,176 @@ def test_flux_binned_models_through_the_c_library_match_the_golden_model(hyb, tm
         want = np.concatenate([ga.slopes_gc(frames[i:i + 1])[0][0], gb.slopes_gc(frames[i:i + 1])[0][0],
                                gb.hybrid(frames[i:i + 1])[0][0]])
         assert np.array_equal(y.view(np.uint32), want.view(np.uint32)), i
+
+
+def test_flux_binned_models_through_the_c_library_match_the_golden_model(hyb, tmp_path):
+    """slopes_gc of a flux-binned model without a network's residual and slopes_gc and hybrid of one
+    with it, generated, compiled and run through the library on the golden frames (every flux bin):
+    bit for bit the golden model's (the golden set hflux checks the same on every kernel variant)."""
+    write_model(str(tmp_path / "a"), 25, channels=2, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
+                linear_base=2, flux_bins=3)
+    _flux_model(hyb, tmp_path / "b")
+    _c_matches_golden(hyb, tmp_path, 6, {0, 1, 2}, {0, 1, 2})
+
+
+# -- the shape axis (linear_base.shape_from_mode, shape_edges) ----------------------------------------
+def _rn32s(q):
+    """RN32 of the exact rational q of either sign (rn32_exact takes q >= 0)."""
+    return -rn32_exact(-q) if q < 0 else rn32_exact(q)
+
+
+def _chain_exact(xs):
+    """An fma chain of x^2 from +0, each step the exact x^2 + acc rounded once (Fraction), in float32."""
+    acc = f32(0)
+    for x in xs:
+        acc = rn32_exact(Fraction(float(x)) ** 2 + Fraction(float(acc)))
+    return acc
+
+
+def _shape_reference(v, k_from, q2, e2, gains):
+    """GAIN with a shape axis and no flux axis, row by row, in Fractions: rss2 and hi2 as exact-step
+    chains, the threshold RN32(q2 * rss2) of the exact product, the output RN32(g * v) of the exact
+    product. q2 [S-1], e2 [S, B-1], gains [S, B, n] -> (out, table)."""
+    outs, tables = [], []
+    for row in v:
+        rss2, hi2 = _chain_exact(row), _chain_exact(row[k_from:])
+        sb = sum(float(hi2) >= float(rn32_exact(Fraction(float(q)) * Fraction(float(rss2)))) for q in q2)
+        b = sum(float(rss2) >= float(e) for e in e2[sb])
+        t = sb * gains.shape[1] + b
+        tables.append(t)
+        outs.append([_rn32s(Fraction(float(g)) * Fraction(float(x))) for g, x in zip(gains[sb, b], row)])
+    return np.array(outs, f32), np.array(tables)
+
+
+def _tie_square(hi2, rss2):
+    """The largest float32 e2 with RN32(e2 * rss2) == hi2, found with exact products: the shape edge
+    that hi2 just reaches (the next float32 up rounds above it)."""
+    e = rn32_exact(Fraction(float(hi2)) / Fraction(float(rss2)))
+    prod = lambda c: rn32_exact(Fraction(float(c)) * Fraction(float(rss2)))  # noqa: E731
+    while prod(e) > hi2:
+        e = np.nextafter(e, f32(0))
+    while prod(np.nextafter(e, f32(1))) <= hi2:
+        e = np.nextafter(e, f32(1))
+    assert prod(e) == hi2
+    return e
+
+
+def test_shape_bin_at_a_tie_zero_rss_and_nan():
+    """hi2 exactly equal to RN32(e2 * rss2) is in the bin above (even where the exact product is
+    above hi2: the comparison is with the rounded product); one float32 step up in e2 is below it;
+    rss2 = 0 takes the last shape bin; a NaN value makes rss2 NaN and every comparison false."""
+    v = np.array([[0.3, 0.7, 1.9, 2.3], [0.3, 0.7, 1.9, 2.3], [0, 0, 0, 0], [np.nan, 1, 1, 1]], f32)
+    k = 2
+    rss2, hi2 = _chain_exact(v[0]), _chain_exact(v[0][k:])
+    tie = _tie_square(hi2, rss2)
+    gains = (np.arange(1, 5, dtype=f32).reshape(2, 2, 1) * np.ones((1, 1, 4), f32))   # table t: t + 1
+    e2 = np.array([[1e-3], [1e-3]], f32)
+    for q2, want_sb in (([tie], 1), ([np.nextafter(tie, f32(1))], 0)):
+        q2 = np.array(q2, f32)
+        out, table = gain_schedule(v, e2, gains, shape_from=k, shape_edge2=q2)
+        ref_out, ref_table = _shape_reference(v[:3], k, q2, e2, gains)
+        assert table[:3].tolist() == ref_table.tolist() == [want_sb * 2 + 1, want_sb * 2 + 1, 2]
+        assert np.array_equal(out[:3].view(np.uint32), ref_out.view(np.uint32))
+        assert table[3] == 0 and np.isnan(out[3, 0]) and out[3, 1:].tolist() == [1, 1, 1]
+    assert Fraction(float(tie)) * Fraction(float(rss2)) != Fraction(float(hi2))     # the product was rounded
+
+
+def test_shape_schedule_matches_the_fraction_reference_on_random_rows():
+    """Random rows, with shape edges put on some rows' own hi2 / rss2 (ties and near ties): the golden
+    GAIN equals the Fraction reference bit for bit."""
+    rng = np.random.default_rng(5)
+    v = (rng.standard_normal((40, 9)) * np.exp(rng.uniform(-3, 3, (40, 1)))).astype(f32)
+    v[:, 4:] *= rng.uniform(0.1, 2.0, (40, 1)).astype(f32)
+    k = 4
+    picks = sorted({float(_tie_square(_chain_exact(r[k:]), _chain_exact(r))) for r in v[:3]})
+    q2 = np.array(picks, f32)
+    s = len(q2) + 1
+    e2 = np.sort(rng.uniform(0.5, 50.0, (s, 2)).astype(f32), axis=1)
+    gains = rng.uniform(0.5, 1.5, (s, 3, 9)).astype(f32)
+    out, table = gain_schedule(v, e2, gains, shape_from=k, shape_edge2=q2)
+    ref_out, ref_table = _shape_reference(v, k, q2, e2, gains)
+    assert table.tolist() == ref_table.tolist() and len(set((table // 3).tolist())) > 1
+    assert np.array_equal(out.view(np.uint32), ref_out.view(np.uint32))
+
+
+def test_shape_with_flux_bins_indexes_cells_flux_major():
+    """table = (fb * S + sb) * B + bin, each flux bin with its own shape edges and each cell its own
+    RSS edges."""
+    v = np.array([[1.0, 1.0, 2.0, 2.0]] * 4, f32)                   # rss2 = 10, hi2 = 8 (exact)
+    s = np.array([0.1, 0.1, 1.0, 1.0], f32)
+    fe = np.array([0.5], f32)
+    q2 = np.array([[0.5], [0.9]], f32)                              # flux 0: 8 >= 5; flux 1: 8 < 9
+    e2 = np.array([[[20.0], [5.0]], [[5.0], [20.0]]], f32)          # [F][S][B-1]
+    gains = np.arange(1, 9, dtype=f32).reshape(2, 2, 2, 1) * np.ones((1, 1, 1, 4), f32)
+    out, table = gain_schedule(v, e2, gains, s, fe, 2, q2)
+    assert table.tolist() == [3, 3, 5, 5]                           # (0 * 2 + 1) * 2 + 1; (1 * 2 + 0) * 2 + 1
+    assert np.array_equal(out, (f32(1) + table[:, None].astype(f32)) * v)
+
+
+def _shape_model(hyb, d, n_flux=1, n_shape=3, n_bins=2, seed=26, residual=False):
+    write_model(str(d), seed, channels=2, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
+                linear_base=n_bins, residual=residual, flux_bins=n_flux, shape_bins=n_shape, shape_from=5,
+                edge_frames=24)
+    return json.loads((d / "manifest.json").read_text())
+
+
+def test_shape_models_generate_their_fields_and_old_ones_none(hyb, tmp_path):
+    """Without the shape keys the GAIN op is written as before they existed (the flat model's op line
+    is checked in test_flat_model_generates_no_flux_fields_and_a_flux_model_names_them); with them
+    the header names the shape bins and the op carries them, the edge2 and gains one level deeper."""
+    for name, mdir in (("flat", hyb / "m"),):
+        r = codegen("generate", "--model", mdir, "--calib", hyb / "cal", "--out", tmp_path / name)
+        assert r.returncode == 0, r.stderr
+        c = (tmp_path / name / "pwfsnet.c").read_text()
+        h = (tmp_path / name / "pwfsnet.h").read_text()
+        assert "shape" not in c and "SHAPE" not in h
+    m = _shape_model(hyb, tmp_path / "s")
+    assert m["linear_base"]["shape_from_mode"] == 5 and len(m["linear_base"]["shape_edges"]) == 2
+    r = codegen("generate", "--model", tmp_path / "s", "--calib", hyb / "cal", "--out", tmp_path / "sg")
+    assert r.returncode == 0, r.stderr
+    c = (tmp_path / "sg" / "pwfsnet.c").read_text()
+    h = (tmp_path / "sg" / "pwfsnet.h").read_text()
+    assert "#define PWFSNET_GAIN_SHAPE_BINS 3 " in h and "#define PWFSNET_GAIN_SHAPE_FROM 5 " in h
+    assert "#define PWFSNET_GAIN_RSS_BINS 2 " in h and "GAIN_FLUX_BINS" not in h
+    assert c.count(".n_shape_bins = PWFSNET_GAIN_SHAPE_BINS, .shape_from = PWFSNET_GAIN_SHAPE_FROM, "
+                   ".shape_edge2 = pwfsnet_slopes_gc_shape_edge2") == 1
+    assert "static const float pwfsnet_slopes_gc_shape_edge2[2]" in c
+    assert "static const float pwfsnet_slopes_gc_gains[60]" in c and "pwfsnet_slopes_gc_edge2[3]" in c
+
+
+def test_random_model_shape_bins_need_a_linear_base_and_a_shape_from(hyb, tmp_path):
+    with pytest.raises(ValueError, match="--shape-bins needs --linear-base"):
+        write_model(str(tmp_path / "x"), 1, channels=2, blocks=1, kernel=3, n_modes=4, shape_bins=3)
+    with pytest.raises(ValueError, match="--shape-from must be in 1 .. n_modes - 1 = 9"):
+        write_model(str(tmp_path / "y"), 1, channels=2, blocks=1, kernel=3, n_modes=10, calib=str(hyb / "cal"),
+                    linear_base=2, shape_bins=3, shape_from=10)
+
+
+def test_shape_models_through_the_c_library_match_the_golden_model(hyb, tmp_path):
+    """slopes_gc of a shape-binned model without flux bins and slopes_gc and hybrid of one with flux
+    bins and a residual network, through the library on the golden frames that placed their edges
+    (every shape bin of every flux bin): bit for bit the golden model's (the golden set hshape checks
+    the same on every kernel variant)."""
+    _shape_model(hyb, tmp_path / "a")
+    _shape_model(hyb, tmp_path / "b", n_flux=2, n_shape=2, seed=27, residual=True)
+    _c_matches_golden(hyb, tmp_path, 24, {0, 1, 2}, {0, 1, 2, 3})
+
+
+def _edit_shape(hyb, tmp_path, edit, **kw):
+    d = tmp_path / "bads"
+    m = _shape_model(hyb, d, **kw)
+    edit(m, d)
+    (d / "manifest.json").write_text(json.dumps(m))
+    return d
+
+
+@pytest.mark.parametrize("edit, phrase", [
+    (lambda m, d: m[LB].pop("shape_edges"), "shape_from_mode and shape_edges go together, but shape_edges is missing"),
+    (lambda m, d: m[LB].update(shape_from_mode=10), "linear_base.shape_from_mode must be an integer in 1 .. n_modes - 1 = 9"),
+    (lambda m, d: m[LB]["shape_edges"].reverse(), "linear_base.shape_edges must be strictly ascending"),
+    (lambda m, d: _gains(d, np.ones((2, 10), f32)), "has shape (2, 10), expected (3, 2, 10)"),
+])
+def test_bad_shape_keys_give_one_line_and_no_output(hyb, tmp_path, edit, phrase):
+    """A few through the generator (one line, status 2, nothing written); the rest of the checks are
+    pwfs_formats' (tests/python/test_formats.py)."""
+    _assert_refused(_edit_shape(hyb, tmp_path, edit), hyb, tmp_path, phrase)

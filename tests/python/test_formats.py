@@ -114,6 +114,80 @@ def test_bad_model(small, tmp_path, change, phrase, file):
     assert phrase in msg and file in msg, msg
 
 
+@pytest.fixture(scope="module")
+def shaped(small, tmp_path_factory):
+    """Two models with the gain schedule's shape axis on the small calibration: "f" with 2 flux
+    bins x 2 shape bins x 2 RSS bins, "s" with 3 shape bins x 2 RSS bins and no flux axis."""
+    root = tmp_path_factory.mktemp("shaped")
+    kw = dict(channels=2, blocks=1, kernel=3, n_modes=20, calib=str(small / "cal"), linear_base=2, residual=True,
+              shape_from=12, edge_frames=24)
+    write_model(str(root / "f"), 5, flux_bins=2, shape_bins=2, **kw)
+    write_model(str(root / "s"), 6, shape_bins=3, **kw)
+    return root
+
+
+def test_shape_axis_reads_and_old_models_keep_the_defaults(small, shaped):
+    lb = pf.load_model(small / "m").linear_base
+    assert (lb.n_shape_bins, lb.shape_from, lb.shape_edges, lb.shape_edge2) == (1, 0, None, None)
+    f = pf.load_model(shaped / "f").linear_base
+    assert (f.n_flux_bins, f.n_shape_bins, f.n_bins, f.shape_from) == (2, 2, 2, 12)
+    assert f.gains.shape == (2, 2, 2, 20) and f.edge2.shape == (2, 2, 1) and f.shape_edge2.shape == (2, 1)
+    assert f.shape_edge2.dtype == np.float32 and f.shape_edge2[1, 0] == lb_sq(f.shape_edges[1][0])
+    s = pf.load_model(shaped / "s").linear_base
+    assert (s.n_flux_bins, s.n_shape_bins, s.flux_edges) == (1, 3, None)
+    assert s.gains.shape == (3, 2, 20) and s.edge2.shape == (3, 1) and s.shape_edge2.shape == (2,)
+
+
+def lb_sq(q):
+    from pwfs_formats.linear_base import edge2_f32
+    return edge2_f32([q])[0]
+
+
+def _lb(fn):
+    return _edit(lambda m: fn(m["linear_base"]))
+
+
+SH = "manifest.json: linear_base"
+
+
+@pytest.mark.parametrize("which, change, phrase", [
+    ("f", _lb(lambda b: b.pop("shape_from_mode")), f"{SH}: shape_from_mode and shape_edges go together, but shape_from_mode is missing"),
+    ("s", _lb(lambda b: b.pop("shape_edges")), "go together, but shape_edges is missing"),
+    ("f", _lb(lambda b: b.update(shape_from_mode=0)), f"{SH}.shape_from_mode must be an integer in 1 .. n_modes - 1 = 19, not 0"),
+    ("f", _lb(lambda b: b.update(shape_from_mode=20)), "shape_from_mode must be an integer in 1 .. n_modes - 1 = 19, not 20"),
+    ("f", _lb(lambda b: b.update(shape_from_mode=True)), "shape_from_mode must be an integer in 1 .. n_modes - 1"),
+    ("f", _lb(lambda b: b.update(shape_from_mode=12.0)), "shape_from_mode must be an integer in 1 .. n_modes - 1"),
+    ("f", _lb(lambda b: b.update(shape_edges=[0.5])), f"{SH}.shape_edges must be a list of 2 lists of shape edges"),
+    ("f", _lb(lambda b: b.update(shape_edges=[[0.5]])), "shape_edges must be a list of 2 lists of shape edges"),
+    ("f", _lb(lambda b: b["shape_edges"][1].append(0.99)), "every flux bin needs the same number of shape edges"),
+    ("f", _lb(lambda b: b.update(shape_edges=[[], []])), f"{SH}.shape_edges[0] must be a non-empty list of numbers"),
+    ("f", _lb(lambda b: b["shape_edges"][1].__setitem__(0, 1.0)), f"{SH}.shape_edges[1][0] is 1.0: shape edges must lie in (0, 1)"),
+    ("f", _lb(lambda b: b["shape_edges"][0].__setitem__(0, 0)), "shape_edges[0][0] is 0: shape edges must lie in (0, 1)"),
+    ("f", _lb(lambda b: b["shape_edges"][0].__setitem__(0, "0.5")), "shape_edges[0] must be a non-empty list of numbers"),
+    ("s", _lb(lambda b: b["shape_edges"].reverse()), f"{SH}.shape_edges must be strictly ascending"),
+    ("s", _lb(lambda b: b["shape_edges"].__setitem__(0, -0.5)), "shape_edges[0] is -0.5: shape edges must lie in (0, 1)"),
+    ("s", _lb(lambda b: b["shape_edges"].__setitem__(0, 1e-30)), "shape_edges[0] = 1e-30: its square in float32 (0.0)"),
+    ("s", _lb(lambda b: b.update(shape_edges=[0.5, 0.5 + 2.0 ** -40])), "shape_edges[1] = 0.5"),
+    ("s", _lb(lambda b: b.update(shape_edges=[[0.3, 0.6]])), f"{SH}.shape_edges is a list of lists (one per flux bin) but there is no"),
+    ("f", _lb(lambda b: b.update(rss_edges_nm=b["rss_edges_nm"][0])), f"{SH}.rss_edges_nm[0] must be a list of 2 lists of RSS edges (one per shape bin"),
+    ("f", _lb(lambda b: b.update(rss_edges_nm=b["rss_edges_nm"][:1])), f"{SH}.rss_edges_nm must be a list of 2 lists (one per flux bin) of 2 lists"),
+    ("f", _lb(lambda b: b["rss_edges_nm"][1][1].append(1e4)), f"{SH}.rss_edges_nm: every shape bin needs the same number of RSS edges"),
+    ("f", _lb(lambda b: b["rss_edges_nm"][1][0].__setitem__(0, -1.0)), f"{SH}.rss_edges_nm[1][0][0] is -1.0"),
+    ("s", _lb(lambda b: b.update(rss_edges_nm=[1.0])), f"{SH}.rss_edges_nm must be a list of 3 lists of RSS edges"),
+    ("s", _lb(lambda b: b["rss_edges_nm"].pop()), "rss_edges_nm must be a list of 3 lists of RSS edges"),
+    ("s", _lb(lambda b: b["rss_edges_nm"][2].__setitem__(0, 0)), f"{SH}.rss_edges_nm[2][0] is 0: edges must be finite and > 0"),
+    ("s", lambda d: np.save(os.path.join(d, "linear_gains.npy"), np.ones((2, 20), np.float32)), "has shape (2, 20), expected (3, 2, 20)"),
+    ("f", lambda d: np.save(os.path.join(d, "linear_gains.npy"), np.ones((2, 2, 20), np.float32)), "expected (2, 2, 2, 20)"),
+])
+def test_bad_shape_axis(shaped, tmp_path, which, change, phrase):
+    d = _copy(shaped / which, tmp_path / "bad")
+    change(d)
+    with pytest.raises(pf.FormatError) as e:
+        pf.load_model(d)
+    msg = str(e.value)
+    assert "\n" not in msg and phrase in msg, msg
+
+
 def test_model_hash_names_a_missing_tensor(small, tmp_path):
     d = _copy(small / "m", tmp_path / "h")
     os.remove(os.path.join(d, "linear_gains.npy"))

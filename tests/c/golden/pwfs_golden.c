@@ -212,8 +212,9 @@ static void edited_free(edited_model *e, void *mem)
 /* init and a call with an edited copy of the model whose slopes_gc GAIN op (and the hybrid's) gets
  * `gains` / `edge2`; returns the init status, or the call's on frame `i` when init passed (out
  * must then still hold SENTINEL on error). */
-static int gain_edit_run_flux(const float *gains, const float *edge2, const float *flux_edges, int32_t out_off,
-                              int threads, const uint16_t *frame, float *out, int n_modes)
+static int gain_edit_run_shape(const float *gains, const float *edge2, const float *flux_edges,
+                               const float *shape_edge2, int32_t shape_from, int32_t out_off, int threads,
+                               const uint16_t *frame, float *out, int n_modes)
 {
     edited_model e;
     edited_copy(&e, PWFSREC_PATH_SLOPES_GC, PWFSREC_PATH_HYBRID);
@@ -223,6 +224,8 @@ static int gain_edit_run_flux(const float *gains, const float *edge2, const floa
                 if (gains) e.ops[p][k].u.gain.gains = gains;
                 if (edge2) e.ops[p][k].u.gain.edge2 = edge2;
                 if (flux_edges) e.ops[p][k].u.gain.flux_edges = flux_edges;
+                if (shape_edge2) e.ops[p][k].u.gain.shape_edge2 = shape_edge2;
+                if (shape_from >= 0) e.ops[p][k].u.gain.shape_from = shape_from;
                 if (out_off >= 0) e.ops[p][k].out = out_off;
             }
     void *mem = NULL;
@@ -235,6 +238,12 @@ static int gain_edit_run_flux(const float *gains, const float *edge2, const floa
     return (int)st;
 }
 
+static int gain_edit_run_flux(const float *gains, const float *edge2, const float *flux_edges, int32_t out_off,
+                              int threads, const uint16_t *frame, float *out, int n_modes)
+{
+    return gain_edit_run_shape(gains, edge2, flux_edges, NULL, -1, out_off, threads, frame, out, n_modes);
+}
+
 static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off, int threads, const uint16_t *frame,
                          float *out, int n_modes)
 {
@@ -243,7 +252,8 @@ static int gain_edit_run(const float *gains, const float *edge2, int32_t out_off
 
 /* The GAIN op's contract beyond the golden vectors: an infinite gain table gives
  * E_NONFINITE_OUTPUT with the output untouched (1 and 2 threads); init refuses RSS edges (in any
- * flux bin's row) and flux edges that are not strictly ascending or not > 0, and an output
+ * (flux, shape) cell's row) and flux edges that are not strictly ascending or not > 0, shape
+ * edges not strictly ascending or above 1, a shape_from outside 1 .. n - 1, and an output
  * overlapping the input; the gains as generated pass. */
 static void test_gain_op(void **s)
 {
@@ -262,7 +272,8 @@ static void test_gain_op(void **s)
     const uint16_t *frame = (const uint16_t *)fr.data + (size_t)i * MODEL->frame_h * MODEL->frame_w;
     const int n = op->u.gain.n_values, nb = op->u.gain.n_bins;
     const int nf = op->u.gain.n_flux_bins > 1 ? op->u.gain.n_flux_bins : 1;
-    const size_t n_tables = (size_t)nf * (size_t)nb;
+    const int ns = op->u.gain.n_shape_bins > 1 ? op->u.gain.n_shape_bins : 1;
+    const size_t n_tables = (size_t)nf * (size_t)ns * (size_t)nb;
     float *out = malloc((size_t)n * sizeof *out);
     float *gains = malloc(n_tables * n * sizeof *gains);
     memcpy(gains, op->u.gain.gains, n_tables * n * sizeof *gains);
@@ -273,8 +284,8 @@ static void test_gain_op(void **s)
         assert_int_equal(gain_edit_run(gains, NULL, -1, threads, frame, out, n), PWFSREC_E_NONFINITE_OUTPUT);
         for (int k = 0; k < n; k++) assert_true(out[k] == SENTINEL);
     }
-    if (nb >= 3) {      /* in the last flux bin's row, so every row is checked */
-        const size_t ne = (size_t)nf * (size_t)(nb - 1), last = (size_t)(nf - 1) * (size_t)(nb - 1);
+    if (nb >= 3) {      /* in the last cell's row, so every row is checked */
+        const size_t ne = (size_t)nf * (size_t)ns * (size_t)(nb - 1), last = ne - (size_t)(nb - 1);
         float *e2 = malloc(ne * sizeof *e2);
         memcpy(e2, op->u.gain.edge2, ne * sizeof *e2);
         e2[last + 1] = e2[last];                                      /* not strictly ascending */
@@ -296,9 +307,26 @@ static void test_gain_op(void **s)
         assert_int_equal(gain_edit_run_flux(NULL, NULL, fe, -1, 1, frame, out, n), PWFSREC_E_MODEL);
         free(fe);
     }
+    if (ns >= 3) {      /* in the last flux bin's row */
+        const size_t nq = (size_t)nf * (size_t)(ns - 1), last = nq - (size_t)(ns - 1);
+        float *q2 = malloc(nq * sizeof *q2);
+        memcpy(q2, op->u.gain.shape_edge2, nq * sizeof *q2);
+        q2[last + 1] = q2[last];                                      /* not strictly ascending */
+        assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, q2, -1, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        memcpy(q2, op->u.gain.shape_edge2, nq * sizeof *q2);
+        q2[last + 1] = 1.5f;                                          /* a share above 1 */
+        assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, q2, -1, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        q2[last + 1] = 1.0f;                                          /* 1 is a share: accepted */
+        assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, q2, -1, -1, 1, frame, out, n), PWFSREC_OK);
+        free(q2);
+        assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, NULL, 0, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, NULL, n, -1, 1, frame, out, n), PWFSREC_E_MODEL);
+        assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, NULL, n - 1, -1, 1, frame, out, n), PWFSREC_OK);
+    }
     assert_int_equal(gain_edit_run(NULL, NULL, op->in + 1, 1, frame, out, n), PWFSREC_E_MODEL);   /* overlap */
     print_message("  gain: overflowing gains give E_NONFINITE_OUTPUT, outputs untouched; bad edges%s and an "
-                  "overlapping output refused at init\n", nf >= 3 ? " (RSS and flux)" : "");
+                  "overlapping output refused at init\n",
+                  ns >= 3 ? (nf >= 3 ? " (RSS, flux and shape)" : " (RSS and shape)") : nf >= 3 ? " (RSS and flux)" : "");
     free(out); free(gains); free(fr.data); free(stx.data);
 }
 

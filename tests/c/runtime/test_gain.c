@@ -3,7 +3,9 @@
  * flux bin's own edges, and reports the table fb * n_bins + bin; 0 flux bins count as 1. Then a
  * hand-made model: the run gives the GAIN op its program's PRE_SLOPES scale (a bright and a faint
  * frame pick different tables, also when the GAIN op is run alone by pwfsrec_debug_run_ops), and
- * pwfsrec_init refuses bad flux edges and a flux-binned GAIN without a PRE_SLOPES op before it. */
+ * pwfsrec_init refuses bad flux edges and a flux-binned GAIN without a PRE_SLOPES op before it.
+ * The shape axis on constructed values: a shape edge met only through the rounded product, rss2 = 0
+ * in the last shape bin, a NaN in bin 0, 0 and 1 shape bins as none. */
 #include <math.h>
 #include <setjmp.h>
 #include <stdarg.h>
@@ -83,6 +85,83 @@ static void test_kernel_flux_bins(void **st)
         /* x = 1: rss2 = 4, below every edge */
         assert_int_equal(run_kernel(&op, 1.0f, 3.0f, n_parts), 2 * NB + 0);
     }
+}
+
+/* The shape axis: NS shape bins per flux bin, hi2 from value 2. v = {a, a, b, b}: rss2 = 2a^2 + 2b^2,
+ * hi2 = 2b^2 (exact for the values below). Flux bin f's shape edges are RN32(0.5) and RN32(0.8);
+ * 0.8f * 10 = 8.0000001... rounds to 8, so hi2 = 8 meets that edge only through the rounded product
+ * (the comparison the golden model makes); one float32 step up in the edge puts it above 8. */
+#define NS 3
+static float shape_q2[NF][NS - 1];
+static float shape_edge2[NF][NS][NB - 1];
+static float shape_gains[NF][NS][NB][NV];
+
+static int32_t run_shape(const pwfsrec_op *op, const float in[NV], float s, int n_parts)
+{
+    float out[NV];
+    int32_t table = -1, t1 = -1;
+    for (int p = 0; p < n_parts; p++)
+        assert_int_equal(pwfsrec_gain_f32(op, in, out, s, p, n_parts, p ? &t1 : &table), PWFSREC_OK);
+    if (n_parts > 1) assert_int_equal(t1, table);
+    const float *g = op->u.gain.gains + (size_t)table * NV;
+    for (int i = 0; i < NV; i++)
+        if (!isnan(in[i])) assert_true(out[i] == g[i] * in[i]);
+    return table;
+}
+
+static void test_kernel_shape_bins(void **st)
+{
+    (void)st;
+    for (int f = 0; f < NF; f++) {
+        shape_q2[f][0] = 0.5f;
+        shape_q2[f][1] = 0.8f;
+        for (int c = 0; c < NS; c++) {
+            shape_edge2[f][c][0] = 5.0f;
+            for (int b = 0; b < NB; b++)
+                for (int i = 0; i < NV; i++) shape_gains[f][c][b][i] = (float)(1 + (f * NS + c) * NB + b);
+        }
+    }
+    pwfsrec_op op = gain_op();
+    op.u.gain.edge2 = &shape_edge2[0][0][0];
+    op.u.gain.gains = &shape_gains[0][0][0][0];
+    op.u.gain.n_shape_bins = NS;
+    op.u.gain.shape_from = 2;
+    op.u.gain.shape_edge2 = &shape_q2[0][0];
+    const float tie[NV] = {1, 1, 2, 2}, low[NV] = {2, 2, 1, 1}, zero[NV] = {0, 0, 0, 0};
+    const float nan[NV] = {NAN, 1, 2, 2};
+    for (int n_parts = 1; n_parts <= 2; n_parts++) {
+        /* rss2 = 10 >= 5: RSS bin 1; hi2 = 8 >= RN32(0.8f * 10) = 8: shape bin 2 */
+        assert_int_equal(run_shape(&op, tie, 0.5f, n_parts), (0 * NS + 2) * NB + 1);
+        assert_int_equal(run_shape(&op, tie, 1.5f, n_parts), (1 * NS + 2) * NB + 1);
+        /* hi2 = 2 < RN32(0.5f * 10) = 5: shape bin 0 */
+        assert_int_equal(run_shape(&op, low, 2.5f, n_parts), (2 * NS + 0) * NB + 1);
+        /* rss2 = 0: every RN32(q2 * 0) = 0 <= hi2 = 0, the last shape bin; RSS bin 0 */
+        assert_int_equal(run_shape(&op, zero, 0.5f, n_parts), (0 * NS + 2) * NB + 0);
+        /* a NaN value: rss2 NaN, every comparison false */
+        assert_int_equal(run_shape(&op, nan, 0.5f, n_parts), 0);
+    }
+    shape_q2[1][1] = nextafterf(0.8f, 1.0f);     /* flux bin 1 only: hi2 = 8 now below its edge */
+    assert_int_equal(run_shape(&op, tie, 0.5f, 1), (0 * NS + 2) * NB + 1);
+    assert_int_equal(run_shape(&op, tie, 1.5f, 1), (1 * NS + 1) * NB + 1);
+    shape_q2[1][1] = 0.8f;
+    /* 0 and 1 shape bins: no shape axis, the first NF * NB tables as before the fields existed */
+    for (int32_t ns = 0; ns <= 1; ns++) {
+        op.u.gain.n_shape_bins = ns;
+        assert_int_equal(run_shape(&op, tie, 1.5f, 1), 1 * NB + 1);
+    }
+    /* a shape axis without its edges, or with shape_from outside 1 .. n - 1 */
+    float out[NV];
+    op.u.gain.n_shape_bins = NS;
+    op.u.gain.shape_edge2 = NULL;
+    assert_int_equal(pwfsrec_gain_f32(&op, tie, out, 0.5f, 0, 1, NULL), PWFSREC_E_ARG);
+    op.u.gain.shape_edge2 = &shape_q2[0][0];
+    op.u.gain.shape_from = 0;
+    assert_int_equal(pwfsrec_gain_f32(&op, tie, out, 0.5f, 0, 1, NULL), PWFSREC_E_ARG);
+    op.u.gain.shape_from = NV;
+    assert_int_equal(pwfsrec_gain_f32(&op, tie, out, 0.5f, 0, 1, NULL), PWFSREC_E_ARG);
+    op.u.gain.shape_from = 2;
+    op.u.gain.n_shape_bins = -1;
+    assert_int_equal(pwfsrec_gain_f32(&op, tie, out, 0.5f, 0, 1, NULL), PWFSREC_E_ARG);
 }
 
 static void test_kernel_one_flux_bin(void **st)
@@ -240,6 +319,7 @@ int main(void)
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_kernel_flux_bins),
         cmocka_unit_test(test_kernel_one_flux_bin),
+        cmocka_unit_test(test_kernel_shape_bins),
         cmocka_unit_test(test_run_takes_the_slopes_scale),
         cmocka_unit_test(test_init_refuses),
     };
