@@ -31,15 +31,16 @@ PY = "$$(cat $(VENV_STAMP))/bin/python"
 # earlier run left in $(BUILD): the released model once RELEASED_MODEL holds one (its calibration in
 # $(RELEASED_MODEL)/calib when it ships one, else CALIB: `make calibrate`), otherwise codegen's seeded
 # random paper-size CNN and calibration. Nothing changes while the directory is absent.
-RELEASED_MODEL ?= models/hybrid_quadrant_flux
+RELEASED_MODEL ?= models/hybrid_quadrant_shape
 RELEASED := $(if $(wildcard $(RELEASED_MODEL)/manifest.json),$(RELEASED_MODEL))
 DEFAULT_MODEL := $(if $(RELEASED),$(RELEASED),$(BUILD)/models/random_paper_cnn)
 DEFAULT_CALIB = $(if $(RELEASED),$(if $(wildcard $(RELEASED)/calib/metadata.json),$(RELEASED)/calib,$(CALIB)),$(BUILD)/calib/random_paper)
 # The released model's gate, which adds the closed-loop path hybrid_gated (docs/arithmetic.md section
 # 6b): below LO nm of the slopes estimate's RSS its bits, above HI the hybrid's, one LO,HI per flux
 # bin of the model's linear base (magnitude ~< 8.3, 8.3-9.1, 9.1-9.85, ~> 9.85), fitted on closed
-# loops with seeds the study does not use (docs/results.md, closed loop). A MODEL given on the
-# command line gets no gate unless GATE_RSS_NM names one.
+# loops with seeds the study does not use (docs/results.md, closed loop) for models/hybrid_quadrant_flux,
+# whose flux edges the released model shares to 0.5 %. A MODEL given on the command line gets no gate
+# unless GATE_RSS_NM names one.
 RELEASED_GATE_RSS_NM := 35,45:40,50:50,62:60,75
 GATE_RSS_NM ?= $(if $(MODEL),,$(if $(RELEASED),$(RELEASED_GATE_RSS_NM)))
 all: deps

@@ -36,16 +36,18 @@ ship-data: calibrate
 	    --magnitude 8 --fvalue $$p --seed $$((500 + i)) --save-noiseless --threads $(SIM_THREADS); \
 	done
 
-# Training, export and evaluation of the shipped reconstructor (the `ship` preset of pwfs_trainer/config.py:
-# quadrant CNN on the residual of the flux- and RSS-scheduled slopes estimate, fresh detector noise
-# every epoch at magnitudes 7.5-10.5, warm-started from the committed magnitude-8 model
-# models/hybrid_quadrant). Resumable like the data: rerun to continue. That m8 model itself:
+# Training, export and evaluation of the shipped reconstructor (the `ship_shape` preset of
+# pwfs_trainer/config.py: quadrant CNN on the residual of the flux-, shape- and RSS-scheduled slopes
+# estimate, fresh detector noise every epoch at magnitudes 7.5-10.5, warm-started from the committed
+# models/hybrid_quadrant_flux). Resumable like the data: rerun to continue. That parent model:
+# `make reproduce SHIP_CONFIG=ship SHIP_NAME=hybrid_quadrant_flux SHIP=build/ship_flux` (warm-started
+# from the committed magnitude-8 model models/hybrid_quadrant). That m8 model itself:
 # `make reproduce SHIP_CONFIG=ship_m8 SHIP_NAME=hybrid_quadrant SHIP=build/ship_m8` (its own run
 # directory; the data are the same, so link or copy build/ship/data and build/ship/test there). The
 # fast variant models/hybrid_quadrant_flux_c8 (8 filters, pruned from the default, then trained):
 # `make reproduce SHIP_CONFIG=ship_c8 SHIP_NAME=hybrid_quadrant_flux_c8 SHIP=build/ship_c8` (the same).
-SHIP_NAME ?= hybrid_quadrant_flux
-SHIP_CONFIG ?= ship
+SHIP_NAME ?= hybrid_quadrant_shape
+SHIP_CONFIG ?= ship_shape
 SHIP_TRAIN_ARGS ?=
 SHIP_TRAIN = $(foreach c,$(shell seq 0 $$(($(SHIP_CHUNKS) - 1))),$(foreach p,$(SHIP_FVALUES),$(SHIP)/data/train_m8_p$(p)_c$(c)))
 SHIP_VAL = $(foreach p,$(SHIP_FVALUES),$(SHIP)/data/val_m8_p$(p)) $(SHIP)/data/val_m9_p2.0 $(SHIP)/data/val_m10_p2.0

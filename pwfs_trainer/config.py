@@ -133,6 +133,14 @@ PRESETS["ship"] = dict(PRESETS["cpu"], target="residual", fresh_noise=True, mag_
                        flux_input=True, flux_ref_mag=8.0, flux_weight=True, gain_flux_bins=4, gain_bins=8,
                        gain_fit_decay=0.99, gain_fit_draws=2, init_from="models/hybrid_quadrant", lr=3e-4,
                        max_epochs=15)
+# "ship_shape": the default model (models/hybrid_quadrant_shape): the ship recipe on a base with a
+# shape axis, 4 flux x 4 shape x 8 RSS bins, q = the share of the estimate's RSS in modes 100-399
+# (two estimates of one RSS with different spectra see different optical gains), warm-started from
+# models/hybrid_quadrant_flux, 8 epochs (best at 6, ~2.5 min each on 2 cores). On the card's test
+# sets through the C library: the base alone 26.14 / 33.90 / 42.62 nm at m8 / m9 / m10 (the flux
+# base's 27.90 / 35.26 / 43.28), the reconstructor 24.43 / 32.51 / 42.19 (24.88 / 33.13 / 42.87).
+PRESETS["ship_shape"] = dict(PRESETS["ship"], gain_shape_bins=4, gain_shape_from=100,
+                             init_from="models/hybrid_quadrant_flux", max_epochs=8)
 # "ship_c8": the fast variant (models/hybrid_quadrant_flux_c8): the ship recipe on 8 filters per conv
 # block, warm-started from the default's 8 filters of largest importance (prune.py), 15 epochs. A
 # third of the default's conv MACs: the library's hybrid path 140-165 us against 240-290 us on 2

@@ -146,7 +146,7 @@ endef
 SMALL_CALIB := --detector-px 40 --pupil-px 16 --offset-px 10 --n-modes 30
 $(eval $(call GOLDEN_SET,small,--seed 3 $(SMALL_CALIB),--seed 4 --channels 4 --blocks 2 --kernel 3 --n-modes 20,fp32,6,fp32))
 # quad and hyb have input.flux_channel (a flux plane after the frame's 4 and 1 planes; their golden
-# frames put it below, near and at its cap), as the default model (models/hybrid_quadrant_flux) does; small and f16 have none
+# frames put it below, near and at its cap), as the default model (models/hybrid_quadrant_shape) does; small and f16 have none
 $(eval $(call GOLDEN_SET,quad,--seed 5 --detector-px 48 --pupil-px 18 --offset-px 12 --n-modes 40,--seed 6 --layout quadrants --channels 13 --blocks 2 --kernel 5 --n-modes 24 --bias-linear --proj-relu --flux-channel,bf16,6,fp32))
 $(eval $(call GOLDEN_SET,f16,--seed 7 $(SMALL_CALIB),--seed 8 --channels 16 --blocks 1 --kernel 7 --n-modes 33,fp16,4,fp32))
 # slopes_gc, hybrid and hybrid_gated: a gain-scheduled linear base (5 gain tables), a residual

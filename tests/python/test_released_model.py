@@ -15,7 +15,7 @@ import pytest
 
 from conftest import ROOT, THREADS
 
-MODEL = ROOT / os.environ.get("PWFS_RELEASED_MODEL", "models/hybrid_quadrant_flux")
+MODEL = ROOT / os.environ.get("PWFS_RELEASED_MODEL", "models/hybrid_quadrant_shape")
 CALIB = ROOT / "build" / "calib" / "default"
 CLI = ROOT / "build" / "bin" / "pwfs-reconstruct"
 FRESH_SEED = 9001          # not among mk/ship.mk's, mk/reproduce.mk's or the demo's seeds

@@ -224,6 +224,13 @@ def test_ship_preset():
     loop_own = ("mag_min", "mag_max", "gain_fit_mag", "gain_flux_bins", "init_from", "lr", "max_epochs")
     assert {k: v for k, v in vars(lp).items() if k not in loop_own} == \
         {k: v for k, v in vars(s).items() if k not in loop_own}
+    # The default model's recipe: the ship preset with a shape axis in the base, from the parent.
+    sh = T.load_config("ship_shape")
+    assert (sh.gain_shape_bins, sh.gain_shape_from, sh.max_epochs) == (4, 100, 8) and s.gain_shape_bins == 1
+    assert sh.init_from == "models/hybrid_quadrant_flux" and (ROOT / sh.init_from / "manifest.json").is_file()
+    shape_own = ("gain_shape_bins", "gain_shape_from", "init_from", "max_epochs")
+    assert {k: v for k, v in vars(sh).items() if k not in shape_own} == \
+        {k: v for k, v in vars(s).items() if k not in shape_own}
     d = T.load_config("demo")
     assert d.target == "modes" and not d.fresh_noise
 
