@@ -40,6 +40,13 @@ def plan_slopes_gc(base, calib, slopes_tables, arr, storage, ws_base, model_dir,
     edges = base.rss_edges_nm
     nf, nbins, ns = base.n_flux_bins, base.n_bins, base.n_shape_bins
     fmt = lambda es: ", ".join(f"{e:g}" for e in es)  # noqa: E731
+
+    def add_flux_edges():
+        # called where each layout adds its arrays, so the weights keep their order
+        return (arr.add("slopes_gc_flux_edges", base.flux_edges,
+                        f"linear_base: RN32(flux_scale_edges), 1/ADU (the slopes' flux scale, 1 / mean valid-pixel "
+                        f"ADU), edges {fmt(base.flux_scale_edges)}") if nf > 1 else None)
+
     shape = None
     if ns > 1:
         fdim = f"[{nf}]" if nf > 1 else ""
@@ -52,9 +59,7 @@ def plan_slopes_gc(base, calib, slopes_tables, arr, storage, ws_base, model_dir,
         q2 = arr.add("slopes_gc_shape_edge2", base.shape_edge2,
                      f"linear_base: RN32(shape_edges^2), {fdim}[{ns - 1}] (shares of the RSS in modes "
                      f"{base.shape_from}..{n - 1}); edges {fmt(q)}")
-        fe = (arr.add("slopes_gc_flux_edges", base.flux_edges,
-                      f"linear_base: RN32(flux_scale_edges), 1/ADU (the slopes' flux scale, 1 / mean valid-pixel "
-                      f"ADU), edges {fmt(base.flux_scale_edges)}") if nf > 1 else None)
+        fe = add_flux_edges()
         edge_note = "; ".join(fmt(e) or "none" for e in cells)
         shape = {"n_shape_bins": ns, "shape_from": base.shape_from, "shape_edge2": q2,
                  "shape_edges_note": "; ".join(fmt(r) for r in base.shape_edges) if nf > 1 else fmt(q),
@@ -70,9 +75,7 @@ def plan_slopes_gc(base, calib, slopes_tables, arr, storage, ws_base, model_dir,
                       f"linear_base: RN32(rss_edges_nm[fb][k]^2), nm^2, [{nf}][{nbins - 1}]; edges (nm) per flux bin: "
                       + "; ".join(fmt(e) for e in edges)) if nbins > 1 else None)
         g = arr.add("slopes_gc_gains", base.gains, f"linear_base gains: [{nf}][{nbins}][{n}]")
-        fe = arr.add("slopes_gc_flux_edges", base.flux_edges,
-                     f"linear_base: RN32(flux_scale_edges), 1/ADU (the slopes' flux scale, 1 / mean valid-pixel "
-                     f"ADU), edges {fmt(base.flux_scale_edges)}")
+        fe = add_flux_edges()
         edge_note = "; ".join(fmt(e) or "none" for e in edges)
     pre = {"tpl": "op_preprocess", "type": "PWFSREC_OP_PRE_SLOPES", "name": "preprocess_slopes", "torch": None,
            "in": 0, "out": x_off, "ref": slopes_tables["ref"], "valid": slopes_tables["valid"],
