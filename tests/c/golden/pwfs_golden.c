@@ -314,9 +314,10 @@ static void test_gain_op(void **s)
         q2[last + 1] = q2[last];                                      /* not strictly ascending */
         assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, q2, -1, -1, 1, frame, out, n), PWFSREC_E_MODEL);
         memcpy(q2, op->u.gain.shape_edge2, nq * sizeof *q2);
-        q2[last + 1] = 1.5f;                                          /* a share above 1 */
+        const size_t top = last + (size_t)(ns - 2);                   /* the row's largest edge */
+        q2[top] = 1.5f;                                               /* a share above 1 */
         assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, q2, -1, -1, 1, frame, out, n), PWFSREC_E_MODEL);
-        q2[last + 1] = 1.0f;                                          /* 1 is a share: accepted */
+        q2[top] = 1.0f;                                               /* 1 is a share: accepted */
         assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, q2, -1, -1, 1, frame, out, n), PWFSREC_OK);
         free(q2);
         assert_int_equal(gain_edit_run_shape(NULL, NULL, NULL, NULL, 0, -1, 1, frame, out, n), PWFSREC_E_MODEL);
